@@ -1,0 +1,105 @@
+//! Deterministic evaluation: the policy mean from the reset distribution.
+
+use anyhow::{Context, Result};
+use envs::Env;
+use nn::{Mat, Policy};
+use rand::rngs::StdRng;
+use rand::SeedableRng;
+use std::io::Write;
+use std::sync::Arc;
+
+/// Returns of deterministic evaluation episodes.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct EvalReport {
+    pub episodes: usize,
+    pub mean_return: f64,
+    pub std_return: f64,
+    pub min_return: f64,
+    pub returns: Vec<f64>,
+    pub steps: u64,
+}
+
+/// Runs `episodes` episodes in parallel with the policy mean (actions clipped to the
+/// bounds when applied), from states drawn from the reset distribution with `seed`.
+/// If `csv` is given, writes one row per step: episode, step, state before, action as
+/// applied, reward, state after.
+pub fn evaluate(
+    env: &Arc<dyn Env>,
+    policy: &Policy,
+    episodes: usize,
+    seed: u64,
+    mut csv: Option<&mut dyn Write>,
+) -> Result<EvalReport> {
+    let spec = env.spec();
+    let (sd, od, ad) = (spec.state_dim, spec.obs_dim, spec.act_dim);
+    let mut rng = StdRng::seed_from_u64(seed);
+    let mut states = vec![0.0f64; episodes * sd];
+    for e in 0..episodes {
+        env.reset(&mut rng, &mut states[e * sd..(e + 1) * sd]);
+    }
+    let mut returns = vec![0.0f64; episodes];
+    let mut done = vec![false; episodes];
+    let mut obs = vec![0.0f32; episodes * od];
+    let mut steps = 0u64;
+    if let Some(w) = csv.as_deref_mut() {
+        let mut h = vec!["episode".to_string(), "step".to_string()];
+        h.extend(spec.state_names.iter().map(|s| s.to_string()));
+        h.extend(spec.action_names.iter().map(|s| s.to_string()));
+        h.push("reward".into());
+        h.extend(spec.state_names.iter().map(|s| format!("next_{s}")));
+        writeln!(w, "{}", h.join(",")).context("writing CSV header")?;
+    }
+    for t in 0..spec.max_episode_steps {
+        if done.iter().all(|&d| d) {
+            break;
+        }
+        for e in 0..episodes {
+            env.observe(
+                &states[e * sd..(e + 1) * sd],
+                &mut obs[e * od..(e + 1) * od],
+            );
+        }
+        let a = policy.act_mean(&Mat::from_column_slice(od, episodes, &obs));
+        for e in 0..episodes {
+            if done[e] {
+                continue;
+            }
+            let applied: Vec<f32> = (0..ad)
+                .map(|k| a[(k, e)].clamp(spec.action_low[k], spec.action_high[k]))
+                .collect();
+            let s = &mut states[e * sd..(e + 1) * sd];
+            let before: Vec<f64> = s.to_vec();
+            let r = env.step(s, &applied);
+            returns[e] += r;
+            steps += 1;
+            if let Some(w) = csv.as_deref_mut() {
+                let mut row = format!("{e},{t}");
+                for x in &before {
+                    row.push_str(&format!(",{x}"));
+                }
+                for x in &applied {
+                    row.push_str(&format!(",{x}"));
+                }
+                row.push_str(&format!(",{r}"));
+                for x in s.iter() {
+                    row.push_str(&format!(",{x}"));
+                }
+                writeln!(w, "{row}").context("writing CSV row")?;
+            }
+            if env.terminated(s) {
+                done[e] = true;
+            }
+        }
+    }
+    let n = episodes.max(1) as f64;
+    let mean = returns.iter().sum::<f64>() / n;
+    let std = (returns.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / n).sqrt();
+    Ok(EvalReport {
+        episodes,
+        mean_return: mean,
+        std_return: std,
+        min_return: returns.iter().cloned().fold(f64::INFINITY, f64::min),
+        returns,
+        steps,
+    })
+}

@@ -1,0 +1,227 @@
+//! The rollout-worker process.
+
+use crate::rollout::Rollout;
+use anyhow::{bail, Context, Result};
+use envs::VecEnv;
+use nn::Policy;
+use proto::status::ActorMetrics;
+use proto::{keys, PolicyWeights};
+use rand::rngs::StdRng;
+use rand::SeedableRng;
+use serde::{Deserialize, Serialize};
+use std::collections::VecDeque;
+use std::time::{Duration, Instant};
+use tokio::sync::watch;
+use zenoh::handlers::RingChannel;
+use zenoh::qos::CongestionControl;
+use zenoh::Session;
+
+/// What a rollout worker is told.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct ActorConfig {
+    pub run: String,
+    /// Worker id; unique per run (it is the last chunk of the transitions key).
+    pub worker: String,
+    pub env: String,
+    /// Environments simulated in this process.
+    pub n_envs: usize,
+    /// Steps per environment in one segment.
+    pub n_steps: usize,
+    pub seed: u64,
+    /// After a segment, wait at most this long for newer weights before collecting
+    /// another segment with the old ones.
+    pub max_wait_ms: u64,
+    /// Stop after this many segments (None = until told to stop).
+    pub max_segments: Option<u64>,
+    /// Also send where the policy mean would have led from each state, for the
+    /// Lyapunov critic (one extra simulated step per transition).
+    pub mean_transitions: bool,
+}
+
+/// What a worker did, when it stops.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct ActorSummary {
+    pub env_steps: u64,
+    pub batches_sent: u64,
+    pub last_policy_version: u64,
+}
+
+fn decode_weights(bytes: &[u8], cfg: &ActorConfig, spec: &envs::EnvSpec) -> Result<Policy> {
+    let w: PolicyWeights = proto::decode(bytes).context("decoding weights")?;
+    if w.env != cfg.env {
+        bail!(
+            "weights are for env {:?}, this worker runs {:?}",
+            w.env,
+            cfg.env
+        );
+    }
+    if w.policy.input_dim() as usize != spec.obs_dim
+        || w.policy.output_dim() as usize != spec.act_dim
+    {
+        bail!(
+            "weights have policy dims {}→{}, env {} needs {}→{}",
+            w.policy.input_dim(),
+            w.policy.output_dim(),
+            cfg.env,
+            spec.obs_dim,
+            spec.act_dim
+        );
+    }
+    Policy::from_weights(&w)
+}
+
+/// Runs a rollout worker until `stop` turns true (or `max_segments` are sent).
+pub async fn run(
+    cfg: ActorConfig,
+    session: Session,
+    mut stop: watch::Receiver<bool>,
+) -> Result<ActorSummary> {
+    keys::check_chunk("run id", &cfg.run).map_err(anyhow::Error::msg)?;
+    keys::check_chunk("worker id", &cfg.worker).map_err(anyhow::Error::msg)?;
+    if cfg.n_envs == 0 || cfg.n_steps == 0 {
+        bail!(
+            "n_envs ({}) and n_steps ({}) must be at least 1",
+            cfg.n_envs,
+            cfg.n_steps
+        );
+    }
+    let env = envs::make(&cfg.env)?;
+    let spec = env.spec().clone();
+    let wkey = keys::weights(&cfg.run);
+    let _token = session
+        .liveliness()
+        .declare_token(keys::alive(&cfg.run, "actor", &cfg.worker))
+        .await
+        .map_err(proto::net::zerr)?;
+    // Only the newest weights matter: a ring of one.
+    let weights_sub = session
+        .declare_subscriber(&wkey)
+        .with(RingChannel::new(1))
+        .await
+        .map_err(proto::net::zerr)?;
+    let publisher = session
+        .declare_publisher(keys::transitions(&cfg.run, &cfg.worker))
+        .congestion_control(CongestionControl::Block)
+        .await
+        .map_err(proto::net::zerr)?;
+    let metrics_key = keys::metrics(&cfg.run, "actor", &cfg.worker);
+
+    // Late joiners start at once from the learner's latest weights.
+    let mut policy: Option<Policy> = None;
+    let replies = session
+        .get(&wkey)
+        .timeout(Duration::from_secs(3))
+        .await
+        .map_err(proto::net::zerr)?;
+    while let Ok(reply) = replies.recv_async().await {
+        if let Ok(sample) = reply.result() {
+            match decode_weights(&sample.payload().to_bytes(), &cfg, &spec) {
+                Ok(p) if policy.as_ref().is_none_or(|q| p.version > q.version) => policy = Some(p),
+                Ok(_) => {}
+                Err(e) => tracing::warn!("ignoring weights reply: {e:#}"),
+            }
+        }
+    }
+    if policy.is_none() {
+        tracing::info!(worker = %cfg.worker, "no learner answered yet; waiting for weights on {wkey}");
+    }
+
+    let mut rollout = Some(Rollout::new(
+        VecEnv::new(env, cfg.n_envs, cfg.seed),
+        cfg.mean_transitions,
+    ));
+    let mut rng = Some(StdRng::seed_from_u64(cfg.seed ^ 0x9e37_79b9_7f4a_7c15));
+    let mut seq = 0u64;
+    let mut env_steps = 0u64;
+    let mut returns: VecDeque<f32> = VecDeque::new();
+    let mut episodes = 0u64;
+    let started = Instant::now();
+    let mut last_sent_version: Option<u64> = None;
+
+    loop {
+        if *stop.borrow() || cfg.max_segments.is_some_and(|m| seq >= m) {
+            break;
+        }
+        // Wait for weights newer than the last segment's, up to max_wait (forever if
+        // there are none at all yet).
+        let need_new = match (&policy, last_sent_version) {
+            (None, _) => true,
+            (Some(p), Some(v)) => p.version <= v,
+            (Some(_), None) => false,
+        };
+        if need_new {
+            let deadline = if policy.is_some() {
+                Some(tokio::time::Instant::now() + Duration::from_millis(cfg.max_wait_ms))
+            } else {
+                None
+            };
+            let got = tokio::select! {
+                s = weights_sub.recv_async() => Some(s),
+                _ = async { match deadline { Some(d) => tokio::time::sleep_until(d).await, None => std::future::pending().await } } => None,
+                _ = stop.changed() => continue,
+            };
+            if let Some(s) = got {
+                let s = s.map_err(|e| anyhow::anyhow!("weights subscriber closed: {e}"))?;
+                match decode_weights(&s.payload().to_bytes(), &cfg, &spec) {
+                    Ok(p) => {
+                        if policy.as_ref().is_none_or(|q| p.version >= q.version) {
+                            policy = Some(p);
+                        }
+                    }
+                    Err(e) => tracing::warn!("ignoring weights: {e:#}"),
+                }
+                continue;
+            }
+        } else if let Ok(Some(s)) = weights_sub.try_recv() {
+            if let Ok(p) = decode_weights(&s.payload().to_bytes(), &cfg, &spec) {
+                if policy.as_ref().is_none_or(|q| p.version >= q.version) {
+                    policy = Some(p);
+                }
+            }
+        }
+        let p = policy.clone().expect("weights present");
+        let (mut ro, mut r) = (rollout.take().expect("rollout"), rng.take().expect("rng"));
+        let n_steps = cfg.n_steps;
+        let (ro, r, mut batch) = tokio::task::spawn_blocking(move || {
+            let b = ro.collect(&p, n_steps, &mut r);
+            (ro, r, b)
+        })
+        .await
+        .context("rollout task panicked")?;
+        rollout = Some(ro);
+        rng = Some(r);
+        batch.worker = cfg.worker.clone();
+        batch.seq = seq;
+        env_steps += batch.len() as u64;
+        episodes += batch.episode_returns.len() as u64;
+        for &x in &batch.episode_returns {
+            if returns.len() == 100 {
+                returns.pop_front();
+            }
+            returns.push_back(x);
+        }
+        last_sent_version = Some(batch.policy_version);
+        publisher
+            .put(proto::encode(&batch))
+            .await
+            .map_err(proto::net::zerr)?;
+        seq += 1;
+        let m = ActorMetrics {
+            run: cfg.run.clone(),
+            worker: cfg.worker.clone(),
+            policy_version: batch.policy_version,
+            env_steps,
+            steps_per_s: env_steps as f64 / started.elapsed().as_secs_f64().max(1e-9),
+            batches_sent: seq,
+            mean_return: (!returns.is_empty())
+                .then(|| returns.iter().map(|&x| x as f64).sum::<f64>() / returns.len() as f64),
+            episodes,
+        };
+        proto::net::put_json(&session, &metrics_key, &m).await?;
+    }
+    Ok(ActorSummary {
+        env_steps,
+        batches_sent: seq,
+        last_policy_version: last_sent_version.unwrap_or(0),
+    })
+}

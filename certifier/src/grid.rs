@@ -1,0 +1,693 @@
+//! The grid certificate: evaluate V and its discretised Lie derivative at every cell
+//! centre of an ε-net over the domain, find violation components, choose levels, check
+//! by Monte-Carlo.
+
+use anyhow::{bail, Result};
+use envs::Env;
+use nn::{Critic, Mat, Policy};
+use proto::status::{Certificate, Interval, CERTIFICATE_SCHEMA_VERSION};
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+use serde::{Deserialize, Serialize};
+use std::cmp::Ordering;
+use std::collections::BinaryHeap;
+use std::sync::Arc;
+use std::time::Instant;
+
+/// A Lyapunov candidate: any function of the state.
+pub trait Candidate: Sync {
+    fn name(&self) -> &str;
+    /// V at `n` states (`state_dim` numbers each, consecutive).
+    fn values(&self, env: &dyn Env, states: &[f64]) -> Vec<f64>;
+}
+
+/// The learned critic V_θ, evaluated on the observation of each state.
+pub struct CriticCandidate(pub Critic);
+
+impl Candidate for CriticCandidate {
+    fn name(&self) -> &str {
+        "critic"
+    }
+    fn values(&self, env: &dyn Env, states: &[f64]) -> Vec<f64> {
+        let sp = env.spec();
+        let n = states.len() / sp.state_dim;
+        let mut obs = vec![0.0f32; n * sp.obs_dim];
+        for i in 0..n {
+            env.observe(
+                &states[i * sp.state_dim..(i + 1) * sp.state_dim],
+                &mut obs[i * sp.obs_dim..(i + 1) * sp.obs_dim],
+            );
+        }
+        self.0
+            .values(&Mat::from_vec(sp.obs_dim, n, obs))
+            .into_iter()
+            .map(|v| v as f64)
+            .collect()
+    }
+}
+
+/// How to certify.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct CertifyConfig {
+    /// Cells per state axis.
+    pub grid: Vec<usize>,
+    /// Exponential rate a > 0: a cell violates when L V ≥ −a·V.
+    pub rate_a: f64,
+    /// Largest tolerated violation-component volume, as a fraction of the domain volume.
+    pub epsilon_fraction: f64,
+    /// Monte-Carlo trajectories from random states in {V < c2}.
+    pub mc_trials: usize,
+    /// Steps each Monte-Carlo trajectory is simulated.
+    pub mc_horizon: usize,
+    /// Uniform random starts over the domain for the empirical region of attraction.
+    pub roa_samples: usize,
+    /// Steps simulated from each of those starts.
+    pub roa_horizon: usize,
+    /// A trajectory has converged when every coordinate is within this fraction of the
+    /// domain width of the equilibrium.
+    pub roa_tolerance_fraction: f64,
+    /// Minimum Monte-Carlo success fraction for a `validated` verdict.
+    pub mc_required: f64,
+    pub seed: u64,
+}
+
+impl Default for CertifyConfig {
+    fn default() -> Self {
+        Self {
+            grid: vec![301, 301],
+            rate_a: 0.1,
+            epsilon_fraction: 1e-3,
+            mc_trials: 1000,
+            mc_horizon: 400,
+            roa_samples: 2000,
+            roa_horizon: 400,
+            roa_tolerance_fraction: 0.01,
+            mc_required: 0.99,
+            seed: 0,
+        }
+    }
+}
+
+/// Per-cell results, kept for pictures and tests.
+#[derive(Clone, Debug)]
+pub struct Landscape {
+    pub grid: Vec<usize>,
+    pub domain: Vec<(f64, f64)>,
+    pub values: Vec<f64>,
+    pub lie: Vec<f64>,
+    pub violating: Vec<bool>,
+    /// Cells of the certified set {V ≤ c2} (equilibrium's component).
+    pub certified: Vec<bool>,
+    pub c1: Option<f64>,
+    pub c2: Option<f64>,
+}
+
+/// A cell grid over a box, row-major with the last axis fastest.
+struct Grid {
+    n: Vec<usize>,
+    lo: Vec<f64>,
+    h: Vec<f64>,
+    strides: Vec<usize>,
+    total: usize,
+}
+
+impl Grid {
+    fn new(domain: &[(f64, f64)], n: &[usize]) -> Self {
+        let d = n.len();
+        let mut strides = vec![1; d];
+        for i in (0..d.saturating_sub(1)).rev() {
+            strides[i] = strides[i + 1] * n[i + 1];
+        }
+        Self {
+            n: n.to_vec(),
+            lo: domain.iter().map(|r| r.0).collect(),
+            h: domain
+                .iter()
+                .zip(n)
+                .map(|(r, &k)| (r.1 - r.0) / k as f64)
+                .collect(),
+            total: n.iter().product(),
+            strides,
+        }
+    }
+    fn coords(&self, mut idx: usize, out: &mut [usize]) {
+        for i in 0..self.n.len() {
+            out[i] = idx / self.strides[i];
+            idx %= self.strides[i];
+        }
+    }
+    fn centre(&self, idx: usize, out: &mut [f64]) {
+        let mut rem = idx;
+        for i in 0..self.n.len() {
+            let k = rem / self.strides[i];
+            rem %= self.strides[i];
+            out[i] = self.lo[i] + (k as f64 + 0.5) * self.h[i];
+        }
+    }
+    fn cell_of(&self, x: &[f64]) -> Option<usize> {
+        let mut idx = 0;
+        for i in 0..self.n.len() {
+            let k = ((x[i] - self.lo[i]) / self.h[i]).floor();
+            if !(0.0..self.n[i] as f64).contains(&k) {
+                return None;
+            }
+            idx += k as usize * self.strides[i];
+        }
+        Some(idx)
+    }
+    fn cell_volume(&self) -> f64 {
+        self.h.iter().product()
+    }
+    fn on_boundary(&self, idx: usize, scratch: &mut [usize]) -> bool {
+        self.coords(idx, scratch);
+        scratch
+            .iter()
+            .zip(&self.n)
+            .any(|(&k, &n)| k == 0 || k + 1 == n)
+    }
+    /// Calls `f` for each of the up to 3^d − 1 neighbours of `idx`.
+    fn for_neighbours(&self, idx: usize, scratch: &mut [usize], mut f: impl FnMut(usize)) {
+        let d = self.n.len();
+        self.coords(idx, scratch);
+        let combos = 3usize.pow(d as u32);
+        'outer: for c in 0..combos {
+            if c == combos / 2 {
+                continue; // the cell itself
+            }
+            let mut rem = c;
+            let mut j = 0usize;
+            for i in 0..d {
+                let off = (rem % 3) as isize - 1;
+                rem /= 3;
+                let k = scratch[i] as isize + off;
+                if k < 0 || k >= self.n[i] as isize {
+                    continue 'outer;
+                }
+                j += k as usize * self.strides[i];
+            }
+            f(j);
+        }
+    }
+}
+
+/// Union-find with component sizes.
+struct Dsu {
+    parent: Vec<u32>,
+    size: Vec<u32>,
+}
+
+impl Dsu {
+    fn new(n: usize) -> Self {
+        Self {
+            parent: (0..n as u32).collect(),
+            size: vec![1; n],
+        }
+    }
+    fn find(&mut self, mut x: usize) -> usize {
+        while self.parent[x] as usize != x {
+            let p = self.parent[x] as usize;
+            self.parent[x] = self.parent[p];
+            x = p;
+        }
+        x
+    }
+    fn union(&mut self, a: usize, b: usize) -> usize {
+        let (mut a, mut b) = (self.find(a), self.find(b));
+        if a == b {
+            return self.size[a] as usize;
+        }
+        if self.size[a] < self.size[b] {
+            std::mem::swap(&mut a, &mut b);
+        }
+        self.parent[b] = a as u32;
+        self.size[a] += self.size[b];
+        self.size[a] as usize
+    }
+}
+
+#[derive(PartialEq)]
+struct Level(f64, usize);
+impl Eq for Level {}
+impl PartialOrd for Level {
+    fn partial_cmp(&self, o: &Self) -> Option<Ordering> {
+        Some(self.cmp(o))
+    }
+}
+impl Ord for Level {
+    // Min-heap on the level.
+    fn cmp(&self, o: &Self) -> Ordering {
+        o.0.total_cmp(&self.0).then(o.1.cmp(&self.1))
+    }
+}
+
+fn next_up(v: f64) -> f64 {
+    if v == 0.0 {
+        f64::MIN_POSITIVE
+    } else if v > 0.0 {
+        f64::from_bits(v.to_bits() + 1)
+    } else {
+        f64::from_bits(v.to_bits() - 1)
+    }
+}
+
+/// Closed-loop step of many states with the policy mean (actions clipped).
+pub fn closed_loop_step(env: &dyn Env, policy: &Policy, states: &mut [f64]) {
+    let sp = env.spec();
+    let (sd, od, ad) = (sp.state_dim, sp.obs_dim, sp.act_dim);
+    let n = states.len() / sd;
+    let mut obs = vec![0.0f32; n * od];
+    for i in 0..n {
+        env.observe(
+            &states[i * sd..(i + 1) * sd],
+            &mut obs[i * od..(i + 1) * od],
+        );
+    }
+    let a = policy.act_mean(&Mat::from_vec(od, n, obs));
+    let mut u = vec![0.0f32; ad];
+    for i in 0..n {
+        for k in 0..ad {
+            u[k] = a[(k, i)].clamp(sp.action_low[k], sp.action_high[k]);
+        }
+        env.step(&mut states[i * sd..(i + 1) * sd], &u);
+    }
+}
+
+/// Evaluates the conditions, chooses c1 < c2, runs the Monte-Carlo checks.
+pub fn certify(
+    env: &Arc<dyn Env>,
+    policy: &Policy,
+    candidate: &dyn Candidate,
+    cfg: &CertifyConfig,
+    run: &str,
+    version: u64,
+) -> Result<(Certificate, Landscape)> {
+    let started = Instant::now();
+    let sp = env.spec().clone();
+    let d = sp.state_dim;
+    if cfg.grid.len() != d || cfg.grid.iter().any(|&n| n < 3) {
+        bail!(
+            "grid {:?} must give at least 3 cells for each of the {d} state axes",
+            cfg.grid
+        );
+    }
+    if !(cfg.rate_a.is_finite() && cfg.rate_a > 0.0) {
+        bail!("rate a = {} must be positive", cfg.rate_a);
+    }
+    let grid = Grid::new(&sp.domain, &cfg.grid);
+    let n = grid.total;
+    let dt = sp.dt;
+    let domain_volume: f64 = sp.domain.iter().map(|r| r.1 - r.0).product();
+    let epsilon = cfg.epsilon_fraction * domain_volume;
+    let cell_vol = grid.cell_volume();
+
+    // 1–2. V and L V at every cell centre, in chunks.
+    let mut values = vec![0.0; n];
+    let mut lie = vec![0.0; n];
+    const CHUNK: usize = 1 << 15;
+    let mut x = vec![0.0; CHUNK * d];
+    for start in (0..n).step_by(CHUNK) {
+        let m = CHUNK.min(n - start);
+        let xs = &mut x[..m * d];
+        for k in 0..m {
+            grid.centre(start + k, &mut xs[k * d..(k + 1) * d]);
+        }
+        let v = candidate.values(env.as_ref(), xs);
+        closed_loop_step(env.as_ref(), policy, xs);
+        let vn = candidate.values(env.as_ref(), xs);
+        for k in 0..m {
+            values[start + k] = v[k];
+            lie[start + k] = (vn[k] - v[k]) / dt;
+        }
+    }
+    // 3. Violation set Ω = {L V ≥ −a·V}.
+    let violating: Vec<bool> = (0..n)
+        .map(|i| !(lie[i] < -cfg.rate_a * values[i]) || !values[i].is_finite())
+        .collect();
+    let cells_violating = violating.iter().filter(|&&b| b).count() as u64;
+
+    // 4. Sublevel components containing the equilibrium: a priority flood gives, for
+    // every cell, the lowest level c at which it joins the equilibrium's component of
+    // {V ≤ c}; `order` lists cells by that level.
+    let mut scratch = vec![0usize; d];
+    let mut reasons = Vec::new();
+    let eq_cell = grid.cell_of(&sp.equilibrium);
+    let mut order: Vec<usize> = Vec::new();
+    let mut join = vec![f64::INFINITY; n];
+    let mut boundary_level = f64::INFINITY;
+    if let Some(e) = eq_cell {
+        let mut heap = BinaryHeap::new();
+        join[e] = values[e];
+        heap.push(Level(values[e], e));
+        let mut done = vec![false; n];
+        while let Some(Level(lv, i)) = heap.pop() {
+            if done[i] {
+                continue;
+            }
+            done[i] = true;
+            if grid.on_boundary(i, &mut scratch) {
+                boundary_level = lv;
+                break;
+            }
+            order.push(i);
+            let mut push = Vec::new();
+            grid.for_neighbours(i, &mut scratch, |j| push.push(j));
+            for j in push {
+                let l = lv.max(values[j]);
+                if !done[j] && l < join[j] {
+                    join[j] = l;
+                    heap.push(Level(l, j));
+                }
+            }
+        }
+    } else {
+        reasons.push("the equilibrium lies outside the certification domain".to_string());
+    }
+    // Prefix lengths of `order` whose levels stay strictly below the boundary level.
+    let interior_len = order.partition_point(|&i| join[i] < boundary_level);
+
+    // For a candidate prefix (the component {V ≤ c2}), the smallest c1 such that V > 0
+    // on B = {c1 ≤ V ≤ c2} and every violation component in B has volume ≤ ε.
+    // The target set {V ≤ c1} can be no smaller than the grid resolves: it holds at
+    // least the equilibrium's cell and its neighbours.
+    let c1_floor = eq_cell
+        .map(|e| {
+            let mut m = values[e];
+            grid.for_neighbours(e, &mut scratch, |j| m = m.max(values[j]));
+            m.max(0.0)
+        })
+        .unwrap_or(0.0);
+    let min_c1 = |len: usize| -> (f64, f64) {
+        let cells = &order[..len];
+        let mut in_p = vec![false; 0];
+        in_p.resize(n, false);
+        let mut c1: f64 = c1_floor;
+        let mut viol: Vec<usize> = Vec::new();
+        for &i in cells {
+            in_p[i] = true;
+            if values[i] <= 0.0 {
+                c1 = c1.max(next_up(values[i]));
+            }
+            if violating[i] {
+                viol.push(i);
+            }
+        }
+        // Add violating cells from the top level down; the first time a component
+        // exceeds ε, c1 must lie above that cell's value.
+        viol.sort_by(|&a, &b| values[b].total_cmp(&values[a]));
+        let mut dsu = Dsu::new(n);
+        let mut added = vec![false; n];
+        let mut scratch = vec![0usize; d];
+        let mut largest = 0usize;
+        for &i in &viol {
+            if values[i] < c1 {
+                break;
+            }
+            added[i] = true;
+            let mut size = 1;
+            let mut nb = Vec::new();
+            grid.for_neighbours(i, &mut scratch, |j| nb.push(j));
+            for j in nb {
+                if added[j] {
+                    size = dsu.union(i, j);
+                }
+            }
+            let root = dsu.find(i);
+            size = size.max(dsu.size[root] as usize);
+            if size as f64 * cell_vol > epsilon {
+                c1 = c1.max(next_up(values[i]));
+                break;
+            }
+            largest = largest.max(size);
+        }
+        (c1, largest as f64 * cell_vol)
+    };
+
+    // Scan candidate c2 levels (prefixes of `order`) and keep the largest feasible one.
+    let mut best: Option<(usize, f64, f64)> = None;
+    if interior_len > 0 {
+        let steps = 256.min(interior_len);
+        let mut cands: Vec<usize> = (1..=steps).map(|k| k * interior_len / steps).collect();
+        cands.dedup();
+        for &len in cands.iter().rev() {
+            // A prefix must end at a level boundary: extend over ties.
+            let c2 = join[order[len - 1]];
+            let len = order[..interior_len].partition_point(|&i| join[i] <= c2);
+            let (c1, largest) = min_c1(len);
+            if std::env::var_os("POLYC_DEBUG").is_some() {
+                let nv = order[..len].iter().filter(|&&i| violating[i]).count();
+                eprintln!("len {len} c2 {c2:.5} c1 {c1:.5} largest {largest:.4} violating {nv}");
+            }
+            if c1 < c2 && order[..len].iter().any(|&i| values[i] <= c1) {
+                best = Some((len, c1, largest));
+                break;
+            }
+        }
+        if best.is_none() {
+            reasons.push(format!(
+                "no level c2 below the domain boundary (reached at V = {boundary_level:.4}, {interior_len} cells below it) admits a c1 < c2 with V > 0 and violation components ≤ ε in between"
+            ));
+        }
+    } else if eq_cell.is_some() {
+        reasons.push(
+            "the equilibrium's sublevel component touches the domain boundary at once".into(),
+        );
+    }
+
+    let mut certified = vec![false; n];
+    let (mut c1, mut c2, mut band_viol, mut largest) = (None, None, 0u64, 0.0);
+    if let Some((len, l1, lg)) = best {
+        let l2 = join[order[len - 1]];
+        for &i in &order[..len] {
+            certified[i] = true;
+            if violating[i] && values[i] >= l1 {
+                band_viol += 1;
+            }
+        }
+        c1 = Some(l1);
+        c2 = Some(l2);
+        largest = lg;
+    }
+    let cells_certified = certified.iter().filter(|&&b| b).count() as u64;
+
+    // 5. Monte-Carlo: from random states in {V < c2}, stay in {V ≤ c2}, reach {V ≤ c1}.
+    let mut rng = StdRng::seed_from_u64(cfg.seed);
+    let mut mc_success = 0.0;
+    let mut mc_trials = 0u64;
+    if let (Some(l1), Some(l2)) = (c1, c2) {
+        let cells: Vec<usize> = (0..n).filter(|&i| certified[i] && values[i] < l2).collect();
+        // Uniform in the cells of {V < c2}, kept only where V < c2 holds at the drawn
+        // point itself (rejection; after a few misses, the cell centre, where it holds).
+        let mut states = Vec::with_capacity(cfg.mc_trials * d);
+        let mut c = vec![0.0; d];
+        let mut x = vec![0.0; d];
+        for _ in 0..cfg.mc_trials {
+            let i = cells[rng.gen_range(0..cells.len())];
+            grid.centre(i, &mut c);
+            let mut chosen = c.clone();
+            for _ in 0..8 {
+                for k in 0..d {
+                    x[k] = c[k] + (rng.gen::<f64>() - 0.5) * grid.h[k];
+                }
+                if candidate.values(env.as_ref(), &x)[0] < l2 {
+                    chosen.copy_from_slice(&x);
+                    break;
+                }
+            }
+            states.extend_from_slice(&chosen);
+        }
+        let mut ok = vec![true; cfg.mc_trials];
+        let mut reached = vec![false; cfg.mc_trials];
+        for _ in 0..=cfg.mc_horizon {
+            let v = candidate.values(env.as_ref(), &states);
+            for t in 0..cfg.mc_trials {
+                if !(v[t] <= l2) {
+                    ok[t] = false;
+                }
+                if v[t] <= l1 {
+                    reached[t] = true;
+                }
+            }
+            closed_loop_step(env.as_ref(), policy, &mut states);
+        }
+        mc_trials = cfg.mc_trials as u64;
+        mc_success = ok.iter().zip(&reached).filter(|(&a, &b)| a && b).count() as f64
+            / cfg.mc_trials.max(1) as f64;
+        if mc_success < cfg.mc_required {
+            reasons.push(format!(
+                "Monte-Carlo success {:.4} is below the required {:.4}",
+                mc_success, cfg.mc_required
+            ));
+        }
+    }
+
+    // The controller's empirical region of attraction over D.
+    let roa = empirical_roa(env.as_ref(), policy, cfg, &mut rng);
+
+    let validated = best.is_some() && reasons.is_empty();
+    let cert = Certificate {
+        schema_version: CERTIFICATE_SCHEMA_VERSION,
+        run: run.to_string(),
+        env: sp.id.to_string(),
+        checkpoint_version: version,
+        created: rfc3339_now(),
+        mode: "almost".into(),
+        candidate: candidate.name().to_string(),
+        domain: sp
+            .domain
+            .iter()
+            .zip(&sp.state_names)
+            .map(|(r, name)| Interval {
+                name: name.to_string(),
+                low: r.0,
+                high: r.1,
+            })
+            .collect(),
+        grid: cfg.grid.iter().map(|&k| k as u64).collect(),
+        rate_a: cfg.rate_a,
+        epsilon,
+        c1,
+        c2,
+        cells_total: n as u64,
+        cells_violating,
+        cells_certified,
+        violations_in_band: band_viol,
+        largest_violation_component_volume: largest,
+        certified_volume_fraction: cells_certified as f64 / n as f64,
+        empirical_roa_fraction: roa,
+        mc_trials,
+        mc_success_fraction: mc_success,
+        verdict: if validated { "validated" } else { "not_validated" }.into(),
+        reasons,
+        assumptions: vec![
+            format!(
+                "conditions are checked at the {} cell centres of a {:?} grid only; the space between centres is covered by continuity, not by a Lipschitz margin",
+                n, cfg.grid
+            ),
+            format!("the discretised Lie derivative (V(x') − V(x))/Δt with Δt = {dt} stands for the continuous one"),
+            format!("the closed loop is the policy mean with actions clipped to [{:?}, {:?}]", sp.action_low, sp.action_high),
+        ],
+        elapsed_s: started.elapsed().as_secs_f64(),
+    };
+    let landscape = Landscape {
+        grid: cfg.grid.clone(),
+        domain: sp.domain.clone(),
+        values,
+        lie,
+        violating,
+        certified,
+        c1,
+        c2,
+    };
+    Ok((cert, landscape))
+}
+
+/// Fraction of uniform random starts in D whose trajectory ends near the equilibrium.
+pub fn empirical_roa(env: &dyn Env, policy: &Policy, cfg: &CertifyConfig, rng: &mut StdRng) -> f64 {
+    let sp = env.spec();
+    let d = sp.state_dim;
+    let n = cfg.roa_samples;
+    if n == 0 {
+        return 0.0;
+    }
+    let mut states = Vec::with_capacity(n * d);
+    for _ in 0..n {
+        for r in &sp.domain {
+            states.push(rng.gen_range(r.0..r.1));
+        }
+    }
+    for _ in 0..cfg.roa_horizon {
+        closed_loop_step(env, policy, &mut states);
+    }
+    let mut hits = 0;
+    for i in 0..n {
+        let s = &mut states[i * d..(i + 1) * d];
+        env.canonicalize(s);
+        let near = (0..d).all(|k| {
+            (s[k] - sp.equilibrium[k]).abs()
+                <= cfg.roa_tolerance_fraction * (sp.domain[k].1 - sp.domain[k].0)
+        });
+        if near {
+            hits += 1;
+        }
+    }
+    hits as f64 / n as f64
+}
+
+/// Current UTC time as RFC 3339 (seconds), without a date-time dependency.
+pub fn rfc3339_now() -> String {
+    let secs = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_secs() as i64)
+        .unwrap_or(0);
+    let days = secs.div_euclid(86_400);
+    let rem = secs.rem_euclid(86_400);
+    // Civil-from-days (Howard Hinnant's algorithm).
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z.rem_euclid(146_097);
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let y = yoe + era * 400;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let dd = doy - (153 * mp + 2) / 5 + 1;
+    let m = if mp < 10 { mp + 3 } else { mp - 9 };
+    let y = if m <= 2 { y + 1 } else { y };
+    format!(
+        "{y:04}-{m:02}-{dd:02}T{:02}:{:02}:{:02}Z",
+        rem / 3600,
+        (rem % 3600) / 60,
+        rem % 60
+    )
+}
+
+impl Landscape {
+    /// A coarse text picture of a 2-D landscape (first axis across, second axis up):
+    /// `o` certified and decreasing, `O` certified but violating, `#` violating,
+    /// `.` decreasing. Higher dimensions are not drawn.
+    pub fn ascii(&self, width: usize, height: usize) -> String {
+        if self.grid.len() != 2 {
+            return String::from("(text picture only for 2-D domains)\n");
+        }
+        let (nx, ny) = (self.grid[0], self.grid[1]);
+        let mut out = String::new();
+        for r in (0..height).rev() {
+            for c in 0..width {
+                let i = (c * nx / width).min(nx - 1);
+                let j = (r * ny / height).min(ny - 1);
+                let k = i * ny + j;
+                out.push(match (self.certified[k], self.violating[k]) {
+                    (true, false) => 'o',
+                    (true, true) => 'O',
+                    (false, true) => '#',
+                    (false, false) => '.',
+                });
+            }
+            out.push('\n');
+        }
+        out
+    }
+
+    /// The landscape as CSV: one row per cell centre.
+    pub fn write_csv(&self, w: &mut dyn std::io::Write) -> std::io::Result<()> {
+        let grid = Grid::new(&self.domain, &self.grid);
+        let d = self.grid.len();
+        let mut x = vec![0.0; d];
+        let names: Vec<String> = (0..d).map(|k| format!("x{k}")).collect();
+        writeln!(w, "{},V,LV,violating,certified", names.join(","))?;
+        for i in 0..grid.total {
+            grid.centre(i, &mut x);
+            let xs: Vec<String> = x.iter().map(|v| format!("{v:.6}")).collect();
+            writeln!(
+                w,
+                "{},{},{},{},{}",
+                xs.join(","),
+                self.values[i],
+                self.lie[i],
+                self.violating[i] as u8,
+                self.certified[i] as u8
+            )?;
+        }
+        Ok(())
+    }
+}

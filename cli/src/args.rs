@@ -1,0 +1,173 @@
+//! Flags shared by several subcommands.
+
+use clap::Args;
+use learner::PolycConfig;
+use std::path::PathBuf;
+
+/// Zenoh endpoints.
+#[derive(Args, Clone, Debug)]
+pub struct NetArgs {
+    /// Endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable).
+    #[arg(long, value_parser = endpoint)]
+    pub listen: Vec<String>,
+    /// Endpoint to connect to, e.g. tcp/10.0.0.5:7447 (repeatable).
+    #[arg(long, value_parser = endpoint)]
+    pub connect: Vec<String>,
+    /// Zenoh mode.
+    #[arg(long, value_parser = ["peer", "client"])]
+    pub mode: Option<String>,
+    /// Enable multicast scouting (off by default so runs never meet by accident).
+    #[arg(long)]
+    pub scout: bool,
+    /// A Zenoh JSON5 config file (TLS, access control, …); flags above override it.
+    #[arg(long)]
+    pub zenoh_config: Option<PathBuf>,
+}
+
+impl NetArgs {
+    pub fn endpoints(&self) -> proto::net::Endpoints {
+        proto::net::Endpoints {
+            listen: self.listen.clone(),
+            connect: self.connect.clone(),
+            mode: self.mode.clone(),
+            multicast_scouting: self.scout,
+            config_file: self.zenoh_config.clone(),
+        }
+    }
+}
+
+pub fn endpoint(s: &str) -> Result<String, String> {
+    proto::net::check_endpoint(s).map(|_| s.to_string())
+}
+
+pub fn run_id(s: &str) -> Result<String, String> {
+    proto::keys::check_chunk("run id", s).map(|_| s.to_string())
+}
+
+pub fn env_id(s: &str) -> Result<String, String> {
+    if envs::ENV_IDS.contains(&s) {
+        Ok(s.to_string())
+    } else {
+        Err(format!(
+            "unknown environment {s:?}; known: {}",
+            envs::ENV_IDS.join(", ")
+        ))
+    }
+}
+
+pub fn positive_usize(s: &str) -> Result<usize, String> {
+    match s.parse::<usize>() {
+        Ok(v) if v > 0 => Ok(v),
+        _ => Err(format!("{s:?} is not a positive integer")),
+    }
+}
+
+pub fn positive_u64(s: &str) -> Result<u64, String> {
+    match s.parse::<u64>() {
+        Ok(v) if v > 0 => Ok(v),
+        _ => Err(format!("{s:?} is not a positive integer")),
+    }
+}
+
+pub fn unit_f32(s: &str) -> Result<f32, String> {
+    match s.parse::<f32>() {
+        Ok(v) if (0.0..=1.0).contains(&v) => Ok(v),
+        _ => Err(format!("{s:?} is not a number in [0, 1]")),
+    }
+}
+
+pub fn positive_f32(s: &str) -> Result<f32, String> {
+    match s.parse::<f32>() {
+        Ok(v) if v.is_finite() && v > 0.0 => Ok(v),
+        _ => Err(format!("{s:?} is not a positive number")),
+    }
+}
+
+pub fn nonneg_f32(s: &str) -> Result<f32, String> {
+    match s.parse::<f32>() {
+        Ok(v) if v.is_finite() && v >= 0.0 => Ok(v),
+        _ => Err(format!("{s:?} is not a non-negative number")),
+    }
+}
+
+/// `301x301` → `[301, 301]`.
+pub fn grid(s: &str) -> Result<Vec<usize>, String> {
+    s.split('x')
+        .map(|p| match p.parse::<usize>() {
+            Ok(v) if v >= 3 => Ok(v),
+            _ => Err(format!(
+                "grid {s:?}: {p:?} is not an integer ≥ 3 (write e.g. 301x301)"
+            )),
+        })
+        .collect()
+}
+
+/// POLYC hyper-parameters: a JSON file and/or individual overrides.
+#[derive(Args, Clone, Debug)]
+pub struct AlgoArgs {
+    /// JSON file with any PolycConfig fields (see README); flags below override it.
+    #[arg(long)]
+    pub algo_config: Option<PathBuf>,
+    /// Weight β of the Lyapunov term in the advantage (0 = plain PPO).
+    #[arg(long, value_parser = unit_f32)]
+    pub beta: Option<f32>,
+    /// Learning rate of policy and value nets.
+    #[arg(long, value_parser = positive_f32)]
+    pub lr: Option<f32>,
+    /// Discount γ.
+    #[arg(long, value_parser = unit_f32)]
+    pub gamma: Option<f32>,
+    /// PPO epochs per update.
+    #[arg(long, value_parser = positive_usize)]
+    pub epochs: Option<usize>,
+    /// Minibatch size of policy/value steps.
+    #[arg(long, value_parser = positive_usize)]
+    pub minibatch: Option<usize>,
+    /// Entropy bonus coefficient.
+    #[arg(long, value_parser = nonneg_f32)]
+    pub ent_coef: Option<f32>,
+    /// Critic passes per update.
+    #[arg(long, value_parser = positive_usize)]
+    pub critic_epochs: Option<usize>,
+    /// Margin rate a in the Lyapunov risk (0 = the paper's plain risk).
+    #[arg(long, value_parser = nonneg_f32)]
+    pub risk_rate: Option<f32>,
+    /// Weight of the positive-definiteness term in the Lyapunov risk (0 = off).
+    #[arg(long, value_parser = nonneg_f32)]
+    pub risk_pd_weight: Option<f32>,
+    /// Lagrangian step size for β (0 = fixed β).
+    #[arg(long, value_parser = nonneg_f32)]
+    pub beta_lr: Option<f32>,
+}
+
+impl AlgoArgs {
+    pub fn config(&self) -> anyhow::Result<PolycConfig> {
+        use anyhow::Context;
+        let mut c = match &self.algo_config {
+            Some(p) => {
+                let text = std::fs::read_to_string(p)
+                    .with_context(|| format!("reading {}", p.display()))?;
+                serde_json::from_str(&text)
+                    .with_context(|| format!("parsing POLYC config {}", p.display()))?
+            }
+            None => PolycConfig::default(),
+        };
+        macro_rules! set {
+            ($($f:ident),*) => { $( if let Some(v) = self.$f { c.$f = v; } )* };
+        }
+        set!(
+            beta,
+            lr,
+            gamma,
+            epochs,
+            minibatch,
+            ent_coef,
+            critic_epochs,
+            risk_rate,
+            risk_pd_weight,
+            beta_lr
+        );
+        c.validate()?;
+        Ok(c)
+    }
+}

@@ -1,0 +1,315 @@
+//! `polyc`: one binary, one subcommand per role. Each subcommand parses flags, opens a
+//! Zenoh session and calls the role's library entry point; nothing else lives here.
+
+mod args;
+mod up;
+
+use anyhow::{Context, Result};
+use args::*;
+use clap::{Parser, Subcommand};
+use std::path::PathBuf;
+use tokio::sync::watch;
+
+#[derive(Parser)]
+#[command(
+    name = "polyc",
+    version,
+    about = "Neural controllers with evidence of stability (POLYC over Zenoh)"
+)]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Learner, certifier and actors in this process: train until solved, then certify.
+    Up(up::UpArgs),
+    /// A rollout worker.
+    Actor(ActorArgs),
+    /// The learner.
+    Learner(LearnerArgs),
+    /// The certifier: follows checkpoints, publishes certificates.
+    Certifier(CertifierArgs),
+    /// Deterministic evaluation of a checkpoint.
+    Eval(EvalArgs),
+    /// Certify one checkpoint and print the certificate JSON.
+    Certify(CertifyArgs),
+}
+
+#[derive(clap::Args)]
+struct ActorArgs {
+    /// Run id (the learner's).
+    #[arg(long, value_parser = run_id)]
+    run: String,
+    #[arg(long, default_value = "pendulum", value_parser = env_id)]
+    env: String,
+    /// Worker id, unique in the run (default: actor-<pid>).
+    #[arg(long, value_parser = run_id)]
+    worker: Option<String>,
+    /// Environments simulated by this worker.
+    #[arg(long, default_value_t = 2, value_parser = positive_usize)]
+    n_envs: usize,
+    /// Steps per environment in one segment.
+    #[arg(long, default_value_t = 1024, value_parser = positive_usize)]
+    n_steps: usize,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Wait at most this long (ms) for new weights before collecting with old ones.
+    #[arg(long, default_value_t = 3000)]
+    max_wait_ms: u64,
+    /// Stop after this many segments.
+    #[arg(long, value_parser = positive_u64)]
+    max_segments: Option<u64>,
+    /// Do not send mean-action successors (saves one simulated step per transition).
+    #[arg(long)]
+    no_mean_transitions: bool,
+    #[command(flatten)]
+    net: NetArgs,
+}
+
+#[derive(clap::Args)]
+struct LearnerArgs {
+    #[arg(long, value_parser = run_id)]
+    run: String,
+    #[arg(long, default_value = "pendulum", value_parser = env_id)]
+    env: String,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Transitions per update, gathered across workers.
+    #[arg(long, default_value_t = 4096, value_parser = positive_usize)]
+    batch_size: usize,
+    /// Drop batches collected with a policy more than this many versions old.
+    #[arg(long, default_value_t = 1)]
+    max_policy_lag: u64,
+    /// Checkpoint every this many updates.
+    #[arg(long, default_value_t = 5, value_parser = positive_u64)]
+    checkpoint_every: u64,
+    /// Stop after this many env steps.
+    #[arg(long, value_parser = positive_u64)]
+    max_env_steps: Option<u64>,
+    /// Parent of run directories.
+    #[arg(long, default_value = "runs")]
+    runs_dir: PathBuf,
+    /// Continue from the newest checkpoint of this run.
+    #[arg(long)]
+    resume: bool,
+    #[command(flatten)]
+    algo: AlgoArgs,
+    #[command(flatten)]
+    net: NetArgs,
+}
+
+#[derive(clap::Args, Clone)]
+pub struct CertArgs {
+    /// Cells per state axis, e.g. 301x301.
+    #[arg(long, value_parser = grid)]
+    grid: Option<Vec<usize>>,
+    /// Exponential rate a > 0.
+    #[arg(long, value_parser = positive_f32)]
+    rate: Option<f32>,
+    /// Largest violation-component volume, as a fraction of the domain.
+    #[arg(long, value_parser = positive_f32)]
+    epsilon_fraction: Option<f32>,
+    /// Monte-Carlo trajectories per certificate.
+    #[arg(long, value_parser = positive_usize)]
+    mc_trials: Option<usize>,
+}
+
+impl CertArgs {
+    pub fn config(&self) -> certifier::CertifyConfig {
+        let mut c = certifier::CertifyConfig::default();
+        if let Some(g) = &self.grid {
+            c.grid = g.clone();
+        }
+        if let Some(r) = self.rate {
+            c.rate_a = r as f64;
+        }
+        if let Some(e) = self.epsilon_fraction {
+            c.epsilon_fraction = e as f64;
+        }
+        if let Some(m) = self.mc_trials {
+            c.mc_trials = m;
+        }
+        c
+    }
+}
+
+#[derive(clap::Args)]
+struct CertifierArgs {
+    #[arg(long, value_parser = run_id)]
+    run: String,
+    #[arg(long, default_value = "runs")]
+    runs_dir: PathBuf,
+    #[command(flatten)]
+    cert: CertArgs,
+    #[command(flatten)]
+    net: NetArgs,
+}
+
+#[derive(clap::Args)]
+struct EvalArgs {
+    /// Checkpoint file (runs/<run>/checkpoints/ckpt-*.bin).
+    #[arg(long)]
+    checkpoint: PathBuf,
+    #[arg(long, default_value_t = 100, value_parser = positive_usize)]
+    episodes: usize,
+    #[arg(long, default_value_t = 1_000_000)]
+    seed: u64,
+    /// Write one CSV row per step here.
+    #[arg(long)]
+    out: Option<PathBuf>,
+}
+
+#[derive(clap::Args)]
+struct CertifyArgs {
+    #[arg(long)]
+    checkpoint: PathBuf,
+    /// Also print a coarse text picture of the landscape (2-D domains) to stderr.
+    #[arg(long)]
+    ascii: bool,
+    /// Write the per-cell landscape (V, L V, flags) as CSV here.
+    #[arg(long)]
+    landscape_csv: Option<PathBuf>,
+    #[command(flatten)]
+    cert: CertArgs,
+}
+
+fn main() {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,zenoh=warn")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = Cli::parse();
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .expect("tokio runtime");
+    if let Err(e) = rt.block_on(dispatch(cli.cmd)) {
+        eprintln!("error: {e:#}");
+        std::process::exit(1);
+    }
+}
+
+/// A stop signal that turns true on Ctrl-C or SIGTERM.
+fn stop_on_signal() -> watch::Receiver<bool> {
+    let (tx, rx) = watch::channel(false);
+    tokio::spawn(async move {
+        #[cfg(unix)]
+        {
+            let mut term =
+                tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
+                    .expect("SIGTERM handler");
+            tokio::select! {
+                _ = tokio::signal::ctrl_c() => {}
+                _ = term.recv() => {}
+            }
+        }
+        #[cfg(not(unix))]
+        let _ = tokio::signal::ctrl_c().await;
+        let _ = tx.send(true);
+    });
+    rx
+}
+
+async fn dispatch(cmd: Cmd) -> Result<()> {
+    match cmd {
+        Cmd::Up(a) => up::run(a).await,
+        Cmd::Actor(a) => {
+            let session = a.net.endpoints().open().await?;
+            let cfg = actor::ActorConfig {
+                run: a.run,
+                worker: a
+                    .worker
+                    .unwrap_or_else(|| format!("actor-{}", std::process::id())),
+                env: a.env,
+                n_envs: a.n_envs,
+                n_steps: a.n_steps,
+                seed: a.seed,
+                max_wait_ms: a.max_wait_ms,
+                max_segments: a.max_segments,
+                mean_transitions: !a.no_mean_transitions,
+            };
+            let s = actor::run(cfg, session, stop_on_signal()).await?;
+            println!("{}", serde_json::to_string(&s)?);
+            Ok(())
+        }
+        Cmd::Learner(a) => {
+            let algo = a.algo.config()?;
+            let session = a.net.endpoints().open().await?;
+            let cfg = learner::LearnerConfig {
+                run_dir: a.runs_dir.join(&a.run),
+                run: a.run,
+                env: a.env,
+                id: format!("learner-{}", std::process::id()),
+                seed: a.seed,
+                batch_size: a.batch_size,
+                max_policy_lag: a.max_policy_lag,
+                checkpoint_every: a.checkpoint_every,
+                max_env_steps: a.max_env_steps,
+                resume: a.resume,
+                algo,
+            };
+            let s = learner::run(cfg, session, stop_on_signal(), None).await?;
+            println!("{}", serde_json::to_string(&s)?);
+            Ok(())
+        }
+        Cmd::Certifier(a) => {
+            let session = a.net.endpoints().open().await?;
+            let cfg = certifier::CertifierConfig {
+                run_dir: a.runs_dir.join(&a.run),
+                run: a.run,
+                id: format!("certifier-{}", std::process::id()),
+                certify: a.cert.config(),
+            };
+            let n = certifier::run(cfg, session, stop_on_signal(), None).await?;
+            eprintln!("certifier stopped after {n} certificates");
+            Ok(())
+        }
+        Cmd::Eval(a) => {
+            let ckpt = learner::checkpoint::load(&a.checkpoint)?;
+            let env = envs::make(&ckpt.env)?;
+            let policy = nn::Policy::from_checkpoint(&ckpt)?;
+            let report = match &a.out {
+                Some(path) => {
+                    let f = std::fs::File::create(path)
+                        .with_context(|| format!("creating {}", path.display()))?;
+                    let mut w = std::io::BufWriter::new(f);
+                    let r = actor::evaluate(&env, &policy, a.episodes, a.seed, Some(&mut w))?;
+                    use std::io::Write;
+                    w.flush()
+                        .with_context(|| format!("writing {}", path.display()))?;
+                    r
+                }
+                None => actor::evaluate(&env, &policy, a.episodes, a.seed, None)?,
+            };
+            println!(
+                "mean return {:.2} ± {:.2} over {} episodes (env {}, checkpoint version {})",
+                report.mean_return, report.std_return, report.episodes, ckpt.env, ckpt.version
+            );
+            Ok(())
+        }
+        Cmd::Certify(a) => {
+            let ckpt = learner::checkpoint::load(&a.checkpoint)?;
+            let cfg = a.cert.config();
+            let (cert, land) = tokio::task::spawn_blocking(move || {
+                certifier::service::certify_checkpoint_landscape(&ckpt, &cfg)
+            })
+            .await??;
+            if a.ascii {
+                eprint!("{}", land.ascii(100, 40));
+            }
+            if let Some(p) = &a.landscape_csv {
+                let f = std::fs::File::create(p)
+                    .with_context(|| format!("creating {}", p.display()))?;
+                land.write_csv(&mut std::io::BufWriter::new(f))
+                    .with_context(|| format!("writing {}", p.display()))?;
+            }
+            println!("{}", serde_json::to_string_pretty(&cert)?);
+            Ok(())
+        }
+    }
+}

@@ -1,0 +1,379 @@
+//! `polyc up`: the embedded default. Learner, certifier and N actors in one process on
+//! one Zenoh session (no router), listening on a TCP endpoint so outside clients can
+//! watch; trains until "solved" (deterministic evaluation) or the step budget, then
+//! waits for the certificate of the final checkpoint and writes `summary.json`.
+
+use crate::args::*;
+use crate::CertArgs;
+use anyhow::{Context, Result};
+use indicatif::{ProgressBar, ProgressStyle};
+use proto::status::{Certificate, LearnerMetrics};
+use serde::Serialize;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+use tokio::sync::watch;
+
+#[derive(clap::Args)]
+pub struct UpArgs {
+    #[arg(long, default_value = "pendulum", value_parser = env_id)]
+    env: String,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Run id (default: <env>-s<seed>-<UTC time>).
+    #[arg(long, value_parser = run_id)]
+    run: Option<String>,
+    /// Parent of run directories.
+    #[arg(long, default_value = "runs")]
+    runs_dir: PathBuf,
+    /// Rollout workers.
+    #[arg(long, default_value_t = 2, value_parser = positive_usize)]
+    actors: usize,
+    /// Environments per worker.
+    #[arg(long, default_value_t = 2, value_parser = positive_usize)]
+    envs_per_actor: usize,
+    /// Steps per environment per segment.
+    #[arg(long, default_value_t = 1024, value_parser = positive_usize)]
+    n_steps: usize,
+    /// Transitions per update (default: actors × envs-per-actor × n-steps).
+    #[arg(long, value_parser = positive_usize)]
+    batch_size: Option<usize>,
+    /// Stop after this many env steps even if not solved.
+    #[arg(long, default_value_t = 300_000, value_parser = positive_u64)]
+    max_env_steps: u64,
+    /// Deterministic evaluation episodes that decide "solved".
+    #[arg(long, default_value_t = 100, value_parser = positive_usize)]
+    eval_episodes: usize,
+    /// Checkpoint (and so certify) every this many updates.
+    #[arg(long, default_value_t = 5, value_parser = positive_u64)]
+    checkpoint_every: u64,
+    /// Seconds to wait for the final certificate.
+    #[arg(long, default_value_t = 600)]
+    certify_timeout_s: u64,
+    /// Keep training to the step budget even once solved.
+    #[arg(long)]
+    no_early_stop: bool,
+    /// No progress bar (one line per few updates instead).
+    #[arg(long)]
+    no_progress: bool,
+    #[command(flatten)]
+    algo: AlgoArgs,
+    #[command(flatten)]
+    cert: CertArgs,
+    #[command(flatten)]
+    net: NetArgs,
+}
+
+/// `runs/<run>/summary.json`.
+#[derive(Serialize)]
+struct Summary {
+    run: String,
+    env: String,
+    algo: String,
+    seed: u64,
+    solved: bool,
+    eval_mean_return: f64,
+    eval_std_return: f64,
+    eval_episodes: usize,
+    env_steps: u64,
+    /// Env steps at the first update whose evaluation was solved.
+    solved_at_env_steps: Option<u64>,
+    wall_s: f64,
+    solved_at_wall_s: Option<f64>,
+    policy_version: u64,
+    updates: u64,
+    dropped_stale: u64,
+    dropped_malformed: u64,
+    checkpoint: Option<PathBuf>,
+    verdict: Option<String>,
+    c1: Option<f64>,
+    c2: Option<f64>,
+    certified_volume_fraction: Option<f64>,
+    empirical_roa_fraction: Option<f64>,
+    mc_success_fraction: Option<f64>,
+    certificate_elapsed_s: Option<f64>,
+}
+
+fn default_run_id(env: &str, seed: u64) -> String {
+    let ts = certifier::grid::rfc3339_now().replace(['-', ':'], "");
+    format!(
+        "{env}-s{seed}-{}",
+        ts.trim_end_matches('Z').replace('T', "-")
+    )
+}
+
+pub async fn run(a: UpArgs) -> Result<()> {
+    let algo = a.algo.config()?;
+    let algo_name = if algo.beta == 0.0 { "ppo" } else { "polyc" };
+    let run = a
+        .run
+        .clone()
+        .unwrap_or_else(|| default_run_id(&a.env, a.seed));
+    let run_dir = a.runs_dir.join(&run);
+    let mut endpoints = a.net.endpoints();
+    if endpoints.listen.is_empty() {
+        endpoints.listen = vec!["tcp/127.0.0.1:7447".into()];
+    }
+    let session = endpoints.open().await?;
+    let batch_size = a
+        .batch_size
+        .unwrap_or(a.actors * a.envs_per_actor * a.n_steps);
+    let env = envs::make(&a.env)?;
+    let solved_return = env.spec().solved_return;
+    eprintln!(
+        "polyc up: run {run} ({algo_name}, env {}, seed {}), {} actors × {} envs, listening on {}",
+        a.env,
+        a.seed,
+        a.actors,
+        a.envs_per_actor,
+        endpoints.listen.join(", ")
+    );
+
+    let (stop_tx, stop_rx) = watch::channel(false);
+    let (mtx, mut mrx) = watch::channel(LearnerMetrics::default());
+    let (wtx, wrx) = watch::channel(None);
+    let (ctx, mut crx) = watch::channel::<Option<Certificate>>(None);
+
+    let lcfg = learner::LearnerConfig {
+        run: run.clone(),
+        env: a.env.clone(),
+        id: "learner-0".into(),
+        seed: a.seed,
+        batch_size,
+        max_policy_lag: 1,
+        checkpoint_every: a.checkpoint_every,
+        max_env_steps: Some(a.max_env_steps),
+        run_dir: run_dir.clone(),
+        resume: false,
+        algo,
+    };
+    let learner_task = tokio::spawn(learner::run(
+        lcfg,
+        session.clone(),
+        stop_rx.clone(),
+        Some((mtx, wtx)),
+    ));
+    // Actors and certifier stop on their own signal, after the learner is done.
+    let (astop_tx, astop_rx) = watch::channel(false);
+    let ccfg = certifier::CertifierConfig {
+        run: run.clone(),
+        id: "certifier-0".into(),
+        run_dir: run_dir.clone(),
+        certify: a.cert.config(),
+    };
+    let certifier_task = tokio::spawn(certifier::run(
+        ccfg,
+        session.clone(),
+        astop_rx.clone(),
+        Some(ctx),
+    ));
+    let mut actor_tasks = Vec::new();
+    for i in 0..a.actors {
+        let acfg = actor::ActorConfig {
+            run: run.clone(),
+            worker: format!("actor-{i}"),
+            env: a.env.clone(),
+            n_envs: a.envs_per_actor,
+            n_steps: a.n_steps,
+            seed: a.seed.wrapping_mul(1000).wrapping_add(i as u64 + 1),
+            max_wait_ms: 3000,
+            max_segments: None,
+            mean_transitions: true,
+        };
+        actor_tasks.push(tokio::spawn(actor::run(
+            acfg,
+            session.clone(),
+            astop_rx.clone(),
+        )));
+    }
+
+    let bar = if a.no_progress {
+        ProgressBar::hidden()
+    } else {
+        ProgressBar::new(a.max_env_steps)
+    };
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{elapsed_precise} [{bar:30}] {pos}/{len} steps {per_sec} | {msg}",
+        )
+        .expect("valid template")
+        .progress_chars("=> "),
+    );
+    let started = Instant::now();
+    let eval_seed = 1_000_000 + a.seed;
+    let mut solved_at: Option<(u64, f64)> = None;
+    let mut best_eval: Option<(f64, f64, u64)> = None;
+    let mut last_cert: Option<Certificate> = None;
+    let mut last_metrics = LearnerMetrics::default();
+    let mut interrupted = stop_on_ctrl_c();
+    let mut learner_task = learner_task;
+    let learner_summary = loop {
+        tokio::select! {
+            changed = mrx.changed() => {
+                if changed.is_err() { continue; }
+                let m = mrx.borrow_and_update().clone();
+                last_metrics = m.clone();
+                let weights: Option<Arc<proto::PolicyWeights>> = wrx.borrow().clone();
+                let mut eval_msg = String::new();
+                if let Some(w) = weights {
+                    let env = env.clone();
+                    let episodes = a.eval_episodes;
+                    let r = tokio::task::spawn_blocking(move || -> Result<(f64, f64, u64)> {
+                        let p = nn::Policy::from_weights(&w)?;
+                        let r = actor::evaluate(&env, &p, episodes, eval_seed, None)?;
+                        Ok((r.mean_return, r.std_return, w.version))
+                    }).await??;
+                    eval_msg = format!("eval {:.0}", r.0);
+                    best_eval = Some(r);
+                    if r.0 >= solved_return && solved_at.is_none() {
+                        solved_at = Some((m.env_steps, started.elapsed().as_secs_f64()));
+                        if !a.no_early_stop {
+                            let _ = stop_tx.send(true);
+                        }
+                    }
+                }
+                bar.set_position(m.env_steps.min(a.max_env_steps));
+                let cert = last_cert.as_ref().map(|c| format!("cert v{} {} {:.1}%", c.checkpoint_version, c.verdict, 100.0 * c.certified_volume_fraction)).unwrap_or_else(|| "cert -".into());
+                let msg = format!(
+                    "v{} ret {} {} | {}",
+                    m.policy_version,
+                    m.mean_return.map(|r| format!("{r:.0}")).unwrap_or_else(|| "-".into()),
+                    eval_msg,
+                    cert
+                );
+                if a.no_progress || bar.is_hidden() {
+                    if m.policy_version % 5 == 0 || solved_at.is_some() {
+                        eprintln!("[{:6.1}s] {:>7} steps {msg}", started.elapsed().as_secs_f64(), m.env_steps);
+                    }
+                } else {
+                    bar.set_message(msg);
+                }
+            }
+            c = crx.changed() => {
+                if c.is_ok() { last_cert = crx.borrow_and_update().clone(); }
+            }
+            _ = interrupted.changed() => {
+                eprintln!("interrupted: stopping the learner and writing a final checkpoint");
+                let _ = stop_tx.send(true);
+            }
+            res = &mut learner_task => {
+                break res.context("learner task panicked")??;
+            }
+        }
+    };
+    bar.finish_and_clear();
+    let wall = started.elapsed().as_secs_f64();
+
+    // The final checkpoint's certificate.
+    eprintln!(
+        "training stopped at version {} after {} env steps ({:.1} s); certifying the final checkpoint…",
+        learner_summary.version, learner_summary.counters.env_steps, wall
+    );
+    let want = learner_summary.version;
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(a.certify_timeout_s);
+    let final_cert = loop {
+        if let Some(c) = crx.borrow().clone() {
+            if c.checkpoint_version >= want {
+                break Some(c);
+            }
+        }
+        tokio::select! {
+            r = crx.changed() => { if r.is_err() { break None; } }
+            _ = tokio::time::sleep_until(deadline) => {
+                eprintln!("no certificate for version {want} within {} s", a.certify_timeout_s);
+                break None;
+            }
+        }
+    };
+    let _ = astop_tx.send(true);
+    for t in actor_tasks {
+        match t.await {
+            Ok(Err(e)) => eprintln!("actor stopped with an error: {e:#}"),
+            Err(e) => eprintln!("actor task panicked: {e}"),
+            _ => {}
+        }
+    }
+    certifier_task.abort();
+
+    // The summary evaluates the final checkpoint itself, not a cached number.
+    let (eval_mean, eval_std) = match &learner_summary.last_checkpoint {
+        Some(p) => {
+            let ckpt = learner::checkpoint::load(p)?;
+            let policy = nn::Policy::from_checkpoint(&ckpt)?;
+            let r = actor::evaluate(&env, &policy, a.eval_episodes, eval_seed, None)?;
+            (r.mean_return, r.std_return)
+        }
+        None => best_eval
+            .map(|b| (b.0, b.1))
+            .unwrap_or((f64::NEG_INFINITY, 0.0)),
+    };
+    let solved = eval_mean >= solved_return;
+    let summary = Summary {
+        run: run.clone(),
+        env: a.env.clone(),
+        algo: algo_name.into(),
+        seed: a.seed,
+        solved,
+        eval_mean_return: eval_mean,
+        eval_std_return: eval_std,
+        eval_episodes: a.eval_episodes,
+        env_steps: learner_summary.counters.env_steps,
+        solved_at_env_steps: solved_at.map(|s| s.0),
+        wall_s: wall,
+        solved_at_wall_s: solved_at.map(|s| s.1),
+        policy_version: learner_summary.version,
+        updates: learner_summary.counters.updates,
+        dropped_stale: learner_summary.counters.dropped_stale,
+        dropped_malformed: learner_summary.counters.dropped_malformed,
+        checkpoint: learner_summary.last_checkpoint.clone(),
+        verdict: final_cert.as_ref().map(|c| c.verdict.clone()),
+        c1: final_cert.as_ref().and_then(|c| c.c1),
+        c2: final_cert.as_ref().and_then(|c| c.c2),
+        certified_volume_fraction: final_cert.as_ref().map(|c| c.certified_volume_fraction),
+        empirical_roa_fraction: final_cert.as_ref().map(|c| c.empirical_roa_fraction),
+        mc_success_fraction: final_cert.as_ref().map(|c| c.mc_success_fraction),
+        certificate_elapsed_s: final_cert.as_ref().map(|c| c.elapsed_s),
+    };
+    let json = serde_json::to_string_pretty(&summary)?;
+    learner::checkpoint::write_atomic(&run_dir.join("summary.json"), json.as_bytes())?;
+    let _ = last_metrics;
+    println!(
+        "{} {}: eval mean return {:.1} ± {:.1} over {} episodes after {} env steps in {:.1} s",
+        if solved { "SOLVED" } else { "NOT SOLVED" },
+        run,
+        eval_mean,
+        eval_std,
+        a.eval_episodes,
+        summary.env_steps,
+        wall
+    );
+    match &final_cert {
+        Some(c) => println!(
+            "certificate (version {}): {} — c1 {:?}, c2 {:?}, certified {:.2}% of the domain, empirical ROA {:.1}%, Monte-Carlo {:.1}% of {} ({:.1} s){}",
+            c.checkpoint_version,
+            c.verdict,
+            c.c1,
+            c.c2,
+            100.0 * c.certified_volume_fraction,
+            100.0 * c.empirical_roa_fraction,
+            100.0 * c.mc_success_fraction,
+            c.mc_trials,
+            c.elapsed_s,
+            if c.reasons.is_empty() { String::new() } else { format!("; {}", c.reasons.join("; ")) }
+        ),
+        None => println!("no certificate for the final checkpoint"),
+    }
+    println!("summary: {}", run_dir.join("summary.json").display());
+    session.close().await.map_err(proto::net::zerr)?;
+    Ok(())
+}
+
+fn stop_on_ctrl_c() -> watch::Receiver<bool> {
+    let (tx, rx) = watch::channel(false);
+    tokio::spawn(async move {
+        if tokio::signal::ctrl_c().await.is_ok() {
+            let _ = tx.send(true);
+        }
+    });
+    rx
+}

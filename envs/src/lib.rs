@@ -1,0 +1,80 @@
+//! Control environments for polyc: dynamics, reset, reward, and what certification needs.
+//!
+//! What it is for: rollout workers simulate these, the evaluator replays them and the
+//! certifier steps them from arbitrary states. An environment is therefore a *stateless*
+//! description ([`Env`]): the state lives in a caller-owned `&mut [f64]`, so "get/set
+//! state" is just reading or writing that slice, and one `Env` value serves thousands of
+//! parallel copies ([`VecEnv`]) or a million certification cells.
+//!
+//! Key design decision: each environment also states its certification domain (a box in
+//! state coordinates), its equilibrium, and how to map a state to its canonical
+//! representative (angles wrapped), because the certificate is a claim about the state
+//! space, not about observations.
+//!
+//! What it deliberately is not: a learner-facing API. The learner never sees equations,
+//! only the transitions actors send; nothing here is imported by the learner except
+//! the [`EnvSpec`] dimensions.
+
+mod pendulum;
+mod vec_env;
+
+pub use pendulum::Pendulum;
+pub use vec_env::{VecEnv, VecStep};
+
+use rand::RngCore;
+use std::sync::Arc;
+
+/// Static facts about an environment.
+#[derive(Clone, Debug, PartialEq)]
+pub struct EnvSpec {
+    pub id: &'static str,
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    pub state_dim: usize,
+    pub action_low: Vec<f32>,
+    pub action_high: Vec<f32>,
+    /// Simulation step, seconds; the Lie derivative is (V(s') − V(s)) / dt.
+    pub dt: f64,
+    /// Episodes are truncated after this many steps.
+    pub max_episode_steps: u32,
+    pub state_names: Vec<&'static str>,
+    pub action_names: Vec<&'static str>,
+    /// Certification domain D: one `(low, high)` per state coordinate.
+    pub domain: Vec<(f64, f64)>,
+    /// The equilibrium the controller should stabilise, in state coordinates.
+    pub equilibrium: Vec<f64>,
+    /// Mean evaluation return at which the task counts as solved.
+    pub solved_return: f64,
+}
+
+/// A control environment. All methods are pure functions of the state they are given.
+pub trait Env: Send + Sync {
+    fn spec(&self) -> &EnvSpec;
+    /// Draws an initial state from the reset distribution.
+    fn reset(&self, rng: &mut dyn RngCore, state: &mut [f64]);
+    /// Writes the observation of `state`.
+    fn observe(&self, state: &[f64], obs: &mut [f32]);
+    /// Applies `action` (clipped to the action bounds) for one step, updating `state`
+    /// in place; returns the reward, computed as the environment defines it.
+    fn step(&self, state: &mut [f64], action: &[f32]) -> f64;
+    /// Whether `state` is terminal (episode ends without bootstrap).
+    fn terminated(&self, _state: &[f64]) -> bool {
+        false
+    }
+    /// Maps a state to its canonical representative (e.g. wraps angles), in place.
+    fn canonicalize(&self, _state: &mut [f64]) {}
+}
+
+/// The environment ids `make` knows.
+pub const ENV_IDS: &[&str] = &["pendulum"];
+
+/// Looks an environment up by id.
+pub fn make(id: &str) -> anyhow::Result<Arc<dyn Env>> {
+    match id {
+        "pendulum" => Ok(Arc::new(Pendulum::default())),
+        other => anyhow::bail!(
+            "unknown environment {other:?}; known: {}",
+            ENV_IDS.join(", ")
+        ),
+    }
+}

@@ -1,0 +1,19 @@
+//! The POLYC learner: PPO with a self-learned Lyapunov critic, as a Zenoh service.
+//!
+//! What it is for: consuming transition batches from any number of rollout workers,
+//! training the policy, the reward value net V^r and the Lyapunov critic V_θ
+//! (Algorithm 1 of Chang & Gao, in [`algo`]), and publishing weights after every update
+//! and checkpoints every few updates.
+//!
+//! Key design decision: the algorithm ([`algo::Polyc`]) is a plain synchronous struct
+//! that knows nothing of Zenoh; the service ([`service::run`]) owns all I/O and runs each
+//! update on a blocking thread while it keeps receiving (and validating) the next batch.
+//! The learner only ever sees transitions — never the environment's equations; from the
+//! environment it takes only dimensions, Δt and the equilibrium observation.
+
+pub mod algo;
+pub mod checkpoint;
+pub mod service;
+
+pub use algo::{Polyc, PolycConfig, Segment, UpdateStats};
+pub use service::{run, Counters, LearnerConfig, LearnerSummary};

@@ -1,0 +1,488 @@
+//! The learner process: gathers transition batches from rollout workers over Zenoh,
+//! runs [`Polyc::update`], publishes weights and checkpoints, answers `get`s for them.
+
+use crate::algo::{Polyc, PolycConfig, Segment, UpdateStats};
+use crate::checkpoint;
+use anyhow::{bail, Context, Result};
+use nn::{mlp_to_wire, norm_to_wire};
+use proto::status::LearnerMetrics;
+use proto::{keys, DecodeError, PolicyWeights, TransitionBatch};
+use serde::{Deserialize, Serialize};
+use std::collections::{BTreeSet, VecDeque};
+use std::io::Write;
+use std::path::PathBuf;
+use std::sync::{Arc, Mutex};
+use std::time::Instant;
+use tokio::sync::watch;
+use zenoh::bytes::ZBytes;
+use zenoh::qos::CongestionControl;
+use zenoh::Session;
+
+/// Everything the learner process is told.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct LearnerConfig {
+    pub run: String,
+    pub env: String,
+    /// Learner id (for metrics and liveliness keys).
+    pub id: String,
+    pub seed: u64,
+    /// Transitions per update (gathered across all workers).
+    pub batch_size: usize,
+    /// Batches collected with a policy more than this many versions old are dropped.
+    pub max_policy_lag: u64,
+    /// Write and publish a checkpoint every this many updates (and at the end).
+    pub checkpoint_every: u64,
+    /// Stop after this many env steps received (None = until told to stop).
+    pub max_env_steps: Option<u64>,
+    pub run_dir: PathBuf,
+    /// Continue from the newest checkpoint in `run_dir`.
+    pub resume: bool,
+    pub algo: PolycConfig,
+}
+
+/// Counters that survive a resume.
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+pub struct Counters {
+    pub env_steps: u64,
+    pub transitions_trained: u64,
+    pub dropped_stale: u64,
+    pub dropped_malformed: u64,
+    pub episodes: u64,
+    pub updates: u64,
+}
+
+/// What the learner returns when it stops.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct LearnerSummary {
+    pub version: u64,
+    pub counters: Counters,
+    pub last_checkpoint: Option<PathBuf>,
+    pub wall_s: f64,
+}
+
+/// Live view for an in-process supervisor (`polyc up`): metrics and the latest weights.
+#[derive(Clone)]
+pub struct LearnerWatch {
+    pub metrics: watch::Receiver<LearnerMetrics>,
+    pub weights: watch::Receiver<Option<Arc<PolicyWeights>>>,
+}
+
+struct Shared {
+    weights: Mutex<Option<ZBytes>>,
+    checkpoint: Mutex<Option<ZBytes>>,
+}
+
+/// Why an incoming batch was not used.
+enum Refused {
+    Malformed(String),
+    Stale,
+}
+
+struct Learner {
+    cfg: LearnerConfig,
+    /// Always `Some`; an `Option` only so an update can hand back its result.
+    agent: Option<Polyc>,
+    version: u64,
+    counters: Counters,
+    pending: Vec<TransitionBatch>,
+    pending_len: usize,
+    returns: VecDeque<f32>,
+    workers: BTreeSet<String>,
+    obs_dim: usize,
+    act_dim: usize,
+    warned: u64,
+}
+
+impl Learner {
+    fn check(&self, bytes: &[u8]) -> Result<TransitionBatch, Refused> {
+        let b: TransitionBatch =
+            proto::decode(bytes).map_err(|e: DecodeError| Refused::Malformed(e.to_string()))?;
+        if b.env != self.cfg.env {
+            return Err(Refused::Malformed(format!(
+                "batch from {} is for env {:?}, this run trains {:?}",
+                b.worker, b.env, self.cfg.env
+            )));
+        }
+        if b.obs_dim as usize != self.obs_dim || b.act_dim as usize != self.act_dim {
+            return Err(Refused::Malformed(format!(
+                "batch from {} has obs/act dims {}/{}, expected {}/{}",
+                b.worker, b.obs_dim, b.act_dim, self.obs_dim, self.act_dim
+            )));
+        }
+        if b.policy_version > self.version {
+            return Err(Refused::Malformed(format!(
+                "batch from {} claims policy version {} but the newest is {}",
+                b.worker, b.policy_version, self.version
+            )));
+        }
+        if self.version - b.policy_version > self.cfg.max_policy_lag {
+            return Err(Refused::Stale);
+        }
+        Ok(b)
+    }
+
+    fn ingest(&mut self, bytes: &[u8]) {
+        match self.check(bytes) {
+            Ok(b) => {
+                self.counters.env_steps += b.len() as u64;
+                self.counters.episodes += b.episode_returns.len() as u64;
+                for &r in &b.episode_returns {
+                    if self.returns.len() == 100 {
+                        self.returns.pop_front();
+                    }
+                    self.returns.push_back(r);
+                }
+                self.workers.insert(b.worker.clone());
+                self.pending_len += b.len();
+                self.pending.push(b);
+            }
+            Err(Refused::Stale) => {
+                // Stale data was still simulated: count its steps, do not train on it.
+                if let Ok(h) = proto::decode::<TransitionBatch>(bytes) {
+                    self.counters.env_steps += h.len() as u64;
+                }
+                self.counters.dropped_stale += 1;
+            }
+            Err(Refused::Malformed(why)) => {
+                self.counters.dropped_malformed += 1;
+                self.warned += 1;
+                if self.warned <= 10 || self.warned % 1000 == 0 {
+                    tracing::warn!(
+                        dropped = self.counters.dropped_malformed,
+                        "dropped a transition message: {why}"
+                    );
+                }
+            }
+        }
+    }
+
+    /// Drops pending batches that became too old while an update ran.
+    fn prune_stale(&mut self) {
+        let (v, lag) = (self.version, self.cfg.max_policy_lag);
+        let before = self.pending.len();
+        self.pending.retain(|b| v - b.policy_version <= lag);
+        self.counters.dropped_stale += (before - self.pending.len()) as u64;
+        self.pending_len = self.pending.iter().map(|b| b.len()).sum();
+    }
+
+    fn weights(&self) -> PolicyWeights {
+        let a = self.agent.as_ref().expect("agent present between updates");
+        PolicyWeights {
+            run: self.cfg.run.clone(),
+            env: self.cfg.env.clone(),
+            version: self.version,
+            policy: mlp_to_wire(&a.policy),
+            log_std: a.dist.log_std.as_slice().to_vec(),
+            critic: mlp_to_wire(&a.critic),
+            normalizer: norm_to_wire(&a.norm),
+        }
+    }
+
+    fn checkpoint_bytes(&self) -> Vec<u8> {
+        let a = self.agent.as_ref().expect("agent present between updates");
+        let c = checkpoint::to_checkpoint(
+            a,
+            &self.cfg.run,
+            &self.cfg.env,
+            self.version,
+            self.counters.env_steps,
+            serde_json::to_string(&self.cfg).unwrap_or_default(),
+            serde_json::to_string(&self.counters).unwrap_or_default(),
+        );
+        proto::encode(&c)
+    }
+
+    fn metrics(&self, s: &UpdateStats, wall: f64, update_s: f64) -> LearnerMetrics {
+        LearnerMetrics {
+            run: self.cfg.run.clone(),
+            policy_version: self.version,
+            env_steps: self.counters.env_steps,
+            transitions_trained: self.counters.transitions_trained,
+            dropped_stale: self.counters.dropped_stale,
+            dropped_malformed: self.counters.dropped_malformed,
+            workers_seen: self.workers.iter().cloned().collect(),
+            mean_return: if self.returns.is_empty() {
+                None
+            } else {
+                Some(
+                    self.returns.iter().map(|&r| r as f64).sum::<f64>() / self.returns.len() as f64,
+                )
+            },
+            episodes: self.counters.episodes,
+            steps_per_s: if wall > 0.0 {
+                self.counters.env_steps as f64 / wall
+            } else {
+                0.0
+            },
+            wall_s: wall,
+            policy_loss: s.policy_loss,
+            value_loss: s.value_loss,
+            entropy: s.entropy,
+            approx_kl: s.approx_kl,
+            clip_fraction: s.clip_fraction,
+            lyapunov_risk: s.lyapunov_risk,
+            lie_violation_fraction: s.lie_violation_fraction,
+            critic_min: s.critic_min,
+            critic_max: s.critic_max,
+            critic_at_equilibrium: s.critic_at_equilibrium,
+            beta: s.beta,
+            update_s,
+        }
+    }
+}
+
+/// Runs the learner until `stop` turns true or the step budget is spent.
+/// `watch_tx`, if given, receives live metrics and weights (for `polyc up`).
+pub async fn run(
+    cfg: LearnerConfig,
+    session: Session,
+    mut stop: watch::Receiver<bool>,
+    live: Option<(
+        watch::Sender<LearnerMetrics>,
+        watch::Sender<Option<Arc<PolicyWeights>>>,
+    )>,
+) -> Result<LearnerSummary> {
+    cfg.algo.validate().context("learner configuration")?;
+    if cfg.batch_size == 0 {
+        bail!("batch_size must be at least 1");
+    }
+    proto::keys::check_chunk("run id", &cfg.run).map_err(anyhow::Error::msg)?;
+    let env = envs::make(&cfg.env)?;
+    let spec = env.spec().clone();
+    let mut eq_obs = vec![0.0f32; spec.obs_dim];
+    env.observe(&spec.equilibrium, &mut eq_obs);
+
+    std::fs::create_dir_all(&cfg.run_dir)
+        .with_context(|| format!("creating run directory {}", cfg.run_dir.display()))?;
+    let mut agent = Polyc::new(cfg.algo.clone(), &spec, eq_obs, cfg.seed);
+    let mut version = 0;
+    let mut counters = Counters::default();
+    let existing = checkpoint::load_latest(&cfg.run_dir)?;
+    match (cfg.resume, existing) {
+        (true, Some((path, c))) => {
+            if c.env != cfg.env {
+                bail!("checkpoint {} is for env {:?}, not {:?}", path.display(), c.env, cfg.env);
+            }
+            checkpoint::restore(&mut agent, &c)?;
+            version = c.version;
+            counters = serde_json::from_str(&c.counters_json).unwrap_or_default();
+            tracing::info!("resumed from {} (version {version}, {} env steps)", path.display(), counters.env_steps);
+        }
+        (true, None) => tracing::warn!("--resume: no checkpoint in {}, starting fresh", cfg.run_dir.display()),
+        (false, Some((path, _))) => bail!(
+            "run directory {} already holds checkpoint {}; pass --resume to continue it or choose another --run",
+            cfg.run_dir.display(),
+            path.display()
+        ),
+        (false, None) => {}
+    }
+    checkpoint::write_atomic(
+        &cfg.run_dir.join("config.json"),
+        serde_json::to_string_pretty(&cfg)?.as_bytes(),
+    )?;
+    let mut metrics_log = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(cfg.run_dir.join("metrics.jsonl"))
+        .context("opening metrics.jsonl")?;
+
+    let mut l = Learner {
+        obs_dim: spec.obs_dim,
+        act_dim: spec.act_dim,
+        agent: Some(agent),
+        version,
+        counters,
+        pending: Vec::new(),
+        pending_len: 0,
+        returns: VecDeque::new(),
+        workers: BTreeSet::new(),
+        warned: 0,
+        cfg,
+    };
+    let run = l.cfg.run.clone();
+    let shared = Arc::new(Shared {
+        weights: Mutex::new(None),
+        checkpoint: Mutex::new(None),
+    });
+
+    let subscriber = session
+        .declare_subscriber(keys::transitions_all(&run))
+        .await
+        .map_err(proto::net::zerr)?;
+    let _token = session
+        .liveliness()
+        .declare_token(keys::alive(&run, "learner", &l.cfg.id))
+        .await
+        .map_err(proto::net::zerr)?;
+    let weights_pub = session
+        .declare_publisher(keys::weights(&run))
+        .congestion_control(CongestionControl::Block)
+        .await
+        .map_err(proto::net::zerr)?;
+    let ckpt_pub = session
+        .declare_publisher(keys::checkpoints(&run))
+        .congestion_control(CongestionControl::Block)
+        .await
+        .map_err(proto::net::zerr)?;
+    let metrics_key = keys::metrics(&run, "learner", &l.cfg.id);
+    spawn_queryable(&session, keys::weights(&run), shared.clone(), |s| {
+        &s.weights
+    })
+    .await?;
+    spawn_queryable(&session, keys::checkpoints(&run), shared.clone(), |s| {
+        &s.checkpoint
+    })
+    .await?;
+
+    let publish_weights = |l: &Learner| -> (ZBytes, Arc<PolicyWeights>) {
+        let w = l.weights();
+        (ZBytes::from(proto::encode(&w)), Arc::new(w))
+    };
+    let (wb, wa) = publish_weights(&l);
+    *shared.weights.lock().unwrap() = Some(wb.clone());
+    weights_pub.put(wb).await.map_err(proto::net::zerr)?;
+    if let Some((_, wtx)) = &live {
+        let _ = wtx.send(Some(wa));
+    }
+
+    let started = Instant::now();
+    let start_steps = l.counters.env_steps;
+    let mut last_checkpoint = None;
+    let mut updating: Option<tokio::task::JoinHandle<(Polyc, Result<UpdateStats>, f64)>> = None;
+    let mut stopping = false;
+    tracing::info!(run = %run, version = l.version, "learner up; waiting for transitions");
+
+    loop {
+        // A stop request wins over an update in flight: its result is discarded (the
+        // task finishes in the background), so the last published and checkpointed
+        // policy is the one the supervisor saw.
+        if stopping {
+            break;
+        }
+        if updating.is_none() {
+            if l.cfg
+                .max_env_steps
+                .is_some_and(|m| l.counters.env_steps >= m)
+            {
+                break;
+            }
+            l.prune_stale();
+            if l.pending_len >= l.cfg.batch_size {
+                let batches = std::mem::take(&mut l.pending);
+                l.pending_len = 0;
+                // The update works on a copy; `l.agent` keeps serving weights meanwhile.
+                let mut agent = l.agent.clone().expect("agent present");
+                agent.anneal(l.counters.env_steps);
+                updating = Some(tokio::task::spawn_blocking(move || {
+                    let t = Instant::now();
+                    let segs: Vec<Segment> = batches
+                        .iter()
+                        .map(|b| Segment {
+                            n_envs: b.n_envs as usize,
+                            n_steps: b.n_steps as usize,
+                            obs: &b.obs,
+                            next_obs: &b.next_obs,
+                            actions: &b.actions,
+                            log_probs: &b.log_probs,
+                            rewards: &b.rewards,
+                            terminated: &b.terminated,
+                            truncated: &b.truncated,
+                            next_obs_mean: &b.next_obs_mean,
+                        })
+                        .collect();
+                    let r = agent.update(&segs);
+                    (agent, r, t.elapsed().as_secs_f64())
+                }));
+            }
+        }
+        tokio::select! {
+            sample = subscriber.recv_async() => {
+                match sample {
+                    Ok(s) => l.ingest(&s.payload().to_bytes()),
+                    Err(e) => bail!("transition subscriber closed: {e}"),
+                }
+            }
+            done = async { updating.as_mut().expect("guarded").await }, if updating.is_some() => {
+                updating = None;
+                let (agent, result, update_s) = done.context("update task panicked")?;
+                l.agent = Some(agent);
+                let stats = result?;
+                l.version += 1;
+                l.counters.updates += 1;
+                l.counters.transitions_trained += stats.transitions as u64;
+                let (wb, wa) = publish_weights(&l);
+                *shared.weights.lock().unwrap() = Some(wb.clone());
+                weights_pub.put(wb).await.map_err(proto::net::zerr)?;
+                let wall = started.elapsed().as_secs_f64();
+                let mut m = l.metrics(&stats, wall, update_s);
+                m.steps_per_s = (l.counters.env_steps - start_steps) as f64 / wall.max(1e-9);
+                writeln!(metrics_log, "{}", serde_json::to_string(&m)?).ok();
+                proto::net::put_json(&session, &metrics_key, &m).await?;
+                tracing::debug!(version = l.version, ?m.mean_return, risk = stats.lyapunov_risk, "update");
+                if let Some((mtx, wtx)) = &live {
+                    let _ = mtx.send(m);
+                    let _ = wtx.send(Some(wa));
+                }
+                if l.version % l.cfg.checkpoint_every.max(1) == 0 {
+                    last_checkpoint = Some(save_and_publish(&l, &shared, &ckpt_pub).await?);
+                }
+            }
+            _ = stop.changed() => {
+                if *stop.borrow() {
+                    stopping = true;
+                }
+            }
+        }
+    }
+    // A final checkpoint, unless the last update just wrote one.
+    let path = checkpoint::checkpoint_path(&l.cfg.run_dir, l.version);
+    if !path.exists() {
+        last_checkpoint = Some(save_and_publish(&l, &shared, &ckpt_pub).await?);
+    } else {
+        last_checkpoint = last_checkpoint.or(Some(path));
+    }
+    Ok(LearnerSummary {
+        version: l.version,
+        counters: l.counters.clone(),
+        last_checkpoint,
+        wall_s: started.elapsed().as_secs_f64(),
+    })
+}
+
+async fn save_and_publish(
+    l: &Learner,
+    shared: &Shared,
+    publisher: &zenoh::pubsub::Publisher<'_>,
+) -> Result<PathBuf> {
+    let bytes = l.checkpoint_bytes();
+    let path = checkpoint::checkpoint_path(&l.cfg.run_dir, l.version);
+    checkpoint::write_atomic(&path, &bytes)?;
+    let z = ZBytes::from(bytes);
+    *shared.checkpoint.lock().unwrap() = Some(z.clone());
+    publisher.put(z).await.map_err(proto::net::zerr)?;
+    Ok(path)
+}
+
+/// Answers `get` on `key` with the latest bytes held in `shared`.
+async fn spawn_queryable(
+    session: &Session,
+    key: String,
+    shared: Arc<Shared>,
+    pick: fn(&Shared) -> &Mutex<Option<ZBytes>>,
+) -> Result<()> {
+    let q = session
+        .declare_queryable(key.clone())
+        .await
+        .map_err(proto::net::zerr)?;
+    tokio::spawn(async move {
+        while let Ok(query) = q.recv_async().await {
+            let latest = pick(&shared).lock().unwrap().clone();
+            if let Some(bytes) = latest {
+                if let Err(e) = query.reply(key.clone(), bytes).await {
+                    tracing::warn!("replying to get on {key}: {e}");
+                }
+            }
+        }
+    });
+    Ok(())
+}

@@ -1,0 +1,38 @@
+//! Small tanh multi-layer perceptrons for polyc, written on nalgebra.
+//!
+//! What it is for: the policy mean, the value net V^r and the Lyapunov critic V_θ of
+//! POLYC are all 64×64 tanh MLPs. At that size a deep-learning framework's dispatch
+//! overhead would dominate, so the maths is ours: batched forward and backward passes as
+//! dense matrix products, Adam, global-norm gradient clipping and a diagonal Gaussian
+//! policy head with a state-independent log-std.
+//!
+//! Key design decision: a batch is a matrix whose **columns are samples**
+//! (`features × batch`, column-major, so one sample is contiguous in memory). Every
+//! layer is then one `W·X + b` GEMM, handed straight to `matrixmultiply` (whose strided
+//! interface also gives the backward pass its transposed products without copies), and
+//! tanh is a vectorised rational approximation (|error| < 1e-6).
+//! Parameters are plain `f32` matrices; optimisers see them as a list of flat slices so
+//! the same `Adam` drives an MLP, a log-std vector, or both at once.
+//!
+//! What it deliberately is not: a general autodiff library. Gradients are written by
+//! hand for exactly the layers we use and checked against finite differences in tests.
+
+mod adam;
+mod gaussian;
+mod kernels;
+mod mlp;
+
+pub use adam::{clip_global_norm, global_norm, Adam, AdamState};
+pub use gaussian::DiagGaussian;
+pub use mlp::{Mlp, MlpGrads, ShapeError, Tape};
+
+/// A batch: `features × batch`, one sample per column.
+pub type Mat = nalgebra::DMatrix<f32>;
+/// A column vector (biases, log-std, per-sample scalars).
+pub type Vector = nalgebra::DVector<f32>;
+
+mod norm;
+mod wire;
+
+pub use norm::RunningNorm;
+pub use wire::{mlp_from_wire, mlp_to_wire, norm_from_wire, norm_to_wire, Critic, Policy};

@@ -1,0 +1,119 @@
+//! Building Zenoh sessions from endpoints, and the small publishing helpers every role
+//! shares.
+
+use anyhow::{Context, Result};
+use serde::Serialize;
+use zenoh::bytes::Encoding;
+
+/// Where a process listens and whom it connects to.
+#[derive(Clone, Debug, Default)]
+pub struct Endpoints {
+    /// e.g. `tcp/127.0.0.1:7447`; empty means "do not listen" (outgoing links only).
+    pub listen: Vec<String>,
+    /// e.g. `tcp/10.0.0.5:7447`.
+    pub connect: Vec<String>,
+    /// Zenoh mode: `peer` (default) or `client`.
+    pub mode: Option<String>,
+    /// Multicast scouting finds peers on the LAN; off by default so that two runs on
+    /// one machine (or concurrent tests) never meet by accident.
+    pub multicast_scouting: bool,
+    /// A full Zenoh JSON5 config file (TLS, access control …); the fields above are
+    /// applied on top of it.
+    pub config_file: Option<std::path::PathBuf>,
+}
+
+impl Endpoints {
+    /// Builds the Zenoh config these endpoints describe.
+    pub fn config(&self) -> Result<zenoh::Config> {
+        let mut c = match &self.config_file {
+            Some(p) => zenoh::Config::from_file(p)
+                .map_err(|e| anyhow::anyhow!("{e}"))
+                .with_context(|| format!("reading Zenoh config {}", p.display()))?,
+            None => zenoh::Config::default(),
+        };
+        let set = |c: &mut zenoh::Config, k: &str, v: String| -> Result<()> {
+            c.insert_json5(k, &v)
+                .map_err(|e| anyhow::anyhow!("{e}"))
+                .with_context(|| format!("setting Zenoh config {k} = {v}"))
+        };
+        if let Some(m) = &self.mode {
+            set(&mut c, "mode", serde_json::to_string(m)?)?;
+        }
+        if self.config_file.is_none() || !self.listen.is_empty() {
+            set(
+                &mut c,
+                "listen/endpoints",
+                serde_json::to_string(&self.listen)?,
+            )?;
+        }
+        if !self.connect.is_empty() {
+            set(
+                &mut c,
+                "connect/endpoints",
+                serde_json::to_string(&self.connect)?,
+            )?;
+        }
+        if self.config_file.is_none() {
+            set(
+                &mut c,
+                "scouting/multicast/enabled",
+                self.multicast_scouting.to_string(),
+            )?;
+        }
+        Ok(c)
+    }
+
+    /// Opens a session, naming the endpoints in the error if it fails.
+    pub async fn open(&self) -> Result<zenoh::Session> {
+        let c = self.config()?;
+        zenoh::open(c)
+            .await
+            .map_err(|e| anyhow::anyhow!("{e}"))
+            .with_context(|| {
+                format!(
+                    "opening Zenoh session (listen {:?}, connect {:?})",
+                    self.listen, self.connect
+                )
+            })
+    }
+}
+
+/// Checks an endpoint string such as `tcp/127.0.0.1:7447` for the CLI, so a typo is a
+/// clear error naming the value rather than a Zenoh failure later.
+pub fn check_endpoint(s: &str) -> Result<(), String> {
+    let (proto, addr) = s
+        .split_once('/')
+        .ok_or_else(|| format!("endpoint {s:?} must look like tcp/HOST:PORT"))?;
+    if !matches!(
+        proto,
+        "tcp" | "tls" | "udp" | "quic" | "ws" | "unixsock-stream"
+    ) {
+        return Err(format!("endpoint {s:?}: unknown protocol {proto:?}"));
+    }
+    if proto == "unixsock-stream" {
+        return Ok(());
+    }
+    let addr = addr.split('#').next().unwrap_or(addr);
+    let (_, port) = addr
+        .rsplit_once(':')
+        .ok_or_else(|| format!("endpoint {s:?} has no :PORT"))?;
+    port.parse::<u16>()
+        .map_err(|_| format!("endpoint {s:?}: port {port:?} is not a number in 0..=65535"))?;
+    Ok(())
+}
+
+/// Publishes a value as JSON with encoding `application/json`.
+pub async fn put_json<T: Serialize>(session: &zenoh::Session, key: &str, value: &T) -> Result<()> {
+    let bytes = serde_json::to_vec(value)?;
+    session
+        .put(key, bytes)
+        .encoding(Encoding::APPLICATION_JSON)
+        .await
+        .map_err(|e| anyhow::anyhow!("{e}"))
+        .with_context(|| format!("publishing {key}"))
+}
+
+/// Turns a zenoh error (a boxed trait object) into anyhow with context.
+pub fn zerr(e: zenoh::Error) -> anyhow::Error {
+    anyhow::anyhow!("{e}")
+}

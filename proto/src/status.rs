@@ -1,0 +1,112 @@
+//! JSON payloads for people and dashboards: certificates and metrics.
+//!
+//! These are public: `docs/` documents them field by field. Add fields freely (readers
+//! ignore unknown ones); renaming or removing one bumps [`CERTIFICATE_SCHEMA_VERSION`].
+
+use serde::{Deserialize, Serialize};
+
+pub const CERTIFICATE_SCHEMA_VERSION: u32 = 1;
+
+/// One axis of a box in state coordinates.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Interval {
+    pub name: String,
+    pub low: f64,
+    pub high: f64,
+}
+
+/// The outcome of validating the Almost Lyapunov conditions for one checkpoint.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Certificate {
+    pub schema_version: u32,
+    pub run: String,
+    pub env: String,
+    pub checkpoint_version: u64,
+    /// RFC 3339 UTC.
+    pub created: String,
+    /// `almost` or `strict`.
+    pub mode: String,
+    /// `critic` (the learned V_θ) or another candidate function.
+    pub candidate: String,
+    /// Certification domain D (state coordinates).
+    pub domain: Vec<Interval>,
+    /// Cells per axis.
+    pub grid: Vec<u64>,
+    /// Exponential rate: a cell violates when L V ≥ −a·V.
+    pub rate_a: f64,
+    /// Largest tolerated violation-component volume (state-space units).
+    pub epsilon: f64,
+    pub c1: Option<f64>,
+    pub c2: Option<f64>,
+    pub cells_total: u64,
+    pub cells_violating: u64,
+    /// Cells of the certified set {V ≤ c2}.
+    pub cells_certified: u64,
+    /// Violating cells inside B = {c1 ≤ V ≤ c2}.
+    pub violations_in_band: u64,
+    pub largest_violation_component_volume: f64,
+    /// Volume of {V ≤ c2} as a fraction of D.
+    pub certified_volume_fraction: f64,
+    /// Fraction of D from which the closed loop reaches the equilibrium neighbourhood.
+    pub empirical_roa_fraction: f64,
+    pub mc_trials: u64,
+    /// Fraction of Monte-Carlo trajectories from {V < c2} that stayed in {V ≤ c2} and
+    /// reached {V ≤ c1}.
+    pub mc_success_fraction: f64,
+    /// `validated` or `not_validated`.
+    pub verdict: String,
+    pub reasons: Vec<String>,
+    /// Assumptions the certificate rests on (e.g. the sampled Lipschitz constant).
+    pub assumptions: Vec<String>,
+    pub elapsed_s: f64,
+}
+
+impl Certificate {
+    pub fn is_validated(&self) -> bool {
+        self.verdict == "validated"
+    }
+}
+
+/// The learner's metrics, published after every update on `metrics/learner/<id>`.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct LearnerMetrics {
+    pub run: String,
+    pub policy_version: u64,
+    /// Transitions received (trained on or dropped as stale).
+    pub env_steps: u64,
+    pub transitions_trained: u64,
+    pub dropped_stale: u64,
+    pub dropped_malformed: u64,
+    pub workers_seen: Vec<String>,
+    /// Mean return of the last 100 episodes reported by actors.
+    pub mean_return: Option<f64>,
+    pub episodes: u64,
+    pub steps_per_s: f64,
+    pub wall_s: f64,
+    pub policy_loss: f64,
+    pub value_loss: f64,
+    pub entropy: f64,
+    pub approx_kl: f64,
+    pub clip_fraction: f64,
+    pub lyapunov_risk: f64,
+    /// Fraction of batch transitions whose Lie derivative is non-negative.
+    pub lie_violation_fraction: f64,
+    pub critic_min: f64,
+    pub critic_max: f64,
+    pub critic_at_equilibrium: f64,
+    pub beta: f64,
+    pub update_s: f64,
+}
+
+/// A rollout worker's metrics.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct ActorMetrics {
+    pub run: String,
+    pub worker: String,
+    pub policy_version: u64,
+    pub env_steps: u64,
+    pub steps_per_s: f64,
+    pub batches_sent: u64,
+    pub mean_return: Option<f64>,
+    pub episodes: u64,
+}

@@ -1,0 +1,213 @@
+//! Every way a payload can be wrong is a named error, never a panic.
+
+use polyc_proto as proto;
+
+use proto::{
+    decode, encode, DecodeError, MlpWeights, Normalizer, PolicyWeights, TransitionBatch,
+    PROTOCOL_VERSION,
+};
+
+fn batch() -> TransitionBatch {
+    let n = 2 * 3;
+    TransitionBatch {
+        worker: "w0".into(),
+        seq: 4,
+        policy_version: 7,
+        env: "pendulum".into(),
+        n_envs: 2,
+        n_steps: 3,
+        obs_dim: 3,
+        act_dim: 1,
+        obs: (0..n * 3).map(|i| i as f32 * 0.1).collect(),
+        actions: vec![0.5; n],
+        log_probs: vec![-1.0; n],
+        rewards: vec![-2.0; n],
+        next_obs: vec![0.25; n * 3],
+        terminated: vec![false; n],
+        truncated: vec![false, false, false, false, true, true],
+        episode_returns: vec![-150.0],
+        next_obs_mean: vec![0.5; n * 3],
+    }
+}
+
+#[test]
+fn round_trip() {
+    let b = batch();
+    let bytes = encode(&b);
+    assert_eq!(&bytes[0..4], b"PLYC");
+    assert_eq!(decode::<TransitionBatch>(&bytes).unwrap(), b);
+}
+
+#[test]
+fn every_truncation_is_an_error() {
+    let bytes = encode(&batch());
+    for cut in 0..bytes.len() {
+        assert!(
+            decode::<TransitionBatch>(&bytes[..cut]).is_err(),
+            "cut at {cut} decoded"
+        );
+    }
+}
+
+#[test]
+fn trailing_bytes_are_refused() {
+    let mut bytes = encode(&batch());
+    bytes.push(0);
+    assert!(matches!(
+        decode::<TransitionBatch>(&bytes),
+        Err(DecodeError::Body(_))
+    ));
+}
+
+#[test]
+fn wrong_version_names_both_versions() {
+    let mut bytes = encode(&batch());
+    bytes[4..6].copy_from_slice(&(PROTOCOL_VERSION + 1).to_le_bytes());
+    let e = decode::<TransitionBatch>(&bytes).unwrap_err();
+    assert_eq!(
+        e,
+        DecodeError::VersionMismatch {
+            got: PROTOCOL_VERSION + 1,
+            expected: PROTOCOL_VERSION
+        }
+    );
+    let msg = e.to_string();
+    assert!(
+        msg.contains(&format!("v{}", PROTOCOL_VERSION + 1))
+            && msg.contains(&format!("v{PROTOCOL_VERSION}"))
+    );
+}
+
+#[test]
+fn bad_magic_and_wrong_kind() {
+    let mut bytes = encode(&batch());
+    bytes[0] = b'X';
+    assert!(matches!(
+        decode::<TransitionBatch>(&bytes),
+        Err(DecodeError::BadMagic(_))
+    ));
+    let bytes = encode(&batch());
+    assert!(matches!(
+        decode::<PolicyWeights>(&bytes),
+        Err(DecodeError::WrongKind { .. })
+    ));
+}
+
+#[test]
+fn non_finite_values_are_refused() {
+    for (field, v) in [
+        ("obs", f32::NAN),
+        ("rewards", f32::INFINITY),
+        ("next_obs", f32::NEG_INFINITY),
+        ("log_probs", f32::NAN),
+        ("actions", f32::INFINITY),
+    ] {
+        let mut b = batch();
+        match field {
+            "obs" => b.obs[5] = v,
+            "rewards" => b.rewards[1] = v,
+            "next_obs" => b.next_obs[0] = v,
+            "log_probs" => b.log_probs[2] = v,
+            _ => b.actions[3] = v,
+        }
+        let e = decode::<TransitionBatch>(&encode(&b)).unwrap_err();
+        assert!(e.to_string().contains(field), "{field}: {e}");
+    }
+}
+
+#[test]
+fn wrong_dimensions_are_refused() {
+    let mut b = batch();
+    b.obs.pop();
+    assert!(decode::<TransitionBatch>(&encode(&b))
+        .unwrap_err()
+        .to_string()
+        .contains("obs has"));
+    let mut b = batch();
+    b.n_steps = 4;
+    assert!(decode::<TransitionBatch>(&encode(&b)).is_err());
+    let mut b = batch();
+    b.next_obs_mean.truncate(4);
+    assert!(decode::<TransitionBatch>(&encode(&b))
+        .unwrap_err()
+        .to_string()
+        .contains("next_obs_mean"));
+    let mut b = batch();
+    b.next_obs_mean.clear();
+    assert!(
+        decode::<TransitionBatch>(&encode(&b)).is_ok(),
+        "next_obs_mean is optional"
+    );
+    let mut b = batch();
+    b.obs_dim = 0;
+    assert!(decode::<TransitionBatch>(&encode(&b)).is_err());
+    let mut b = batch();
+    b.n_envs = u32::MAX;
+    b.n_steps = u32::MAX;
+    assert!(decode::<TransitionBatch>(&encode(&b)).is_err());
+}
+
+#[test]
+fn garbage_never_panics() {
+    let mut x: u64 = 0x1234_5678;
+    for len in 0..2000usize {
+        let mut g = Vec::with_capacity(len);
+        for _ in 0..len {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            g.push(x as u8);
+        }
+        // Half the time give it a valid header so the body decoder is exercised.
+        if len >= 8 && len % 2 == 0 {
+            g[0..4].copy_from_slice(b"PLYC");
+            g[4..6].copy_from_slice(&PROTOCOL_VERSION.to_le_bytes());
+            g[6] = 1;
+        }
+        let _ = decode::<TransitionBatch>(&g);
+        let _ = decode::<PolicyWeights>(&g);
+    }
+}
+
+#[test]
+fn weights_shapes_are_checked() {
+    let mlp = |sizes: Vec<u32>| MlpWeights {
+        params: vec![0.0; MlpWeights::expected_params(&sizes) as usize],
+        sizes,
+    };
+    let w = PolicyWeights {
+        run: "r".into(),
+        env: "pendulum".into(),
+        version: 1,
+        policy: mlp(vec![3, 4, 1]),
+        log_std: vec![0.0],
+        critic: mlp(vec![3, 4, 1]),
+        normalizer: Normalizer {
+            mean: vec![0.0; 3],
+            var: vec![1.0; 3],
+            count: 1.0,
+            clip: 10.0,
+        },
+    };
+    assert_eq!(decode::<PolicyWeights>(&encode(&w)).unwrap(), w);
+    let mut bad = w.clone();
+    bad.critic = mlp(vec![2, 4, 1]);
+    assert!(decode::<PolicyWeights>(&encode(&bad)).is_err());
+    let mut bad = w.clone();
+    bad.policy.params.pop();
+    assert!(decode::<PolicyWeights>(&encode(&bad)).is_err());
+    let mut bad = w.clone();
+    bad.normalizer.var[0] = -1.0;
+    assert!(decode::<PolicyWeights>(&encode(&bad)).is_err());
+    let mut bad = w;
+    bad.log_std = vec![0.0, 0.0];
+    assert!(decode::<PolicyWeights>(&encode(&bad)).is_err());
+}
+
+#[test]
+fn run_ids_are_single_key_chunks() {
+    assert!(proto::keys::check_chunk("run id", "pendulum-s0").is_ok());
+    for bad in ["", "a/b", "a*", "x$y", "has space"] {
+        assert!(proto::keys::check_chunk("run id", bad).is_err(), "{bad}");
+    }
+}
