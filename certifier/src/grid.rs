@@ -273,6 +273,46 @@ pub fn closed_loop_step(env: &dyn Env, policy: &Policy, states: &mut [f64]) {
     }
 }
 
+/// V(x) and the discretised Lie derivative (V(x') − V(x))/Δt at every cell centre of a
+/// `grid` over the environment's domain (row-major, last axis fastest), where x' is one
+/// closed-loop step with the policy mean. Batched in chunks so memory stays bounded.
+pub fn evaluate_cells(env: &dyn Env, policy: &Policy, candidate: &dyn Candidate, grid: &[usize]) -> (Vec<f64>, Vec<f64>) {
+    let sp = env.spec();
+    let d = sp.state_dim;
+    let grid = Grid::new(&sp.domain, grid);
+    let n = grid.total;
+    let mut values = vec![0.0; n];
+    let mut lie = vec![0.0; n];
+    const CHUNK: usize = 1 << 14;
+    // Chunks are independent: spread them over all cores.
+    let threads = std::thread::available_parallelism().map(|t| t.get()).unwrap_or(1);
+    let per_thread = n.div_ceil(threads).div_ceil(CHUNK).max(1) * CHUNK;
+    std::thread::scope(|scope| {
+        for (t, (vals, lies)) in values.chunks_mut(per_thread).zip(lie.chunks_mut(per_thread)).enumerate() {
+            let grid = &grid;
+            scope.spawn(move || {
+                let base = t * per_thread;
+                let mut x = vec![0.0; CHUNK * d];
+                for off in (0..vals.len()).step_by(CHUNK) {
+                    let m = CHUNK.min(vals.len() - off);
+                    let xs = &mut x[..m * d];
+                    for k in 0..m {
+                        grid.centre(base + off + k, &mut xs[k * d..(k + 1) * d]);
+                    }
+                    let v = candidate.values(env, xs);
+                    closed_loop_step(env, policy, xs);
+                    let vn = candidate.values(env, xs);
+                    for k in 0..m {
+                        vals[off + k] = v[k];
+                        lies[off + k] = (vn[k] - v[k]) / sp.dt;
+                    }
+                }
+            });
+        }
+    });
+    (values, lie)
+}
+
 /// Evaluates the conditions, chooses c1 < c2, runs the Monte-Carlo checks.
 pub fn certify(
     env: &Arc<dyn Env>,
@@ -301,25 +341,8 @@ pub fn certify(
     let epsilon = cfg.epsilon_fraction * domain_volume;
     let cell_vol = grid.cell_volume();
 
-    // 1–2. V and L V at every cell centre, in chunks.
-    let mut values = vec![0.0; n];
-    let mut lie = vec![0.0; n];
-    const CHUNK: usize = 1 << 15;
-    let mut x = vec![0.0; CHUNK * d];
-    for start in (0..n).step_by(CHUNK) {
-        let m = CHUNK.min(n - start);
-        let xs = &mut x[..m * d];
-        for k in 0..m {
-            grid.centre(start + k, &mut xs[k * d..(k + 1) * d]);
-        }
-        let v = candidate.values(env.as_ref(), xs);
-        closed_loop_step(env.as_ref(), policy, xs);
-        let vn = candidate.values(env.as_ref(), xs);
-        for k in 0..m {
-            values[start + k] = v[k];
-            lie[start + k] = (vn[k] - v[k]) / dt;
-        }
-    }
+    // 1–2. V and L V at every cell centre.
+    let (values, lie) = evaluate_cells(env.as_ref(), policy, candidate, &cfg.grid);
     // 3. Violation set Ω = {L V ≥ −a·V}.
     let violating: Vec<bool> = (0..n)
         .map(|i| !(lie[i] < -cfg.rate_a * values[i]) || !values[i].is_finite())
@@ -423,8 +446,9 @@ pub fn certify(
         (c1, largest as f64 * cell_vol)
     };
 
-    // Scan candidate c2 levels (prefixes of `order`) and keep the largest feasible one.
-    let mut best: Option<(usize, f64, f64)> = None;
+    // Scan candidate c2 levels (prefixes of `order`), largest first, and keep those that
+    // satisfy the grid conditions.
+    let mut feasible: Vec<(usize, f64, f64)> = Vec::new();
     if interior_len > 0 {
         let steps = 256.min(interior_len);
         let mut cands: Vec<usize> = (1..=steps).map(|k| k * interior_len / steps).collect();
@@ -434,48 +458,29 @@ pub fn certify(
             let c2 = join[order[len - 1]];
             let len = order[..interior_len].partition_point(|&i| join[i] <= c2);
             let (c1, largest) = min_c1(len);
-            if std::env::var_os("POLYC_DEBUG").is_some() {
-                let nv = order[..len].iter().filter(|&&i| violating[i]).count();
-                eprintln!("len {len} c2 {c2:.5} c1 {c1:.5} largest {largest:.4} violating {nv}");
-            }
-            if c1 < c2 && order[..len].iter().any(|&i| values[i] <= c1) {
-                best = Some((len, c1, largest));
-                break;
+            tracing::debug!(len, c2, c1, largest, "candidate level");
+            if c1 < c2 && order[..len].iter().any(|&i| values[i] <= c1) && feasible.last().is_none_or(|f| f.0 != len) {
+                feasible.push((len, c1, largest));
             }
         }
-        if best.is_none() {
+        if feasible.is_empty() {
             reasons.push(format!(
                 "no level c2 below the domain boundary (reached at V = {boundary_level:.4}, {interior_len} cells below it) admits a c1 < c2 with V > 0 and violation components ≤ ε in between"
             ));
         }
     } else if eq_cell.is_some() {
-        reasons.push(
-            "the equilibrium's sublevel component touches the domain boundary at once".into(),
-        );
+        reasons.push("the equilibrium's sublevel component touches the domain boundary at once".into());
     }
-
-    let mut certified = vec![false; n];
-    let (mut c1, mut c2, mut band_viol, mut largest) = (None, None, 0u64, 0.0);
-    if let Some((len, l1, lg)) = best {
-        let l2 = join[order[len - 1]];
-        for &i in &order[..len] {
-            certified[i] = true;
-            if violating[i] && values[i] >= l1 {
-                band_viol += 1;
-            }
-        }
-        c1 = Some(l1);
-        c2 = Some(l2);
-        largest = lg;
-    }
-    let cells_certified = certified.iter().filter(|&&b| b).count() as u64;
 
     // 5. Monte-Carlo: from random states in {V < c2}, stay in {V ≤ c2}, reach {V ≤ c1}.
+    // The grid conditions hold at cell centres only and the Almost Lyapunov theorem
+    // promises invariance from {V < c2 − r(ε)} with an unknown r, so the check may fail
+    // at the largest feasible level; then smaller feasible levels are tried (each at
+    // most 85 % of the previous set's cells, at most `MAX_MC_LEVELS` of them).
+    const MAX_MC_LEVELS: usize = 16;
     let mut rng = StdRng::seed_from_u64(cfg.seed);
-    let mut mc_success = 0.0;
-    let mut mc_trials = 0u64;
-    if let (Some(l1), Some(l2)) = (c1, c2) {
-        let cells: Vec<usize> = (0..n).filter(|&i| certified[i] && values[i] < l2).collect();
+    let mc = |len: usize, l1: f64, l2: f64, rng: &mut StdRng| -> (f64, usize, usize) {
+        let cells: Vec<usize> = order[..len].iter().copied().filter(|&i| values[i] < l2).collect();
         // Uniform in the cells of {V < c2}, kept only where V < c2 holds at the drawn
         // point itself (rejection; after a few misses, the cell centre, where it holds).
         let mut states = Vec::with_capacity(cfg.mc_trials * d);
@@ -510,16 +515,65 @@ pub fn certify(
             }
             closed_loop_step(env.as_ref(), policy, &mut states);
         }
+        let success = ok.iter().zip(&reached).filter(|(&a, &b)| a && b).count();
+        let left = ok.iter().filter(|&&a| !a).count();
+        let never = ok.iter().zip(&reached).filter(|(&a, &b)| a && !b).count();
+        (success as f64 / cfg.mc_trials.max(1) as f64, left, never)
+    };
+    let mut best: Option<(usize, f64, f64)> = None;
+    let mut mc_success = 0.0;
+    let mut mc_trials = 0u64;
+    let mut mc_levels_tried = 0usize;
+    let mut first_failure: Option<(usize, f64, f64, f64, usize, usize)> = None;
+    let mut limit = usize::MAX;
+    for &(len, l1, lg) in &feasible {
+        if len > limit {
+            continue;
+        }
+        if mc_levels_tried == MAX_MC_LEVELS || cfg.mc_trials == 0 {
+            break;
+        }
+        let l2 = join[order[len - 1]];
+        let (succ, left, never) = mc(len, l1, l2, &mut rng);
+        mc_levels_tried += 1;
         mc_trials = cfg.mc_trials as u64;
-        mc_success = ok.iter().zip(&reached).filter(|(&a, &b)| a && b).count() as f64
-            / cfg.mc_trials.max(1) as f64;
-        if mc_success < cfg.mc_required {
+        if succ >= cfg.mc_required {
+            best = Some((len, l1, lg));
+            mc_success = succ;
+            break;
+        }
+        first_failure.get_or_insert((len, l1, lg, succ, left, never));
+        limit = len * 85 / 100;
+    }
+    if best.is_none() {
+        if let Some((len, l1, lg, succ, left, never)) = first_failure {
+            // Report the largest feasible level and why it failed.
+            best = Some((len, l1, lg));
+            mc_success = succ;
             reasons.push(format!(
-                "Monte-Carlo success {:.4} is below the required {:.4}",
-                mc_success, cfg.mc_required
+                "Monte-Carlo success {succ:.4} is below the required {:.4} at the largest feasible level ({left} trajectories left {{V ≤ c2}}, {never} more stayed but never reached {{V ≤ c1}} in {} steps); {mc_levels_tried} smaller levels tried, none passed",
+                cfg.mc_required, cfg.mc_horizon
             ));
+        } else if let Some(&f) = feasible.first() {
+            best = Some(f);
         }
     }
+
+    let mut certified = vec![false; n];
+    let (mut c1, mut c2, mut band_viol, mut largest) = (None, None, 0u64, 0.0);
+    if let Some((len, l1, lg)) = best {
+        let l2 = join[order[len - 1]];
+        for &i in &order[..len] {
+            certified[i] = true;
+            if violating[i] && values[i] >= l1 {
+                band_viol += 1;
+            }
+        }
+        c1 = Some(l1);
+        c2 = Some(l2);
+        largest = lg;
+    }
+    let cells_certified = certified.iter().filter(|&&b| b).count() as u64;
 
     // The controller's empirical region of attraction over D.
     let roa = empirical_roa(env.as_ref(), policy, cfg, &mut rng);

@@ -2,6 +2,7 @@
 //! Zenoh session and calls the role's library entry point; nothing else lives here.
 
 mod args;
+mod bench;
 mod up;
 
 use anyhow::{Context, Result};
@@ -35,6 +36,8 @@ enum Cmd {
     Eval(EvalArgs),
     /// Certify one checkpoint and print the certificate JSON.
     Certify(CertifyArgs),
+    /// Benchmarks that need real processes (criterion covers the rest).
+    Bench(bench::BenchArgs),
 }
 
 #[derive(clap::Args)]
@@ -103,8 +106,10 @@ struct LearnerArgs {
 #[derive(clap::Args, Clone)]
 pub struct CertArgs {
     /// Cells per state axis, e.g. 301x301.
+    // The full path keeps clap from reading `Vec` as "repeatable flag": `grid` parses
+    // one value into the whole vector.
     #[arg(long, value_parser = grid)]
-    grid: Option<Vec<usize>>,
+    grid: Option<std::vec::Vec<usize>>,
     /// Exponential rate a > 0.
     #[arg(long, value_parser = positive_f32)]
     rate: Option<f32>,
@@ -182,6 +187,7 @@ fn main() {
                 .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,zenoh=warn")),
         )
         .with_writer(std::io::stderr)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
     let cli = Cli::parse();
     let rt = tokio::runtime::Builder::new_multi_thread()
@@ -218,6 +224,7 @@ fn stop_on_signal() -> watch::Receiver<bool> {
 async fn dispatch(cmd: Cmd) -> Result<()> {
     match cmd {
         Cmd::Up(a) => up::run(a).await,
+        Cmd::Bench(a) => bench::run(a).await,
         Cmd::Actor(a) => {
             let session = a.net.endpoints().open().await?;
             let cfg = actor::ActorConfig {

@@ -10,7 +10,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use proto::status::{Certificate, LearnerMetrics};
 use serde::Serialize;
 use std::path::PathBuf;
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use tokio::sync::watch;
 
@@ -94,6 +94,14 @@ struct Summary {
     certificate_elapsed_s: Option<f64>,
 }
 
+/// What the after-update hook has seen.
+#[derive(Default)]
+struct Progress {
+    last_eval: Option<(f64, f64)>,
+    /// (env steps, wall seconds) at the first solved evaluation.
+    solved_at: Option<(u64, f64)>,
+}
+
 fn default_run_id(env: &str, seed: u64) -> String {
     let ts = certifier::grid::rfc3339_now().replace(['-', ':'], "");
     format!(
@@ -130,9 +138,65 @@ pub async fn run(a: UpArgs) -> Result<()> {
     );
 
     let (stop_tx, stop_rx) = watch::channel(false);
-    let (mtx, mut mrx) = watch::channel(LearnerMetrics::default());
-    let (wtx, wrx) = watch::channel(None);
     let (ctx, mut crx) = watch::channel::<Option<Certificate>>(None);
+
+    let bar = if a.no_progress {
+        ProgressBar::hidden()
+    } else {
+        ProgressBar::new(a.max_env_steps)
+    };
+    bar.set_style(
+        ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} steps {per_sec} | {msg}")
+            .expect("valid template")
+            .progress_chars("=> "),
+    );
+    let started = Instant::now();
+    let eval_seed = 1_000_000 + a.seed;
+    let progress = Arc::new(Mutex::new(Progress::default()));
+
+    // After every update, before the next: evaluate the new policy deterministically and
+    // stop at exactly these weights once solved (SB3's EvalCallback does the same).
+    let hook: learner::AfterUpdate = {
+        let (env, bar, progress, crx) = (env.clone(), bar.clone(), progress.clone(), crx.clone());
+        let (episodes, no_early_stop, no_progress, max_steps) =
+            (a.eval_episodes, a.no_early_stop, a.no_progress, a.max_env_steps);
+        Box::new(move |m: &LearnerMetrics, w: &proto::PolicyWeights| {
+            let eval = nn::Policy::from_weights(w)
+                .and_then(|p| actor::evaluate(&env, &p, episodes, eval_seed, None));
+            let mut pr = progress.lock().unwrap();
+            let mut stop = false;
+            let eval_msg = match eval {
+                Ok(r) => {
+                    pr.last_eval = Some((r.mean_return, r.std_return));
+                    if r.mean_return >= solved_return && pr.solved_at.is_none() {
+                        pr.solved_at = Some((m.env_steps, started.elapsed().as_secs_f64()));
+                        stop = !no_early_stop;
+                    }
+                    format!("eval {:.0}", r.mean_return)
+                }
+                Err(e) => format!("eval failed: {e:#}"),
+            };
+            let cert = crx
+                .borrow()
+                .as_ref()
+                .map(|c| format!("cert v{} {} {:.1}%", c.checkpoint_version, c.verdict, 100.0 * c.certified_volume_fraction))
+                .unwrap_or_else(|| "cert -".into());
+            let msg = format!(
+                "v{} ret {} {eval_msg} | {cert}",
+                m.policy_version,
+                m.mean_return.map(|r| format!("{r:.0}")).unwrap_or_else(|| "-".into()),
+            );
+            bar.set_position(m.env_steps.min(max_steps));
+            if no_progress || bar.is_hidden() {
+                if m.policy_version % 5 == 0 || stop {
+                    eprintln!("[{:6.1}s] {:>7} steps {msg}", started.elapsed().as_secs_f64(), m.env_steps);
+                }
+            } else {
+                bar.set_message(msg);
+            }
+            stop
+        })
+    };
 
     let lcfg = learner::LearnerConfig {
         run: run.clone(),
@@ -147,12 +211,7 @@ pub async fn run(a: UpArgs) -> Result<()> {
         resume: false,
         algo,
     };
-    let learner_task = tokio::spawn(learner::run(
-        lcfg,
-        session.clone(),
-        stop_rx.clone(),
-        Some((mtx, wtx)),
-    ));
+    let mut learner_task = tokio::spawn(learner::run(lcfg, session.clone(), stop_rx.clone(), Some(hook)));
     // Actors and certifier stop on their own signal, after the learner is done.
     let (astop_tx, astop_rx) = watch::channel(false);
     let ccfg = certifier::CertifierConfig {
@@ -161,12 +220,7 @@ pub async fn run(a: UpArgs) -> Result<()> {
         run_dir: run_dir.clone(),
         certify: a.cert.config(),
     };
-    let certifier_task = tokio::spawn(certifier::run(
-        ccfg,
-        session.clone(),
-        astop_rx.clone(),
-        Some(ctx),
-    ));
+    let certifier_task = tokio::spawn(certifier::run(ccfg, session.clone(), astop_rx.clone(), Some(ctx)));
     let mut actor_tasks = Vec::new();
     for i in 0..a.actors {
         let acfg = actor::ActorConfig {
@@ -180,78 +234,12 @@ pub async fn run(a: UpArgs) -> Result<()> {
             max_segments: None,
             mean_transitions: true,
         };
-        actor_tasks.push(tokio::spawn(actor::run(
-            acfg,
-            session.clone(),
-            astop_rx.clone(),
-        )));
+        actor_tasks.push(tokio::spawn(actor::run(acfg, session.clone(), astop_rx.clone())));
     }
 
-    let bar = if a.no_progress {
-        ProgressBar::hidden()
-    } else {
-        ProgressBar::new(a.max_env_steps)
-    };
-    bar.set_style(
-        ProgressStyle::with_template(
-            "{elapsed_precise} [{bar:30}] {pos}/{len} steps {per_sec} | {msg}",
-        )
-        .expect("valid template")
-        .progress_chars("=> "),
-    );
-    let started = Instant::now();
-    let eval_seed = 1_000_000 + a.seed;
-    let mut solved_at: Option<(u64, f64)> = None;
-    let mut best_eval: Option<(f64, f64, u64)> = None;
-    let mut last_cert: Option<Certificate> = None;
-    let mut last_metrics = LearnerMetrics::default();
     let mut interrupted = stop_on_ctrl_c();
-    let mut learner_task = learner_task;
     let learner_summary = loop {
         tokio::select! {
-            changed = mrx.changed() => {
-                if changed.is_err() { continue; }
-                let m = mrx.borrow_and_update().clone();
-                last_metrics = m.clone();
-                let weights: Option<Arc<proto::PolicyWeights>> = wrx.borrow().clone();
-                let mut eval_msg = String::new();
-                if let Some(w) = weights {
-                    let env = env.clone();
-                    let episodes = a.eval_episodes;
-                    let r = tokio::task::spawn_blocking(move || -> Result<(f64, f64, u64)> {
-                        let p = nn::Policy::from_weights(&w)?;
-                        let r = actor::evaluate(&env, &p, episodes, eval_seed, None)?;
-                        Ok((r.mean_return, r.std_return, w.version))
-                    }).await??;
-                    eval_msg = format!("eval {:.0}", r.0);
-                    best_eval = Some(r);
-                    if r.0 >= solved_return && solved_at.is_none() {
-                        solved_at = Some((m.env_steps, started.elapsed().as_secs_f64()));
-                        if !a.no_early_stop {
-                            let _ = stop_tx.send(true);
-                        }
-                    }
-                }
-                bar.set_position(m.env_steps.min(a.max_env_steps));
-                let cert = last_cert.as_ref().map(|c| format!("cert v{} {} {:.1}%", c.checkpoint_version, c.verdict, 100.0 * c.certified_volume_fraction)).unwrap_or_else(|| "cert -".into());
-                let msg = format!(
-                    "v{} ret {} {} | {}",
-                    m.policy_version,
-                    m.mean_return.map(|r| format!("{r:.0}")).unwrap_or_else(|| "-".into()),
-                    eval_msg,
-                    cert
-                );
-                if a.no_progress || bar.is_hidden() {
-                    if m.policy_version % 5 == 0 || solved_at.is_some() {
-                        eprintln!("[{:6.1}s] {:>7} steps {msg}", started.elapsed().as_secs_f64(), m.env_steps);
-                    }
-                } else {
-                    bar.set_message(msg);
-                }
-            }
-            c = crx.changed() => {
-                if c.is_ok() { last_cert = crx.borrow_and_update().clone(); }
-            }
             _ = interrupted.changed() => {
                 eprintln!("interrupted: stopping the learner and writing a final checkpoint");
                 let _ = stop_tx.send(true);
@@ -303,11 +291,10 @@ pub async fn run(a: UpArgs) -> Result<()> {
             let r = actor::evaluate(&env, &policy, a.eval_episodes, eval_seed, None)?;
             (r.mean_return, r.std_return)
         }
-        None => best_eval
-            .map(|b| (b.0, b.1))
-            .unwrap_or((f64::NEG_INFINITY, 0.0)),
+        None => progress.lock().unwrap().last_eval.unwrap_or((f64::NEG_INFINITY, 0.0)),
     };
     let solved = eval_mean >= solved_return;
+    let solved_at = progress.lock().unwrap().solved_at;
     let summary = Summary {
         run: run.clone(),
         env: a.env.clone(),
@@ -336,7 +323,6 @@ pub async fn run(a: UpArgs) -> Result<()> {
     };
     let json = serde_json::to_string_pretty(&summary)?;
     learner::checkpoint::write_atomic(&run_dir.join("summary.json"), json.as_bytes())?;
-    let _ = last_metrics;
     println!(
         "{} {}: eval mean return {:.1} ± {:.1} over {} episodes after {} env steps in {:.1} s",
         if solved { "SOLVED" } else { "NOT SOLVED" },

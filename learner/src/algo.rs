@@ -83,8 +83,8 @@ impl Default for PolycConfig {
             critic_epochs: 10,
             critic_minibatch: 64,
             critic_lr: 1e-3,
-            risk_rate: 0.0,
-            risk_pd_weight: 0.0,
+            risk_rate: 0.1,
+            risk_pd_weight: 0.05,
             normalize_obs: true,
             critic_mean_transitions: true,
         }

@@ -113,6 +113,36 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
         .with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))
 }
 
+/// Whether `name` is one of [`write_atomic`]'s temp files, `.<file>.tmp-<pid>`.
+fn is_temp_name(name: &str) -> bool {
+    name.starts_with('.')
+        && name
+            .rsplit_once(".tmp-")
+            .is_some_and(|(_, pid)| !pid.is_empty() && pid.bytes().all(|b| b.is_ascii_digit()))
+}
+
+/// Deletes the temp files a killed [`write_atomic`] leaves behind (in the run directory
+/// and its `checkpoints/`), returning their paths. For a learner taking over a run
+/// directory: it owns the directory, so no other writer can be mid-write.
+pub fn remove_temp_files(run_dir: &Path) -> Vec<PathBuf> {
+    let mut removed = Vec::new();
+    for dir in [run_dir.to_path_buf(), run_dir.join("checkpoints")] {
+        let Ok(rd) = std::fs::read_dir(&dir) else {
+            continue;
+        };
+        for p in rd.filter_map(|e| e.ok().map(|e| e.path())) {
+            let temp = p
+                .file_name()
+                .and_then(|n| n.to_str())
+                .is_some_and(is_temp_name);
+            if temp && p.is_file() && std::fs::remove_file(&p).is_ok() {
+                removed.push(p);
+            }
+        }
+    }
+    removed
+}
+
 /// `checkpoints/ckpt-<version, 10 digits>.bin` under the run directory.
 pub fn checkpoint_path(run_dir: &Path, version: u64) -> PathBuf {
     run_dir
@@ -151,4 +181,33 @@ pub fn load_latest(run_dir: &Path) -> Result<Option<(PathBuf, Checkpoint)>> {
         }
     }
     Ok(None)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn temp_files_of_a_killed_writer_are_removed() {
+        let dir = std::env::temp_dir().join(format!("polyc-ckpt-tmp-{}", std::process::id()));
+        let ck = dir.join("checkpoints");
+        std::fs::create_dir_all(&ck).unwrap();
+        write_atomic(&checkpoint_path(&dir, 1), b"complete").unwrap();
+        let leftovers = [
+            ck.join(".ckpt-0000000002.bin.tmp-4242"),
+            dir.join(".config.json.tmp-17"),
+        ];
+        for p in &leftovers {
+            std::fs::write(p, b"half").unwrap();
+        }
+        std::fs::write(dir.join(".hidden"), b"not ours").unwrap();
+        let mut removed = remove_temp_files(&dir);
+        removed.sort();
+        let mut expected = leftovers.to_vec();
+        expected.sort();
+        assert_eq!(removed, expected);
+        assert!(checkpoint_path(&dir, 1).is_file());
+        assert!(dir.join(".hidden").is_file());
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 }

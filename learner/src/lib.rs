@@ -16,4 +16,4 @@ pub mod checkpoint;
 pub mod service;
 
 pub use algo::{Polyc, PolycConfig, Segment, UpdateStats};
-pub use service::{run, Counters, LearnerConfig, LearnerSummary};
+pub use service::{run, AfterUpdate, Counters, LearnerConfig, LearnerSummary};

@@ -60,12 +60,10 @@ pub struct LearnerSummary {
     pub wall_s: f64,
 }
 
-/// Live view for an in-process supervisor (`polyc up`): metrics and the latest weights.
-#[derive(Clone)]
-pub struct LearnerWatch {
-    pub metrics: watch::Receiver<LearnerMetrics>,
-    pub weights: watch::Receiver<Option<Arc<PolicyWeights>>>,
-}
+/// Called by the learner after every update, before the next one starts, with the
+/// metrics and the weights just published; returning `true` stops training at exactly
+/// these weights (an early-stopping callback, like Stable-Baselines3's `EvalCallback`).
+pub type AfterUpdate = Box<dyn FnMut(&LearnerMetrics, &PolicyWeights) -> bool + Send>;
 
 struct Shared {
     weights: Mutex<Option<ZBytes>>,
@@ -231,16 +229,13 @@ impl Learner {
     }
 }
 
-/// Runs the learner until `stop` turns true or the step budget is spent.
-/// `watch_tx`, if given, receives live metrics and weights (for `polyc up`).
+/// Runs the learner until `stop` turns true, the step budget is spent, or `after_update`
+/// asks to stop.
 pub async fn run(
     cfg: LearnerConfig,
     session: Session,
     mut stop: watch::Receiver<bool>,
-    live: Option<(
-        watch::Sender<LearnerMetrics>,
-        watch::Sender<Option<Arc<PolicyWeights>>>,
-    )>,
+    mut after_update: Option<AfterUpdate>,
 ) -> Result<LearnerSummary> {
     cfg.algo.validate().context("learner configuration")?;
     if cfg.batch_size == 0 {
@@ -275,6 +270,9 @@ pub async fn run(
             path.display()
         ),
         (false, None) => {}
+    }
+    for p in checkpoint::remove_temp_files(&cfg.run_dir) {
+        tracing::info!("removed {}, left by a writer that was killed", p.display());
     }
     checkpoint::write_atomic(
         &cfg.run_dir.join("config.json"),
@@ -338,12 +336,9 @@ pub async fn run(
         let w = l.weights();
         (ZBytes::from(proto::encode(&w)), Arc::new(w))
     };
-    let (wb, wa) = publish_weights(&l);
+    let (wb, _) = publish_weights(&l);
     *shared.weights.lock().unwrap() = Some(wb.clone());
     weights_pub.put(wb).await.map_err(proto::net::zerr)?;
-    if let Some((_, wtx)) = &live {
-        let _ = wtx.send(Some(wa));
-    }
 
     let started = Instant::now();
     let start_steps = l.counters.env_steps;
@@ -419,12 +414,13 @@ pub async fn run(
                 writeln!(metrics_log, "{}", serde_json::to_string(&m)?).ok();
                 proto::net::put_json(&session, &metrics_key, &m).await?;
                 tracing::debug!(version = l.version, ?m.mean_return, risk = stats.lyapunov_risk, "update");
-                if let Some((mtx, wtx)) = &live {
-                    let _ = mtx.send(m);
-                    let _ = wtx.send(Some(wa));
-                }
                 if l.version % l.cfg.checkpoint_every.max(1) == 0 {
                     last_checkpoint = Some(save_and_publish(&l, &shared, &ckpt_pub).await?);
+                }
+                if let Some(hook) = after_update.as_mut() {
+                    if tokio::task::block_in_place(|| hook(&m, &wa)) {
+                        stopping = true;
+                    }
                 }
             }
             _ = stop.changed() => {

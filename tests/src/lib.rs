@@ -1,1 +1,486 @@
-//! integration tests
+//! Shared helpers for the workspace-level integration tests: they run the real `polyc`
+//! binary as separate OS processes and watch them over Zenoh, as a user's dashboard
+//! would.
+//!
+//! The binary is not built by this crate (a package cannot depend on another package's
+//! binary on stable Cargo). `cargo nextest run --workspace --release` builds it,
+//! because the `polyc` package has integration tests of its own (`cli/tests/`), and
+//! Cargo builds a package's binaries whenever its integration tests are built. With
+//! `-p polyc-tests` alone, add `-p polyc` (or `cargo build --release -p polyc` first).
+//! [`polyc_bin`] refuses a missing or out-of-date binary rather than testing old code.
+
+use anyhow::{anyhow, bail, Context, Result};
+use serde::de::DeserializeOwned;
+use std::fs::File;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus, Output, Stdio};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::{Duration, Instant, SystemTime};
+use zenoh::handlers::FifoChannelHandler;
+use zenoh::pubsub::Subscriber;
+use zenoh::sample::Sample;
+use zenoh::Session;
+
+/// The `polyc` binary next to the test executable (`target/<profile>/polyc`), or
+/// `$POLYC_BIN`. Panics with instructions if it is missing or older than its sources.
+pub fn polyc_bin() -> PathBuf {
+    if let Some(p) = std::env::var_os("POLYC_BIN") {
+        let p = PathBuf::from(p);
+        assert!(p.is_file(), "POLYC_BIN={} is not a file", p.display());
+        return p;
+    }
+    let exe = std::env::current_exe().expect("current_exe");
+    // target/<profile>/deps/<test>-<hash> → target/<profile>
+    let profile_dir = exe
+        .parent()
+        .and_then(Path::parent)
+        .expect("test executable lives in target/<profile>/deps");
+    let bin = profile_dir.join(format!("polyc{}", std::env::consts::EXE_SUFFIX));
+    assert!(
+        bin.is_file(),
+        "the polyc binary {} does not exist. These tests run the real binary; build it \
+         with the README's `cargo nextest run --workspace --release` (which builds it), \
+         or add `-p polyc` to a `-p polyc-tests` run, or `cargo build --release -p polyc`",
+        bin.display()
+    );
+    if let Some(newer) = newer_source(&bin) {
+        panic!(
+            "the polyc binary {} is older than its source {}: these tests would run old \
+             code. Rebuild it (`cargo build --release -p polyc`, or run the tests with \
+             `cargo nextest run --workspace --release`, which builds it)",
+            bin.display(),
+            newer.display()
+        );
+    }
+    bin
+}
+
+/// A source file listed in the binary's Cargo dep-info (`polyc.d`) that is newer than
+/// the binary, if any — the same test Cargo's own fingerprint makes.
+fn newer_source(bin: &Path) -> Option<PathBuf> {
+    let built = std::fs::metadata(bin).ok()?.modified().ok()?;
+    let dep_info = std::fs::read_to_string(bin.with_extension("d")).ok()?;
+    // `target: dep dep …`, spaces in paths escaped as `\ `.
+    let (_, deps) = dep_info.split_once(": ")?;
+    let deps = deps.replace("\\ ", "\u{0}");
+    deps.split_whitespace()
+        .map(|d| PathBuf::from(d.replace('\u{0}', " ")))
+        .find(|p| {
+            std::fs::metadata(p)
+                .and_then(|m| m.modified())
+                .is_ok_and(|t| t > built)
+        })
+}
+
+/// A unique id for run names: `<prefix>-<pid>-<n>`, distinct across the tests of one
+/// binary and across concurrently running test binaries.
+pub fn unique_run(prefix: &str) -> String {
+    static N: AtomicU64 = AtomicU64::new(0);
+    let nanos = SystemTime::now()
+        .duration_since(SystemTime::UNIX_EPOCH)
+        .map(|d| d.subsec_nanos())
+        .unwrap_or(0);
+    format!(
+        "{prefix}-{}-{}-{nanos:x}",
+        std::process::id(),
+        N.fetch_add(1, Ordering::Relaxed)
+    )
+}
+
+/// A free TCP port on 127.0.0.1 (bound once by the OS, then released).
+pub fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .and_then(|l| l.local_addr())
+        .expect("binding 127.0.0.1:0")
+        .port()
+}
+
+/// `tcp/127.0.0.1:<port>`.
+pub fn endpoint(port: u16) -> String {
+    format!("tcp/127.0.0.1:{port}")
+}
+
+/// A temporary directory that is kept (and its path printed) when the test panics, so
+/// the processes' logs can be read after a failure.
+pub struct TestDir {
+    dir: Option<tempfile::TempDir>,
+}
+
+impl TestDir {
+    pub fn new(prefix: &str) -> Self {
+        let dir = tempfile::Builder::new()
+            .prefix(&format!("polyc-{prefix}-"))
+            .tempdir()
+            .expect("creating a temp dir");
+        Self { dir: Some(dir) }
+    }
+    pub fn path(&self) -> &Path {
+        self.dir.as_ref().expect("present until drop").path()
+    }
+}
+
+impl Drop for TestDir {
+    fn drop(&mut self) {
+        if std::thread::panicking() {
+            if let Some(d) = self.dir.take() {
+                eprintln!("test failed: keeping {}", d.keep().display());
+            }
+        }
+    }
+}
+
+/// A running `polyc` process. Its stdout and stderr go to files in the test dir
+/// (a pipe nobody reads could fill up and stall it); it is killed on drop.
+pub struct Proc {
+    pub name: String,
+    child: Child,
+    stdout: PathBuf,
+    stderr: PathBuf,
+    status: Option<ExitStatus>,
+}
+
+impl Proc {
+    /// Spawns `polyc <args>` with `dir` as working directory; `name` labels its logs.
+    pub fn spawn(name: &str, dir: &Path, args: &[&str]) -> Self {
+        let stdout = dir.join(format!("{name}.stdout"));
+        let stderr = dir.join(format!("{name}.stderr"));
+        let child = Command::new(polyc_bin())
+            .args(args)
+            .current_dir(dir)
+            .env("NO_COLOR", "1")
+            .env("RUST_BACKTRACE", "1")
+            .stdin(Stdio::null())
+            .stdout(File::create(&stdout).expect("creating stdout log"))
+            .stderr(File::create(&stderr).expect("creating stderr log"))
+            .spawn()
+            .unwrap_or_else(|e| panic!("spawning polyc {args:?}: {e}"));
+        Self {
+            name: name.to_string(),
+            child,
+            stdout,
+            stderr,
+            status: None,
+        }
+    }
+
+    pub fn pid(&self) -> u32 {
+        self.child.id()
+    }
+
+    /// Its exit status, if it has exited.
+    pub fn exited(&mut self) -> Option<ExitStatus> {
+        if self.status.is_none() {
+            self.status = self.child.try_wait().expect("try_wait");
+        }
+        self.status
+    }
+
+    /// Fails (with its stderr) if it has exited.
+    pub fn check_alive(&mut self) -> Result<()> {
+        match self.exited() {
+            None => Ok(()),
+            Some(s) => bail!("{} exited unexpectedly ({s})\n{}", self.name, self.report()),
+        }
+    }
+
+    /// SIGKILL (on Unix), then reap it.
+    pub fn kill(&mut self) {
+        if self.exited().is_none() {
+            let _ = self.child.kill();
+            self.status = self.child.wait().ok();
+        }
+    }
+
+    /// Sends SIGTERM (a graceful stop) without waiting.
+    pub fn terminate(&mut self) {
+        if self.exited().is_none() {
+            let _ = Command::new("kill")
+                .args(["-TERM", &self.pid().to_string()])
+                .status();
+        }
+    }
+
+    /// Waits up to `timeout` for it to exit on its own.
+    pub async fn wait_exit(&mut self, timeout: Duration) -> Option<ExitStatus> {
+        let deadline = Instant::now() + timeout;
+        loop {
+            if let Some(s) = self.exited() {
+                return Some(s);
+            }
+            if Instant::now() >= deadline {
+                return None;
+            }
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+    }
+
+    pub fn stdout(&self) -> String {
+        std::fs::read_to_string(&self.stdout).unwrap_or_default()
+    }
+
+    pub fn stderr(&self) -> String {
+        std::fs::read_to_string(&self.stderr).unwrap_or_default()
+    }
+
+    /// Name, status and the tail of stderr, for failure messages.
+    pub fn report(&self) -> String {
+        let err = self.stderr();
+        let lines: Vec<&str> = err.lines().collect();
+        let tail = lines[lines.len().saturating_sub(40)..].join("\n");
+        format!(
+            "--- {} (pid {}, status {:?}), last stderr lines:\n{tail}\n--- end {}",
+            self.name,
+            self.child.id(),
+            self.status,
+            self.name
+        )
+    }
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        self.kill();
+        if std::thread::panicking() {
+            eprintln!("{}", self.report());
+        }
+    }
+}
+
+/// Reports of all `procs`, for failure messages.
+pub fn reports(procs: &[&Proc]) -> String {
+    procs
+        .iter()
+        .map(|p| p.report())
+        .collect::<Vec<_>>()
+        .join("\n")
+}
+
+/// Runs `polyc <args>` to completion (killed after `timeout`), in `dir`.
+pub fn run_polyc(dir: &Path, args: &[&str], timeout: Duration) -> Output {
+    let mut child = Command::new(polyc_bin())
+        .args(args)
+        .current_dir(dir)
+        .env("NO_COLOR", "1")
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap_or_else(|e| panic!("spawning polyc {args:?}: {e}"));
+    // Drain the pipes on threads so a chatty child cannot block on a full pipe.
+    let mut out = child.stdout.take().expect("piped");
+    let mut err = child.stderr.take().expect("piped");
+    let t_out = std::thread::spawn(move || {
+        let mut v = Vec::new();
+        std::io::Read::read_to_end(&mut out, &mut v).ok();
+        v
+    });
+    let t_err = std::thread::spawn(move || {
+        let mut v = Vec::new();
+        std::io::Read::read_to_end(&mut err, &mut v).ok();
+        v
+    });
+    let deadline = Instant::now() + timeout;
+    let status = loop {
+        if let Some(s) = child.try_wait().expect("try_wait") {
+            break s;
+        }
+        if Instant::now() >= deadline {
+            let _ = child.kill();
+            let _ = child.wait();
+            panic!("polyc {args:?} did not finish within {timeout:?}");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    Output {
+        status,
+        stdout: t_out.join().expect("stdout reader"),
+        stderr: t_err.join().expect("stderr reader"),
+    }
+}
+
+/// Waits until something accepts TCP connections on 127.0.0.1:`port`.
+pub async fn wait_listening(port: u16, timeout: Duration, procs: &mut [&mut Proc]) -> Result<()> {
+    let deadline = Instant::now() + timeout;
+    loop {
+        if tokio::net::TcpStream::connect(("127.0.0.1", port))
+            .await
+            .is_ok()
+        {
+            return Ok(());
+        }
+        for p in procs.iter_mut() {
+            p.check_alive()?;
+        }
+        if Instant::now() >= deadline {
+            bail!("nothing listens on 127.0.0.1:{port} after {timeout:?}");
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
+/// A Zenoh client session connected to `tcp/127.0.0.1:<port>`, not listening, with
+/// multicast scouting off (so concurrent tests never meet).
+pub async fn client_session(port: u16) -> Result<Session> {
+    proto::net::Endpoints {
+        listen: vec![],
+        connect: vec![endpoint(port)],
+        mode: Some("client".into()),
+        multicast_scouting: false,
+        config_file: None,
+    }
+    .open()
+    .await
+}
+
+/// A FIFO subscriber on `key`.
+pub async fn subscribe(
+    session: &Session,
+    key: &str,
+) -> Result<Subscriber<FifoChannelHandler<Sample>>> {
+    session
+        .declare_subscriber(key.to_string())
+        .await
+        .map_err(|e| anyhow!("subscribing to {key}: {e}"))
+}
+
+/// Receives samples from `sub` until one decodes as JSON `T` and satisfies `pred`
+/// (given the sample's key), or `timeout` passes. Fails early if any of `procs` exits.
+pub async fn wait_json<T: DeserializeOwned>(
+    sub: &Subscriber<FifoChannelHandler<Sample>>,
+    timeout: Duration,
+    procs: &mut [&mut Proc],
+    what: &str,
+    mut pred: impl FnMut(&str, &T) -> bool,
+) -> Result<(String, T)> {
+    let deadline = Instant::now() + timeout;
+    let mut seen = 0usize;
+    let mut last: Option<String> = None;
+    loop {
+        for p in procs.iter_mut() {
+            p.check_alive()
+                .with_context(|| format!("while waiting for {what}"))?;
+        }
+        let now = Instant::now();
+        if now >= deadline {
+            bail!(
+                "timed out after {timeout:?} waiting for {what}: {seen} samples seen, last {}",
+                last.as_deref().unwrap_or("none")
+            );
+        }
+        let slice = (deadline - now).min(Duration::from_millis(250));
+        match tokio::time::timeout(slice, sub.recv_async()).await {
+            Err(_) => continue,
+            Ok(Err(e)) => bail!("subscriber closed while waiting for {what}: {e}"),
+            Ok(Ok(sample)) => {
+                seen += 1;
+                let key = sample.key_expr().as_str().to_string();
+                let bytes = sample.payload().to_bytes();
+                last = Some(format!("{key}: {}", String::from_utf8_lossy(&bytes)));
+                let v: T = serde_json::from_slice(&bytes).with_context(|| {
+                    format!(
+                        "sample on {key} is not the expected JSON: {}",
+                        String::from_utf8_lossy(&bytes)
+                    )
+                })?;
+                if pred(&key, &v) {
+                    return Ok((key, v));
+                }
+            }
+        }
+    }
+}
+
+/// The keys of the liveliness tokens matching `key_expr`, as one `get` sees them.
+pub async fn alive_tokens(session: &Session, key_expr: &str) -> Result<Vec<String>> {
+    let replies = session
+        .liveliness()
+        .get(key_expr.to_string())
+        .timeout(Duration::from_secs(2))
+        .await
+        .map_err(|e| anyhow!("liveliness get {key_expr}: {e}"))?;
+    let mut keys = Vec::new();
+    while let Ok(r) = replies.recv_async().await {
+        if let Ok(s) = r.result() {
+            keys.push(s.key_expr().as_str().to_string());
+        }
+    }
+    keys.sort();
+    Ok(keys)
+}
+
+/// Polls liveliness until `pred` holds for the token keys matching `key_expr`.
+pub async fn wait_tokens(
+    session: &Session,
+    key_expr: &str,
+    timeout: Duration,
+    procs: &mut [&mut Proc],
+    what: &str,
+    pred: impl Fn(&[String]) -> bool,
+) -> Result<Vec<String>> {
+    let deadline = Instant::now() + timeout;
+    loop {
+        for p in procs.iter_mut() {
+            p.check_alive()
+                .with_context(|| format!("while waiting for {what}"))?;
+        }
+        let keys = alive_tokens(session, key_expr).await?;
+        if pred(&keys) {
+            return Ok(keys);
+        }
+        if Instant::now() >= deadline {
+            bail!("timed out after {timeout:?} waiting for {what}; tokens now: {keys:?}");
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+}
+
+/// The decoded payloads of a `get` on `key` (binary polyc messages).
+pub async fn get_messages<M: proto::codec::Message>(
+    session: &Session,
+    key: &str,
+) -> Result<Vec<M>> {
+    let replies = session
+        .get(key.to_string())
+        .timeout(Duration::from_secs(3))
+        .await
+        .map_err(|e| anyhow!("get {key}: {e}"))?;
+    let mut out = Vec::new();
+    while let Ok(r) = replies.recv_async().await {
+        if let Ok(s) = r.result() {
+            out.push(
+                proto::decode::<M>(&s.payload().to_bytes())
+                    .with_context(|| format!("decoding reply on {key}"))?,
+            );
+        }
+    }
+    Ok(out)
+}
+
+/// Files in `dir` (names only, sorted); empty if it does not exist.
+pub fn list_dir(dir: &Path) -> Vec<String> {
+    let mut v: Vec<String> = std::fs::read_dir(dir)
+        .map(|rd| {
+            rd.filter_map(|e| e.ok())
+                .map(|e| e.file_name().to_string_lossy().into_owned())
+                .collect()
+        })
+        .unwrap_or_default();
+    v.sort();
+    v
+}
+
+/// The version in a checkpoint file name `ckpt-<10 digits>.bin`.
+pub fn checkpoint_version(name: &str) -> Option<u64> {
+    name.strip_prefix("ckpt-")?
+        .strip_suffix(".bin")?
+        .parse()
+        .ok()
+}
+
+/// The newest checkpoint version in `<run_dir>/checkpoints`.
+pub fn newest_checkpoint(run_dir: &Path) -> Option<u64> {
+    list_dir(&run_dir.join("checkpoints"))
+        .iter()
+        .filter_map(|n| checkpoint_version(n))
+        .max()
+}

@@ -1,0 +1,230 @@
+//! A distributed run as separate OS processes: one learner, one certifier, two actors.
+//! The test watches it from its own Zenoh session like a dashboard: training advances,
+//! both workers contribute, certificates arrive, and losing a worker does not stall
+//! training.
+
+use polyc_tests::*;
+use proto::status::LearnerMetrics;
+use std::time::{Duration, Instant};
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn learner_certifier_and_two_actors() {
+    let dir = TestDir::new("distributed");
+    let run = unique_run("dist");
+    let port = free_port();
+    let ep = endpoint(port);
+    let runs = dir.path().join("runs");
+    let runs = runs.to_str().unwrap();
+
+    let mut learner = Proc::spawn(
+        "learner",
+        dir.path(),
+        &[
+            "learner",
+            "--run",
+            &run,
+            "--listen",
+            &ep,
+            "--runs-dir",
+            runs,
+            "--checkpoint-every",
+            "2",
+        ],
+    );
+    wait_listening(port, Duration::from_secs(20), &mut [&mut learner])
+        .await
+        .unwrap();
+    let session = client_session(port).await.unwrap();
+    let metrics = subscribe(&session, &format!("polyc/{run}/metrics/learner/*"))
+        .await
+        .unwrap();
+    let certs = subscribe(&session, &format!("polyc/{run}/certificates/*"))
+        .await
+        .unwrap();
+
+    let mut certifier = Proc::spawn(
+        "certifier",
+        dir.path(),
+        &[
+            "certifier",
+            "--run",
+            &run,
+            "--connect",
+            &ep,
+            "--runs-dir",
+            runs,
+            "--grid",
+            "101x101",
+            "--mc-trials",
+            "200",
+        ],
+    );
+    let actor = |w: &str, seed: &str| {
+        Proc::spawn(
+            w,
+            dir.path(),
+            &[
+                "actor",
+                "--run",
+                &run,
+                "--worker",
+                w,
+                "--connect",
+                &ep,
+                "--n-envs",
+                "2",
+                "--n-steps",
+                "1024",
+                "--max-wait-ms",
+                "500",
+                "--seed",
+                seed,
+            ],
+        )
+    };
+    let mut w0 = actor("w0", "1");
+    let mut w1 = actor("w1", "2");
+
+    // Training advances, update after update, with data from both workers.
+    let started = Instant::now();
+    let mut versions = Vec::new();
+    let mut last = LearnerMetrics::default();
+    while versions.len() < 4 || last.workers_seen.len() < 2 {
+        let (_, m) = wait_json::<LearnerMetrics>(
+            &metrics,
+            Duration::from_secs(40).saturating_sub(started.elapsed()),
+            &mut [&mut learner, &mut certifier, &mut w0, &mut w1],
+            "learner metrics from several updates, with both workers seen",
+            |_, _| true,
+        )
+        .await
+        .unwrap_or_else(|e| panic!("{e:#}\nversions so far {versions:?}, last {last:?}"));
+        versions.push(m.policy_version);
+        last = m;
+    }
+    assert!(
+        versions.windows(2).all(|w| w[1] > w[0]),
+        "policy versions must rise with every update: {versions:?}"
+    );
+    assert_eq!(last.workers_seen, ["w0", "w1"], "{last:?}");
+    assert_eq!(last.dropped_malformed, 0, "{last:?}");
+    assert!(last.transitions_trained > 0 && last.env_steps >= last.transitions_trained);
+    assert!(
+        last.policy_loss.is_finite() && last.value_loss.is_finite(),
+        "{last:?}"
+    );
+
+    // A certificate of an (even, with --checkpoint-every 2) checkpoint arrives as JSON.
+    let (key, cert) = wait_json::<serde_json::Value>(
+        &certs,
+        Duration::from_secs(40),
+        &mut [&mut learner, &mut certifier, &mut w0, &mut w1],
+        "a certificate",
+        |_, _| true,
+    )
+    .await
+    .unwrap();
+    let version = cert["checkpoint_version"]
+        .as_u64()
+        .unwrap_or_else(|| panic!("certificate without checkpoint_version: {cert}"));
+    assert!(
+        version >= 2 && version % 2 == 0,
+        "certified version {version} is not a checkpoint (--checkpoint-every 2): {cert}"
+    );
+    assert_eq!(key, format!("polyc/{run}/certificates/{version}"));
+    assert_eq!(cert["run"], run.as_str(), "{cert}");
+    assert!(
+        matches!(
+            cert["verdict"].as_str(),
+            Some("validated" | "not_validated")
+        ),
+        "{cert}"
+    );
+    for field in ["c1", "c2"] {
+        let v = cert
+            .get(field)
+            .unwrap_or_else(|| panic!("certificate without {field}: {cert}"));
+        assert!(
+            v.is_null() || v.as_f64().is_some_and(f64::is_finite),
+            "{cert}"
+        );
+    }
+    assert_eq!(cert["grid"], serde_json::json!([101, 101]), "{cert}");
+    assert!(
+        std::path::Path::new(runs)
+            .join(&run)
+            .join("certificates.jsonl")
+            .is_file(),
+        "the certifier keeps no certificates.jsonl"
+    );
+
+    // Both workers hold liveliness tokens.
+    let alive = format!("polyc/{run}/alive/actor/**");
+    let w0_key = format!("polyc/{run}/alive/actor/w0");
+    let w1_key = format!("polyc/{run}/alive/actor/w1");
+    wait_tokens(
+        &session,
+        &alive,
+        Duration::from_secs(10),
+        &mut [],
+        "both actors' tokens",
+        |t| t.contains(&w0_key) && t.contains(&w1_key),
+    )
+    .await
+    .unwrap();
+
+    // Kill w1 outright. The learner keeps training on w0's data alone.
+    w1.kill();
+    // Skip metrics already queued from before the kill.
+    let mut v_kill = last.policy_version;
+    while let Ok(Some(s)) = metrics.try_recv() {
+        if let Ok(m) = serde_json::from_slice::<LearnerMetrics>(&s.payload().to_bytes()) {
+            v_kill = v_kill.max(m.policy_version);
+        }
+    }
+    let (_, after) = wait_json::<LearnerMetrics>(
+        &metrics,
+        Duration::from_secs(40),
+        &mut [&mut learner, &mut certifier, &mut w0],
+        "learner metrics three updates after w1 was killed",
+        |_, m| m.policy_version >= v_kill + 3,
+    )
+    .await
+    .unwrap();
+    assert_eq!(after.dropped_malformed, 0, "{after:?}");
+
+    // w1's token goes away (its TCP link closes with the process), w0's stays.
+    wait_tokens(
+        &session,
+        &alive,
+        Duration::from_secs(20),
+        &mut [&mut learner, &mut w0],
+        "w1's token to disappear",
+        |t| t.contains(&w0_key) && !t.contains(&w1_key),
+    )
+    .await
+    .unwrap();
+
+    // A graceful stop: SIGTERM makes the learner write a final checkpoint and exit 0.
+    learner.terminate();
+    let status = learner.wait_exit(Duration::from_secs(30)).await;
+    assert!(
+        status.is_some_and(|s| s.success()),
+        "learner did not stop cleanly on SIGTERM: {status:?}\n{}",
+        learner.report()
+    );
+    let summary: serde_json::Value =
+        serde_json::from_str(learner.stdout().trim()).unwrap_or_else(|e| {
+            panic!(
+                "learner stdout is not its JSON summary ({e}):\n{}",
+                learner.stdout()
+            )
+        });
+    let final_version = summary["version"].as_u64().expect("summary.version");
+    assert!(final_version >= after.policy_version, "{summary}");
+    assert_eq!(
+        newest_checkpoint(&std::path::Path::new(runs).join(&run)),
+        Some(final_version),
+        "the final checkpoint is not the stopped learner's version"
+    );
+}

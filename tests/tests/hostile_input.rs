@@ -1,0 +1,259 @@
+//! A learner fed garbage on its transitions key drops and counts every bad message,
+//! trains on exactly the one valid batch, and stays up.
+
+use polyc_tests::*;
+use proto::status::LearnerMetrics;
+use proto::{PolicyWeights, TransitionBatch};
+use std::time::Duration;
+use zenoh::qos::CongestionControl;
+
+/// A tiny deterministic generator (xorshift64*), so the test needs no RNG crate.
+struct Rng(u64);
+
+impl Rng {
+    fn next_u64(&mut self) -> u64 {
+        self.0 ^= self.0 >> 12;
+        self.0 ^= self.0 << 25;
+        self.0 ^= self.0 >> 27;
+        self.0.wrapping_mul(0x2545_f491_4f6c_dd1d)
+    }
+    /// Uniform in [0, 1).
+    fn uniform(&mut self) -> f64 {
+        (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
+    }
+    /// Standard normal (Box–Muller).
+    fn normal(&mut self) -> f64 {
+        let u = self.uniform().max(1e-12);
+        let v = self.uniform();
+        (-2.0 * u.ln()).sqrt() * (2.0 * std::f64::consts::PI * v).cos()
+    }
+}
+
+/// A plausible Pendulum segment built by hand: gymnasium's dynamics under actions
+/// drawn from N(0, 1) (the learner's initial policy has log-std 0), time-major,
+/// episodes truncated at 200 steps.
+fn pendulum_batch(worker: &str, n_envs: usize, n_steps: usize, seed: u64) -> TransitionBatch {
+    use std::f64::consts::PI;
+    let mut rng = Rng(seed | 1);
+    let n = n_envs * n_steps;
+    let mut b = TransitionBatch {
+        worker: worker.into(),
+        seq: 0,
+        policy_version: 0,
+        env: "pendulum".into(),
+        n_envs: n_envs as u32,
+        n_steps: n_steps as u32,
+        obs_dim: 3,
+        act_dim: 1,
+        obs: Vec::with_capacity(3 * n),
+        actions: Vec::with_capacity(n),
+        log_probs: Vec::with_capacity(n),
+        rewards: Vec::with_capacity(n),
+        next_obs: Vec::with_capacity(3 * n),
+        terminated: Vec::with_capacity(n),
+        truncated: Vec::with_capacity(n),
+        episode_returns: Vec::new(),
+        next_obs_mean: Vec::new(),
+    };
+    let obs = |th: f64, thd: f64| [th.cos() as f32, th.sin() as f32, thd as f32];
+    let reset = |rng: &mut Rng| (PI * (2.0 * rng.uniform() - 1.0), 2.0 * rng.uniform() - 1.0);
+    let mut state: Vec<(f64, f64)> = (0..n_envs).map(|_| reset(&mut rng)).collect();
+    let mut t_ep = vec![0usize; n_envs];
+    let mut ret = vec![0.0f64; n_envs];
+    for _ in 0..n_steps {
+        for e in 0..n_envs {
+            let (th, thd) = state[e];
+            let a = rng.normal();
+            let u = a.clamp(-2.0, 2.0);
+            let wrapped = (th + PI).rem_euclid(2.0 * PI) - PI;
+            let r = -(wrapped * wrapped + 0.1 * thd * thd + 0.001 * u * u);
+            let nthd = (thd + (15.0 * th.sin() + 3.0 * u) * 0.05).clamp(-8.0, 8.0);
+            let nth = th + nthd * 0.05;
+            b.obs.extend_from_slice(&obs(th, thd));
+            b.actions.push(a as f32);
+            b.log_probs
+                .push((-0.5 * a * a - 0.5 * (2.0 * PI).ln()) as f32);
+            b.rewards.push(r as f32);
+            b.next_obs.extend_from_slice(&obs(nth, nthd));
+            b.terminated.push(false);
+            t_ep[e] += 1;
+            ret[e] += r;
+            let truncated = t_ep[e] == 200;
+            b.truncated.push(truncated);
+            if truncated {
+                b.episode_returns.push(ret[e] as f32);
+                state[e] = reset(&mut rng);
+                t_ep[e] = 0;
+                ret[e] = 0.0;
+            } else {
+                state[e] = (nth, nthd);
+            }
+        }
+    }
+    b
+}
+
+/// The bad messages, each with a label: none of them may be trained on.
+fn hostile_messages() -> Vec<(&'static str, Vec<u8>)> {
+    let good = pendulum_batch("evil", 2, 64, 7);
+    let enc = |b: &TransitionBatch| proto::encode(b);
+    let mut rng = Rng(0xdead_beef);
+    let mut v: Vec<(&'static str, Vec<u8>)> = Vec::new();
+
+    v.push((
+        "random garbage",
+        (0..1000).map(|_| rng.next_u64() as u8).collect(),
+    ));
+    v.push(("empty payload", Vec::new()));
+    let full = enc(&good);
+    v.push(("truncated batch", full[..full.len() / 2].to_vec()));
+    v.push(("header only", full[..proto::codec::HEADER_LEN].to_vec()));
+    let mut wrong_version = full.clone();
+    wrong_version[4..6].copy_from_slice(&(proto::PROTOCOL_VERSION + 1).to_le_bytes());
+    v.push(("wrong protocol version", wrong_version));
+    let mut wrong_kind = full.clone();
+    wrong_kind[6] = proto::MessageKind::PolicyWeights as u8;
+    v.push(("wrong message kind", wrong_kind));
+    let mut trailing = full.clone();
+    trailing.extend_from_slice(b"trailing");
+    v.push(("trailing bytes", trailing));
+
+    let mut b = good.clone();
+    b.obs[5] = f32::NAN;
+    v.push(("NaN observation", enc(&b)));
+    let mut b = good.clone();
+    b.rewards[3] = f32::INFINITY;
+    v.push(("+inf reward", enc(&b)));
+    let mut b = good.clone();
+    b.obs_dim = 4;
+    let n = b.len();
+    b.obs = vec![0.1; 4 * n];
+    b.next_obs = vec![0.1; 4 * n];
+    v.push(("obs_dim 4 (consistent lengths)", enc(&b)));
+    let mut b = good.clone();
+    b.rewards.pop();
+    v.push(("rewards one short", enc(&b)));
+    let mut b = good.clone();
+    b.n_envs = u32::MAX;
+    b.n_steps = u32::MAX;
+    v.push(("absurd n_envs × n_steps", enc(&b)));
+    let mut b = good.clone();
+    b.env = "other".into();
+    v.push(("env \"other\"", enc(&b)));
+    let mut b = good.clone();
+    b.policy_version = 5;
+    v.push(("future policy version", enc(&b)));
+    v
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn hostile_transitions_are_dropped_and_counted() {
+    let dir = TestDir::new("hostile");
+    let run = unique_run("hostile");
+    let port = free_port();
+    let ep = endpoint(port);
+    let runs = dir.path().join("runs");
+    let mut learner = Proc::spawn(
+        "learner",
+        dir.path(),
+        &[
+            "learner",
+            "--run",
+            &run,
+            "--listen",
+            &ep,
+            "--runs-dir",
+            runs.to_str().unwrap(),
+            "--batch-size",
+            "2048",
+        ],
+    );
+    wait_listening(port, Duration::from_secs(20), &mut [&mut learner])
+        .await
+        .unwrap();
+    let session = client_session(port).await.unwrap();
+    let metrics = subscribe(&session, &format!("polyc/{run}/metrics/learner/*"))
+        .await
+        .unwrap();
+    // The learner declares its transitions subscriber before its liveliness token, and
+    // both before it answers for its weights: once a weights `get` answers, what we
+    // publish reaches the subscriber.
+    wait_tokens(
+        &session,
+        &format!("polyc/{run}/alive/learner/**"),
+        Duration::from_secs(20),
+        &mut [&mut learner],
+        "the learner's liveliness token",
+        |t| t.len() == 1,
+    )
+    .await
+    .unwrap();
+    let w: Vec<PolicyWeights> = get_messages(&session, &format!("polyc/{run}/weights"))
+        .await
+        .unwrap();
+    assert_eq!(
+        w.iter().map(|w| w.version).collect::<Vec<_>>(),
+        [0],
+        "initial weights"
+    );
+
+    // Everything goes through one publisher on one key, so it arrives in order: all bad
+    // messages are counted before the valid batch triggers the update.
+    let publisher = session
+        .declare_publisher(format!("polyc/{run}/transitions/evil"))
+        .congestion_control(CongestionControl::Block)
+        .await
+        .unwrap();
+    let bad = hostile_messages();
+    for (_, bytes) in &bad {
+        publisher.put(bytes.clone()).await.unwrap();
+    }
+    let valid = pendulum_batch("good", 2, 1024, 42);
+    assert_eq!(valid.len(), 2048);
+    // The batch we built must itself be valid, or the test proves nothing.
+    let bytes = proto::encode(&valid);
+    proto::decode::<TransitionBatch>(&bytes).expect("the hand-built batch decodes");
+    publisher.put(bytes).await.unwrap();
+
+    let (_, m) = wait_json::<LearnerMetrics>(
+        &metrics,
+        Duration::from_secs(45),
+        &mut [&mut learner],
+        "learner metrics after the first update",
+        |_, m| m.policy_version >= 1,
+    )
+    .await
+    .unwrap();
+    let labels: Vec<&str> = bad.iter().map(|(l, _)| *l).collect();
+    assert_eq!(m.policy_version, 1, "{m:?}");
+    assert_eq!(
+        m.dropped_malformed,
+        bad.len() as u64,
+        "each of {labels:?} must be dropped as malformed: {m:?}"
+    );
+    assert_eq!(m.transitions_trained, 2048, "{m:?}");
+    assert_eq!(
+        m.env_steps, 2048,
+        "only the valid batch counts as steps: {m:?}"
+    );
+    assert_eq!(m.dropped_stale, 0, "{m:?}");
+    assert_eq!(m.workers_seen, ["good"], "{m:?}");
+    assert_eq!(m.episodes, valid.episode_returns.len() as u64, "{m:?}");
+    assert!(
+        m.policy_loss.is_finite() && m.value_loss.is_finite() && m.lyapunov_risk.is_finite(),
+        "the update produced non-finite losses: {m:?}"
+    );
+
+    // Still up and serving: it answers for version-1 weights, and has not exited.
+    let w: Vec<PolicyWeights> = get_messages(&session, &format!("polyc/{run}/weights"))
+        .await
+        .unwrap();
+    assert_eq!(w.iter().map(|w| w.version).collect::<Vec<_>>(), [1]);
+    learner.check_alive().unwrap();
+    let stderr = learner.stderr();
+    assert!(
+        stderr.contains("dropped a transition message"),
+        "the drops are not logged:\n{}",
+        learner.report()
+    );
+}

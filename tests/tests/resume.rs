@@ -1,0 +1,241 @@
+//! A learner killed outright resumes from its newest checkpoint: versions and counters
+//! continue instead of restarting at 0, and a kill leaves no temp files behind. Without
+//! `--resume` an existing run directory is refused.
+
+use polyc_tests::*;
+use proto::status::LearnerMetrics;
+use proto::PolicyWeights;
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+fn learner_args<'a>(run: &'a str, ep: &'a str, runs: &'a str, extra: &[&'a str]) -> Vec<&'a str> {
+    let mut v = vec![
+        "learner",
+        "--run",
+        run,
+        "--listen",
+        ep,
+        "--runs-dir",
+        runs,
+        "--batch-size",
+        "2048",
+        "--checkpoint-every",
+        "1",
+    ];
+    v.extend_from_slice(extra);
+    v
+}
+
+fn actor_args<'a>(run: &'a str, ep: &'a str, seed: &'a str) -> Vec<&'a str> {
+    vec![
+        "actor",
+        "--run",
+        run,
+        "--worker",
+        "a0",
+        "--connect",
+        ep,
+        "--n-envs",
+        "2",
+        "--n-steps",
+        "1024",
+        "--max-wait-ms",
+        "500",
+        "--seed",
+        seed,
+    ]
+}
+
+/// Names of leftover temp files (`.<name>.tmp-<pid>`, see `checkpoint::write_atomic`).
+fn temp_files(dir: &Path) -> Vec<String> {
+    list_dir(dir)
+        .into_iter()
+        .filter(|n| n.starts_with('.') || n.contains(".tmp"))
+        .collect()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn killed_learner_resumes_from_its_checkpoint() {
+    let dir = TestDir::new("resume");
+    let run = unique_run("resume");
+    let port = free_port();
+    let ep = endpoint(port);
+    let runs_path = dir.path().join("runs");
+    let runs = runs_path.to_str().unwrap();
+    let run_dir = runs_path.join(&run);
+    let ckpt_dir = run_dir.join("checkpoints");
+
+    // First life: train a few updates, checkpointing after each.
+    let mut learner = Proc::spawn("learner-1", dir.path(), &learner_args(&run, &ep, runs, &[]));
+    wait_listening(port, Duration::from_secs(20), &mut [&mut learner])
+        .await
+        .unwrap();
+    let session = client_session(port).await.unwrap();
+    let metrics = subscribe(&session, &format!("polyc/{run}/metrics/learner/*"))
+        .await
+        .unwrap();
+    let mut actor = Proc::spawn("actor-1", dir.path(), &actor_args(&run, &ep, "1"));
+    // Metrics by version, to compare the resumed counters with.
+    let mut seen: BTreeMap<u64, LearnerMetrics> = BTreeMap::new();
+    let started = Instant::now();
+    while seen.keys().next_back().is_none_or(|&v| v < 3) {
+        let (_, m) = wait_json::<LearnerMetrics>(
+            &metrics,
+            Duration::from_secs(40).saturating_sub(started.elapsed()),
+            &mut [&mut learner, &mut actor],
+            "three updates of the first learner",
+            |_, _| true,
+        )
+        .await
+        .unwrap();
+        seen.insert(m.policy_version, m);
+    }
+    // Kill it as a crash would: no chance to write a final checkpoint. The actor goes
+    // too, so the second life starts from a clean slate of workers.
+    learner.kill();
+    actor.kill();
+    drop(metrics);
+    session.close().await.unwrap();
+
+    let k = newest_checkpoint(&run_dir).unwrap_or_else(|| {
+        panic!(
+            "no checkpoint in {}: {:?}",
+            ckpt_dir.display(),
+            list_dir(&ckpt_dir)
+        )
+    });
+    assert!(k >= 2, "newest checkpoint is version {k}, expected ≥ 2");
+    // The metrics of version k: the learner logs them before it writes checkpoint k (the
+    // kill may have come before the published copy reached us).
+    let log = std::fs::read_to_string(run_dir.join("metrics.jsonl")).unwrap();
+    let at_k: LearnerMetrics = log
+        .lines()
+        .filter_map(|l| serde_json::from_str::<LearnerMetrics>(l).ok())
+        .find(|m| m.policy_version == k)
+        .unwrap_or_else(|| panic!("metrics.jsonl has no line for checkpoint {k}:\n{log}"));
+    if let Some(m) = seen.get(&k) {
+        assert_eq!(
+            m, &at_k,
+            "metrics.jsonl disagrees with the published metrics"
+        );
+    }
+
+    // Without --resume the existing run directory is refused, naming the flag.
+    let out = run_polyc(
+        dir.path(),
+        &learner_args(&run, &endpoint(free_port()), runs, &[]),
+        Duration::from_secs(30),
+    );
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success(),
+        "a second learner on {run} started without --resume"
+    );
+    assert!(
+        stderr.contains("--resume"),
+        "the refusal does not name --resume:\n{stderr}"
+    );
+    assert_eq!(
+        newest_checkpoint(&run_dir),
+        Some(k),
+        "the refused learner touched the checkpoints"
+    );
+
+    // Second life, same port and run directory.
+    let mut learner = Proc::spawn(
+        "learner-2",
+        dir.path(),
+        &learner_args(&run, &ep, runs, &["--resume"]),
+    );
+    wait_listening(port, Duration::from_secs(20), &mut [&mut learner])
+        .await
+        .unwrap();
+    let session = client_session(port).await.unwrap();
+    let metrics = subscribe(&session, &format!("polyc/{run}/metrics/learner/*"))
+        .await
+        .unwrap();
+    wait_tokens(
+        &session,
+        &format!("polyc/{run}/alive/learner/**"),
+        Duration::from_secs(20),
+        &mut [&mut learner],
+        "the resumed learner's token",
+        |t| t.len() == 1,
+    )
+    .await
+    .unwrap();
+    // A kill mid-write may have left a temp file; the resumed learner removed it.
+    assert_eq!(
+        temp_files(&ckpt_dir),
+        Vec::<String>::new(),
+        "temp files left after the resume: {:?}",
+        list_dir(&ckpt_dir)
+    );
+    // Its weights continue from the checkpoint, before any new data.
+    let w: Vec<PolicyWeights> = get_messages(&session, &format!("polyc/{run}/weights"))
+        .await
+        .unwrap();
+    assert_eq!(
+        w.iter().map(|w| w.version).collect::<Vec<_>>(),
+        [k],
+        "the resumed learner serves weights of the wrong version"
+    );
+
+    let mut actor = Proc::spawn("actor-2", dir.path(), &actor_args(&run, &ep, "2"));
+    let (_, first) = wait_json::<LearnerMetrics>(
+        &metrics,
+        Duration::from_secs(40),
+        &mut [&mut learner, &mut actor],
+        "the resumed learner's first metrics",
+        |_, _| true,
+    )
+    .await
+    .unwrap();
+    assert_eq!(first.policy_version, k + 1, "versions restarted: {first:?}");
+    assert_eq!(
+        first.transitions_trained,
+        at_k.transitions_trained + 2048,
+        "trained-transition counter did not continue from checkpoint {k}: {first:?} vs {at_k:?}"
+    );
+    assert!(
+        first.env_steps >= at_k.env_steps + 2048,
+        "env-step counter did not continue from checkpoint {k}: {first:?} vs {at_k:?}"
+    );
+    // The checkpoint the next update writes has the next version.
+    wait_json::<LearnerMetrics>(
+        &metrics,
+        Duration::from_secs(40),
+        &mut [&mut learner, &mut actor],
+        "a second update of the resumed learner",
+        |_, m| m.policy_version >= k + 2,
+    )
+    .await
+    .unwrap();
+
+    // Graceful stop; then the directory holds complete checkpoints only.
+    learner.terminate();
+    let status = learner.wait_exit(Duration::from_secs(30)).await;
+    assert!(
+        status.is_some_and(|s| s.success()),
+        "resumed learner did not stop cleanly: {status:?}\n{}",
+        learner.report()
+    );
+    actor.kill();
+    let files = list_dir(&ckpt_dir);
+    assert_eq!(
+        temp_files(&ckpt_dir),
+        Vec::<String>::new(),
+        "temp files left: {files:?}"
+    );
+    assert_eq!(
+        temp_files(&run_dir),
+        Vec::<String>::new(),
+        "temp files left in the run dir"
+    );
+    let versions: Vec<u64> = files.iter().filter_map(|n| checkpoint_version(n)).collect();
+    assert!(
+        versions.windows(2).all(|w| w[1] == w[0] + 1) && versions.contains(&(k + 2)),
+        "checkpoints are not one per version from 1 on: {files:?}"
+    );
+}
