@@ -2,10 +2,10 @@
 //! (normalise → 3→64→64→1 tanh MLP → Gaussian sample → log-prob → env step), on one
 //! thread. `cargo bench -p polyc-actor --bench rollout`
 
-use polyc_actor::Rollout;
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
 use envs::VecEnv;
 use nn::{DiagGaussian, Mlp, Policy, RunningNorm};
+use polyc_actor::Rollout;
 use rand::rngs::StdRng;
 use rand::SeedableRng;
 
@@ -25,7 +25,10 @@ fn bench(c: &mut Criterion) {
     for &(n_envs, mean) in &[(16usize, false), (64, false), (256, false), (64, true)] {
         let n_steps = 64;
         g.throughput(Throughput::Elements((n_envs * n_steps) as u64));
-        let label = format!("{n_envs}envs{}", if mean { "+mean_transitions" } else { "" });
+        let label = format!(
+            "{n_envs}envs{}",
+            if mean { "+mean_transitions" } else { "" }
+        );
         g.bench_function(BenchmarkId::new("pendulum", label), |b| {
             let env = envs::make("pendulum").unwrap();
             let mut ro = Rollout::new(VecEnv::new(env, n_envs, 1), mean);

@@ -2,10 +2,10 @@
 //! step with the policy mean, V at the successor), batched and spread over all cores.
 //! `cargo bench -p polyc-certifier --bench grid`
 
-use polyc_certifier::grid::evaluate_cells;
-use polyc_certifier::CriticCandidate;
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use nn::{Critic, DiagGaussian, Mlp, Policy, RunningNorm};
+use polyc_certifier::grid::evaluate_cells;
+use polyc_certifier::CriticCandidate;
 use rand::rngs::StdRng;
 use rand::SeedableRng;
 

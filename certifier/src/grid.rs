@@ -276,7 +276,12 @@ pub fn closed_loop_step(env: &dyn Env, policy: &Policy, states: &mut [f64]) {
 /// V(x) and the discretised Lie derivative (V(x') − V(x))/Δt at every cell centre of a
 /// `grid` over the environment's domain (row-major, last axis fastest), where x' is one
 /// closed-loop step with the policy mean. Batched in chunks so memory stays bounded.
-pub fn evaluate_cells(env: &dyn Env, policy: &Policy, candidate: &dyn Candidate, grid: &[usize]) -> (Vec<f64>, Vec<f64>) {
+pub fn evaluate_cells(
+    env: &dyn Env,
+    policy: &Policy,
+    candidate: &dyn Candidate,
+    grid: &[usize],
+) -> (Vec<f64>, Vec<f64>) {
     let sp = env.spec();
     let d = sp.state_dim;
     let grid = Grid::new(&sp.domain, grid);
@@ -285,10 +290,16 @@ pub fn evaluate_cells(env: &dyn Env, policy: &Policy, candidate: &dyn Candidate,
     let mut lie = vec![0.0; n];
     const CHUNK: usize = 1 << 14;
     // Chunks are independent: spread them over all cores.
-    let threads = std::thread::available_parallelism().map(|t| t.get()).unwrap_or(1);
+    let threads = std::thread::available_parallelism()
+        .map(|t| t.get())
+        .unwrap_or(1);
     let per_thread = n.div_ceil(threads).div_ceil(CHUNK).max(1) * CHUNK;
     std::thread::scope(|scope| {
-        for (t, (vals, lies)) in values.chunks_mut(per_thread).zip(lie.chunks_mut(per_thread)).enumerate() {
+        for (t, (vals, lies)) in values
+            .chunks_mut(per_thread)
+            .zip(lie.chunks_mut(per_thread))
+            .enumerate()
+        {
             let grid = &grid;
             scope.spawn(move || {
                 let base = t * per_thread;
@@ -459,7 +470,10 @@ pub fn certify(
             let len = order[..interior_len].partition_point(|&i| join[i] <= c2);
             let (c1, largest) = min_c1(len);
             tracing::debug!(len, c2, c1, largest, "candidate level");
-            if c1 < c2 && order[..len].iter().any(|&i| values[i] <= c1) && feasible.last().is_none_or(|f| f.0 != len) {
+            if c1 < c2
+                && order[..len].iter().any(|&i| values[i] <= c1)
+                && feasible.last().is_none_or(|f| f.0 != len)
+            {
                 feasible.push((len, c1, largest));
             }
         }
@@ -469,7 +483,9 @@ pub fn certify(
             ));
         }
     } else if eq_cell.is_some() {
-        reasons.push("the equilibrium's sublevel component touches the domain boundary at once".into());
+        reasons.push(
+            "the equilibrium's sublevel component touches the domain boundary at once".into(),
+        );
     }
 
     // 5. Monte-Carlo: from random states in {V < c2}, stay in {V ≤ c2}, reach {V ≤ c1}.
@@ -480,7 +496,11 @@ pub fn certify(
     const MAX_MC_LEVELS: usize = 16;
     let mut rng = StdRng::seed_from_u64(cfg.seed);
     let mc = |len: usize, l1: f64, l2: f64, rng: &mut StdRng| -> (f64, usize, usize) {
-        let cells: Vec<usize> = order[..len].iter().copied().filter(|&i| values[i] < l2).collect();
+        let cells: Vec<usize> = order[..len]
+            .iter()
+            .copied()
+            .filter(|&i| values[i] < l2)
+            .collect();
         // Uniform in the cells of {V < c2}, kept only where V < c2 holds at the drawn
         // point itself (rejection; after a few misses, the cell centre, where it holds).
         let mut states = Vec::with_capacity(cfg.mc_trials * d);

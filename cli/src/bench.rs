@@ -35,7 +35,11 @@ enum BenchWhat {
 
 fn batch(n: usize) -> TransitionBatch {
     let (od, ad) = (3, 1);
-    let f = |k: usize, s: f32| (0..k).map(|i| ((i % 97) as f32 * s).sin()).collect::<Vec<f32>>();
+    let f = |k: usize, s: f32| {
+        (0..k)
+            .map(|i| ((i % 97) as f32 * s).sin())
+            .collect::<Vec<f32>>()
+    };
     TransitionBatch {
         worker: "bench".into(),
         seq: 0,
@@ -61,11 +65,20 @@ pub async fn run(a: BenchArgs) -> Result<()> {
     match a.what {
         BenchWhat::TransportSink { listen, seconds } => sink(listen, seconds).await,
         BenchWhat::Transport { batch: n, seconds } => {
-            let port = std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port();
+            let port = std::net::TcpListener::bind("127.0.0.1:0")?
+                .local_addr()?
+                .port();
             let endpoint = format!("tcp/127.0.0.1:{port}");
             let exe = std::env::current_exe().context("locating the polyc binary")?;
             let mut child = tokio::process::Command::new(exe)
-                .args(["bench", "transport-sink", "--listen", &endpoint, "--seconds", &seconds.to_string()])
+                .args([
+                    "bench",
+                    "transport-sink",
+                    "--listen",
+                    &endpoint,
+                    "--seconds",
+                    &seconds.to_string(),
+                ])
                 .stdout(std::process::Stdio::piped())
                 .kill_on_drop(true)
                 .spawn()
@@ -97,11 +110,15 @@ pub async fn run(a: BenchArgs) -> Result<()> {
                     bail!("subscriber did not finish");
                 }
                 b.seq = sent;
-                publisher.put(proto::encode(&b)).await.map_err(proto::net::zerr)?;
+                publisher
+                    .put(proto::encode(&b))
+                    .await
+                    .map_err(proto::net::zerr)?;
                 sent += 1;
             }
             let out = child.wait_with_output().await?;
-            let report: serde_json::Value = serde_json::from_slice(&out.stdout).context("reading the subscriber's report")?;
+            let report: serde_json::Value =
+                serde_json::from_slice(&out.stdout).context("reading the subscriber's report")?;
             println!(
                 "transport: {:.0} transitions/s ({:.0} batches/s of {n}, {:.1} MB/s, {bytes_per_batch} bytes per batch) over {endpoint}, two processes",
                 report["transitions_per_s"].as_f64().unwrap_or(0.0),

@@ -146,9 +146,11 @@ pub async fn run(a: UpArgs) -> Result<()> {
         ProgressBar::new(a.max_env_steps)
     };
     bar.set_style(
-        ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} steps {per_sec} | {msg}")
-            .expect("valid template")
-            .progress_chars("=> "),
+        ProgressStyle::with_template(
+            "{elapsed_precise} [{bar:30}] {pos}/{len} steps {per_sec} | {msg}",
+        )
+        .expect("valid template")
+        .progress_chars("=> "),
     );
     let started = Instant::now();
     let eval_seed = 1_000_000 + a.seed;
@@ -158,8 +160,12 @@ pub async fn run(a: UpArgs) -> Result<()> {
     // stop at exactly these weights once solved (SB3's EvalCallback does the same).
     let hook: learner::AfterUpdate = {
         let (env, bar, progress, crx) = (env.clone(), bar.clone(), progress.clone(), crx.clone());
-        let (episodes, no_early_stop, no_progress, max_steps) =
-            (a.eval_episodes, a.no_early_stop, a.no_progress, a.max_env_steps);
+        let (episodes, no_early_stop, no_progress, max_steps) = (
+            a.eval_episodes,
+            a.no_early_stop,
+            a.no_progress,
+            a.max_env_steps,
+        );
         Box::new(move |m: &LearnerMetrics, w: &proto::PolicyWeights| {
             let eval = nn::Policy::from_weights(w)
                 .and_then(|p| actor::evaluate(&env, &p, episodes, eval_seed, None));
@@ -179,17 +185,30 @@ pub async fn run(a: UpArgs) -> Result<()> {
             let cert = crx
                 .borrow()
                 .as_ref()
-                .map(|c| format!("cert v{} {} {:.1}%", c.checkpoint_version, c.verdict, 100.0 * c.certified_volume_fraction))
+                .map(|c| {
+                    format!(
+                        "cert v{} {} {:.1}%",
+                        c.checkpoint_version,
+                        c.verdict,
+                        100.0 * c.certified_volume_fraction
+                    )
+                })
                 .unwrap_or_else(|| "cert -".into());
             let msg = format!(
                 "v{} ret {} {eval_msg} | {cert}",
                 m.policy_version,
-                m.mean_return.map(|r| format!("{r:.0}")).unwrap_or_else(|| "-".into()),
+                m.mean_return
+                    .map(|r| format!("{r:.0}"))
+                    .unwrap_or_else(|| "-".into()),
             );
             bar.set_position(m.env_steps.min(max_steps));
             if no_progress || bar.is_hidden() {
                 if m.policy_version % 5 == 0 || stop {
-                    eprintln!("[{:6.1}s] {:>7} steps {msg}", started.elapsed().as_secs_f64(), m.env_steps);
+                    eprintln!(
+                        "[{:6.1}s] {:>7} steps {msg}",
+                        started.elapsed().as_secs_f64(),
+                        m.env_steps
+                    );
                 }
             } else {
                 bar.set_message(msg);
@@ -211,7 +230,12 @@ pub async fn run(a: UpArgs) -> Result<()> {
         resume: false,
         algo,
     };
-    let mut learner_task = tokio::spawn(learner::run(lcfg, session.clone(), stop_rx.clone(), Some(hook)));
+    let mut learner_task = tokio::spawn(learner::run(
+        lcfg,
+        session.clone(),
+        stop_rx.clone(),
+        Some(hook),
+    ));
     // Actors and certifier stop on their own signal, after the learner is done.
     let (astop_tx, astop_rx) = watch::channel(false);
     let ccfg = certifier::CertifierConfig {
@@ -220,7 +244,12 @@ pub async fn run(a: UpArgs) -> Result<()> {
         run_dir: run_dir.clone(),
         certify: a.cert.config(),
     };
-    let certifier_task = tokio::spawn(certifier::run(ccfg, session.clone(), astop_rx.clone(), Some(ctx)));
+    let certifier_task = tokio::spawn(certifier::run(
+        ccfg,
+        session.clone(),
+        astop_rx.clone(),
+        Some(ctx),
+    ));
     let mut actor_tasks = Vec::new();
     for i in 0..a.actors {
         let acfg = actor::ActorConfig {
@@ -234,7 +263,11 @@ pub async fn run(a: UpArgs) -> Result<()> {
             max_segments: None,
             mean_transitions: true,
         };
-        actor_tasks.push(tokio::spawn(actor::run(acfg, session.clone(), astop_rx.clone())));
+        actor_tasks.push(tokio::spawn(actor::run(
+            acfg,
+            session.clone(),
+            astop_rx.clone(),
+        )));
     }
 
     let mut interrupted = stop_on_ctrl_c();
@@ -291,7 +324,11 @@ pub async fn run(a: UpArgs) -> Result<()> {
             let r = actor::evaluate(&env, &policy, a.eval_episodes, eval_seed, None)?;
             (r.mean_return, r.std_return)
         }
-        None => progress.lock().unwrap().last_eval.unwrap_or((f64::NEG_INFINITY, 0.0)),
+        None => progress
+            .lock()
+            .unwrap()
+            .last_eval
+            .unwrap_or((f64::NEG_INFINITY, 0.0)),
     };
     let solved = eval_mean >= solved_return;
     let solved_at = progress.lock().unwrap().solved_at;

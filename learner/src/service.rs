@@ -363,7 +363,9 @@ pub async fn run(
             }
             l.prune_stale();
             if l.pending_len >= l.cfg.batch_size {
-                let batches = std::mem::take(&mut l.pending);
+                let mut batches = std::mem::take(&mut l.pending);
+                // Arrival order depends on timing; training order should not.
+                batches.sort_by(|a, b| (&a.worker, a.seq).cmp(&(&b.worker, b.seq)));
                 l.pending_len = 0;
                 // The update works on a copy; `l.agent` keeps serving weights meanwhile.
                 let mut agent = l.agent.clone().expect("agent present");
