@@ -495,51 +495,52 @@ pub fn certify(
     // most 85 % of the previous set's cells, at most `MAX_MC_LEVELS` of them).
     const MAX_MC_LEVELS: usize = 16;
     let mut rng = StdRng::seed_from_u64(cfg.seed);
-    let mc = |len: usize, l1: f64, l2: f64, rng: &mut StdRng| -> (f64, usize, usize) {
-        let cells: Vec<usize> = order[..len]
-            .iter()
-            .copied()
-            .filter(|&i| values[i] < l2)
-            .collect();
-        // Uniform in the cells of {V < c2}, kept only where V < c2 holds at the drawn
-        // point itself (rejection; after a few misses, the cell centre, where it holds).
-        let mut states = Vec::with_capacity(cfg.mc_trials * d);
-        let mut c = vec![0.0; d];
-        let mut x = vec![0.0; d];
-        for _ in 0..cfg.mc_trials {
-            let i = cells[rng.gen_range(0..cells.len())];
-            grid.centre(i, &mut c);
-            let mut chosen = c.clone();
-            for _ in 0..8 {
-                for k in 0..d {
-                    x[k] = c[k] + (rng.gen::<f64>() - 0.5) * grid.h[k];
+    let mc =
+        |len: usize, l1: f64, l2: f64, trials: usize, rng: &mut StdRng| -> (f64, usize, usize) {
+            let cells: Vec<usize> = order[..len]
+                .iter()
+                .copied()
+                .filter(|&i| values[i] < l2)
+                .collect();
+            // Uniform in the cells of {V < c2}, kept only where V < c2 holds at the drawn
+            // point itself (rejection; after a few misses, the cell centre, where it holds).
+            let mut states = Vec::with_capacity(trials * d);
+            let mut c = vec![0.0; d];
+            let mut x = vec![0.0; d];
+            for _ in 0..trials {
+                let i = cells[rng.gen_range(0..cells.len())];
+                grid.centre(i, &mut c);
+                let mut chosen = c.clone();
+                for _ in 0..8 {
+                    for k in 0..d {
+                        x[k] = c[k] + (rng.gen::<f64>() - 0.5) * grid.h[k];
+                    }
+                    if candidate.values(env.as_ref(), &x)[0] < l2 {
+                        chosen.copy_from_slice(&x);
+                        break;
+                    }
                 }
-                if candidate.values(env.as_ref(), &x)[0] < l2 {
-                    chosen.copy_from_slice(&x);
-                    break;
-                }
+                states.extend_from_slice(&chosen);
             }
-            states.extend_from_slice(&chosen);
-        }
-        let mut ok = vec![true; cfg.mc_trials];
-        let mut reached = vec![false; cfg.mc_trials];
-        for _ in 0..=cfg.mc_horizon {
-            let v = candidate.values(env.as_ref(), &states);
-            for t in 0..cfg.mc_trials {
-                if !(v[t] <= l2) {
-                    ok[t] = false;
+            let mut ok = vec![true; trials];
+            let mut reached = vec![false; trials];
+            for _ in 0..=cfg.mc_horizon {
+                let v = candidate.values(env.as_ref(), &states);
+                for t in 0..trials {
+                    if !(v[t] <= l2) {
+                        ok[t] = false;
+                    }
+                    if v[t] <= l1 {
+                        reached[t] = true;
+                    }
                 }
-                if v[t] <= l1 {
-                    reached[t] = true;
-                }
+                closed_loop_step(env.as_ref(), policy, &mut states);
             }
-            closed_loop_step(env.as_ref(), policy, &mut states);
-        }
-        let success = ok.iter().zip(&reached).filter(|(&a, &b)| a && b).count();
-        let left = ok.iter().filter(|&&a| !a).count();
-        let never = ok.iter().zip(&reached).filter(|(&a, &b)| a && !b).count();
-        (success as f64 / cfg.mc_trials.max(1) as f64, left, never)
-    };
+            let success = ok.iter().zip(&reached).filter(|(&a, &b)| a && b).count();
+            let left = ok.iter().filter(|&&a| !a).count();
+            let never = ok.iter().zip(&reached).filter(|(&a, &b)| a && !b).count();
+            (success as f64 / trials.max(1) as f64, left, never)
+        };
     let mut best: Option<(usize, f64, f64)> = None;
     let mut mc_success = 0.0;
     let mut mc_trials = 0u64;
@@ -554,7 +555,16 @@ pub fn certify(
             break;
         }
         let l2 = join[order[len - 1]];
-        let (succ, left, never) = mc(len, l1, l2, &mut rng);
+        // A cheap screen first: a level that fails 100 trials badly is not run in full.
+        let screen = cfg.mc_trials.min(100);
+        let (succ, left, never) = match mc(len, l1, l2, screen, &mut rng) {
+            r if r.0 < cfg.mc_required - 0.05 && screen < cfg.mc_trials => (
+                r.0,
+                r.1 * cfg.mc_trials / screen,
+                r.2 * cfg.mc_trials / screen,
+            ),
+            _ => mc(len, l1, l2, cfg.mc_trials, &mut rng),
+        };
         mc_levels_tried += 1;
         mc_trials = cfg.mc_trials as u64;
         if succ >= cfg.mc_required {
@@ -571,7 +581,7 @@ pub fn certify(
             best = Some((len, l1, lg));
             mc_success = succ;
             reasons.push(format!(
-                "Monte-Carlo success {succ:.4} is below the required {:.4} at the largest feasible level ({left} trajectories left {{V ≤ c2}}, {never} more stayed but never reached {{V ≤ c1}} in {} steps); {mc_levels_tried} smaller levels tried, none passed",
+                "Monte-Carlo success {succ:.4} is below the required {:.4} at the largest feasible level (≈{left} trajectories left {{V ≤ c2}}, ≈{never} more stayed but never reached {{V ≤ c1}} in {} steps); {mc_levels_tried} levels tried, none passed",
                 cfg.mc_required, cfg.mc_horizon
             ));
         } else if let Some(&f) = feasible.first() {

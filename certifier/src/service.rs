@@ -105,6 +105,10 @@ pub async fn run(
             }
         }
     }
+    tracing::info!(
+        have_checkpoint = pending.is_some(),
+        "certifier following {ckey}"
+    );
     let mut certified = 0u64;
     let mut last_version: Option<u64> = None;
     let mut log = std::fs::OpenOptions::new()

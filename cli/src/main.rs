@@ -45,6 +45,7 @@ struct ActorArgs {
     /// Run id (the learner's).
     #[arg(long, value_parser = run_id)]
     run: String,
+    /// Environment id.
     #[arg(long, default_value = "pendulum", value_parser = env_id)]
     env: String,
     /// Worker id, unique in the run (default: actor-<pid>).
@@ -56,6 +57,7 @@ struct ActorArgs {
     /// Steps per environment in one segment.
     #[arg(long, default_value_t = 1024, value_parser = positive_usize)]
     n_steps: usize,
+    /// Random seed.
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// Wait at most this long (ms) for new weights before collecting with old ones.
@@ -75,8 +77,10 @@ struct ActorArgs {
 struct LearnerArgs {
     #[arg(long, value_parser = run_id)]
     run: String,
+    /// Environment id.
     #[arg(long, default_value = "pendulum", value_parser = env_id)]
     env: String,
+    /// Random seed.
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// Transitions per update, gathered across workers.

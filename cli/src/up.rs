@@ -16,8 +16,10 @@ use tokio::sync::watch;
 
 #[derive(clap::Args)]
 pub struct UpArgs {
+    /// Environment id.
     #[arg(long, default_value = "pendulum", value_parser = env_id)]
     env: String,
+    /// Random seed (runs are reproducible per seed).
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// Run id (default: <env>-s<seed>-<UTC time>).
