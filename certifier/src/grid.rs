@@ -2,6 +2,9 @@
 //! centre of an ε-net over the domain, find violation components, choose levels, check
 //! by Monte-Carlo.
 
+// Loops over state axes index several parallel arrays at once; indices read clearer.
+#![allow(clippy::needless_range_loop)]
+
 use anyhow::{bail, Result};
 use envs::Env;
 use nn::{Critic, Mat, Policy};
@@ -356,7 +359,7 @@ pub fn certify(
     let (values, lie) = evaluate_cells(env.as_ref(), policy, candidate, &cfg.grid);
     // 3. Violation set Ω = {L V ≥ −a·V}.
     let violating: Vec<bool> = (0..n)
-        .map(|i| !(lie[i] < -cfg.rate_a * values[i]) || !values[i].is_finite())
+        .map(|i| lie[i] >= -cfg.rate_a * values[i] || !lie[i].is_finite() || !values[i].is_finite())
         .collect();
     let cells_violating = violating.iter().filter(|&&b| b).count() as u64;
 
@@ -527,7 +530,7 @@ pub fn certify(
             for _ in 0..=cfg.mc_horizon {
                 let v = candidate.values(env.as_ref(), &states);
                 for t in 0..trials {
-                    if !(v[t] <= l2) {
+                    if v[t] > l2 || v[t].is_nan() {
                         ok[t] = false;
                     }
                     if v[t] <= l1 {

@@ -205,7 +205,7 @@ pub async fn run(a: UpArgs) -> Result<()> {
             );
             bar.set_position(m.env_steps.min(max_steps));
             if no_progress || bar.is_hidden() {
-                if m.policy_version % 5 == 0 || stop {
+                if m.policy_version.is_multiple_of(5) || stop {
                     eprintln!(
                         "[{:6.1}s] {:>7} steps {msg}",
                         started.elapsed().as_secs_f64(),

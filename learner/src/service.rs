@@ -144,7 +144,7 @@ impl Learner {
             Err(Refused::Malformed(why)) => {
                 self.counters.dropped_malformed += 1;
                 self.warned += 1;
-                if self.warned <= 10 || self.warned % 1000 == 0 {
+                if self.warned <= 10 || self.warned.is_multiple_of(1000) {
                     tracing::warn!(
                         dropped = self.counters.dropped_malformed,
                         "dropped a transition message: {why}"
@@ -416,7 +416,7 @@ pub async fn run(
                 writeln!(metrics_log, "{}", serde_json::to_string(&m)?).ok();
                 proto::net::put_json(&session, &metrics_key, &m).await?;
                 tracing::debug!(version = l.version, ?m.mean_return, risk = stats.lyapunov_risk, "update");
-                if l.version % l.cfg.checkpoint_every.max(1) == 0 {
+                if l.version.is_multiple_of(l.cfg.checkpoint_every.max(1)) {
                     last_checkpoint = Some(save_and_publish(&l, &shared, &ckpt_pub).await?);
                 }
                 if let Some(hook) = after_update.as_mut() {
