@@ -70,6 +70,51 @@ fn decode_weights(bytes: &[u8], cfg: &ActorConfig, spec: &envs::EnvSpec) -> Resu
     Policy::from_weights(&w)
 }
 
+/// The newest weights any learner answers with, if one answers within `timeout`.
+async fn get_weights(
+    session: &Session,
+    key: &str,
+    timeout: Duration,
+    cfg: &ActorConfig,
+    spec: &envs::EnvSpec,
+) -> Result<Option<Policy>> {
+    let replies = session
+        .get(key)
+        .timeout(timeout)
+        .await
+        .map_err(proto::net::zerr)?;
+    let mut best: Option<Policy> = None;
+    while let Ok(reply) = replies.recv_async().await {
+        if let Ok(sample) = reply.result() {
+            match decode_weights(&sample.payload().to_bytes(), cfg, spec) {
+                Ok(p) if best.as_ref().is_none_or(|q| p.version > q.version) => best = Some(p),
+                Ok(_) => {}
+                Err(e) => tracing::warn!("ignoring weights reply: {e:#}"),
+            }
+        }
+    }
+    Ok(best)
+}
+
+/// Takes weights from the weights topic. The topic is authoritative: within one learner's
+/// life versions only rise, so a *lower* version means the learner restarted from an
+/// older checkpoint (`--resume`), and the worker follows it instead of waiting for a
+/// version it will never see again.
+fn adopt(policy: &mut Option<Policy>, last_sent: &mut Option<u64>, p: Policy, worker: &str) {
+    if let Some(q) = policy.as_ref() {
+        if p.version < q.version {
+            tracing::warn!(
+                worker,
+                "weights went back from v{} to v{}: the learner restarted; following it",
+                q.version,
+                p.version
+            );
+            *last_sent = None;
+        }
+    }
+    *policy = Some(p);
+}
+
 /// Runs a rollout worker until `stop` turns true (or `max_segments` are sent).
 pub async fn run(
     cfg: ActorConfig,
@@ -107,21 +152,7 @@ pub async fn run(
     let metrics_key = keys::metrics(&cfg.run, "actor", &cfg.worker);
 
     // Late joiners start at once from the learner's latest weights.
-    let mut policy: Option<Policy> = None;
-    let replies = session
-        .get(&wkey)
-        .timeout(Duration::from_secs(3))
-        .await
-        .map_err(proto::net::zerr)?;
-    while let Ok(reply) = replies.recv_async().await {
-        if let Ok(sample) = reply.result() {
-            match decode_weights(&sample.payload().to_bytes(), &cfg, &spec) {
-                Ok(p) if policy.as_ref().is_none_or(|q| p.version > q.version) => policy = Some(p),
-                Ok(_) => {}
-                Err(e) => tracing::warn!("ignoring weights reply: {e:#}"),
-            }
-        }
-    }
+    let mut policy = get_weights(&session, &wkey, Duration::from_secs(3), &cfg, &spec).await?;
     if policy.is_none() {
         tracing::info!(worker = %cfg.worker, "no learner answered yet; waiting for weights on {wkey}");
     }
@@ -163,20 +194,24 @@ pub async fn run(
             if let Some(s) = got {
                 let s = s.map_err(|e| anyhow::anyhow!("weights subscriber closed: {e}"))?;
                 match decode_weights(&s.payload().to_bytes(), &cfg, &spec) {
-                    Ok(p) => {
-                        if policy.as_ref().is_none_or(|q| p.version >= q.version) {
-                            policy = Some(p);
-                        }
-                    }
+                    Ok(p) => adopt(&mut policy, &mut last_sent_version, p, &cfg.worker),
                     Err(e) => tracing::warn!("ignoring weights: {e:#}"),
                 }
                 continue;
             }
-        } else if let Ok(Some(s)) = weights_sub.try_recv() {
-            if let Ok(p) = decode_weights(&s.payload().to_bytes(), &cfg, &spec) {
-                if policy.as_ref().is_none_or(|q| p.version >= q.version) {
-                    policy = Some(p);
+            // Nothing new in time. A publication may have been missed (a learner that
+            // restarted while our link was down publishes its first weights once), so ask.
+            let timeout = Duration::from_millis(cfg.max_wait_ms.clamp(100, 1000));
+            if let Some(p) = get_weights(&session, &wkey, timeout, &cfg, &spec).await? {
+                if policy.as_ref().is_none_or(|q| q.version != p.version) {
+                    adopt(&mut policy, &mut last_sent_version, p, &cfg.worker);
+                    continue;
                 }
+            }
+        } else if let Ok(Some(s)) = weights_sub.try_recv() {
+            match decode_weights(&s.payload().to_bytes(), &cfg, &spec) {
+                Ok(p) => adopt(&mut policy, &mut last_sent_version, p, &cfg.worker),
+                Err(e) => tracing::warn!("ignoring weights: {e:#}"),
             }
         }
         let p = policy.clone().expect("weights present");

@@ -75,6 +75,40 @@ pub struct CertifyConfig {
     pub seed: u64,
 }
 
+impl CertifyConfig {
+    /// Rejects settings that cannot certify `spec`'s domain, naming the value.
+    pub fn validate(&self, spec: &envs::EnvSpec) -> Result<()> {
+        let d = spec.state_dim;
+        if self.grid.len() != d || self.grid.iter().any(|&n| n < 3) {
+            bail!(
+                "grid {:?} must give at least 3 cells for each of the {d} state axes of {} (e.g. {})",
+                self.grid,
+                spec.id,
+                vec!["301"; d].join("x")
+            );
+        }
+        if !(self.rate_a.is_finite() && self.rate_a > 0.0) {
+            bail!("rate a = {} must be positive", self.rate_a);
+        }
+        if !(self.epsilon_fraction.is_finite()
+            && self.epsilon_fraction > 0.0
+            && self.epsilon_fraction < 1.0)
+        {
+            bail!(
+                "epsilon fraction {} must be in (0, 1)",
+                self.epsilon_fraction
+            );
+        }
+        if !(0.0..=1.0).contains(&self.mc_required) {
+            bail!(
+                "required Monte-Carlo success {} must be in [0, 1]",
+                self.mc_required
+            );
+        }
+        Ok(())
+    }
+}
+
 impl Default for CertifyConfig {
     fn default() -> Self {
         Self {
@@ -339,15 +373,7 @@ pub fn certify(
     let started = Instant::now();
     let sp = env.spec().clone();
     let d = sp.state_dim;
-    if cfg.grid.len() != d || cfg.grid.iter().any(|&n| n < 3) {
-        bail!(
-            "grid {:?} must give at least 3 cells for each of the {d} state axes",
-            cfg.grid
-        );
-    }
-    if !(cfg.rate_a.is_finite() && cfg.rate_a > 0.0) {
-        bail!("rate a = {} must be positive", cfg.rate_a);
-    }
+    cfg.validate(&sp)?;
     let grid = Grid::new(&sp.domain, &cfg.grid);
     let n = grid.total;
     let dt = sp.dt;

@@ -109,13 +109,13 @@ pub struct AlgoArgs {
     #[arg(long)]
     pub algo_config: Option<PathBuf>,
     /// Weight β of the Lyapunov term in the advantage (0 = plain PPO).
-    #[arg(long, value_parser = unit_f32)]
+    #[arg(long, value_parser = unit_f32, allow_negative_numbers = true)]
     pub beta: Option<f32>,
     /// Learning rate of policy and value nets.
-    #[arg(long, value_parser = positive_f32)]
+    #[arg(long, value_parser = positive_f32, allow_negative_numbers = true)]
     pub lr: Option<f32>,
     /// Discount γ.
-    #[arg(long, value_parser = unit_f32)]
+    #[arg(long, value_parser = unit_f32, allow_negative_numbers = true)]
     pub gamma: Option<f32>,
     /// PPO epochs per update.
     #[arg(long, value_parser = positive_usize)]
@@ -124,19 +124,19 @@ pub struct AlgoArgs {
     #[arg(long, value_parser = positive_usize)]
     pub minibatch: Option<usize>,
     /// Entropy bonus coefficient.
-    #[arg(long, value_parser = nonneg_f32)]
+    #[arg(long, value_parser = nonneg_f32, allow_negative_numbers = true)]
     pub ent_coef: Option<f32>,
     /// Critic passes per update.
     #[arg(long, value_parser = positive_usize)]
     pub critic_epochs: Option<usize>,
     /// Margin rate a in the Lyapunov risk (0 = the paper's plain risk).
-    #[arg(long, value_parser = nonneg_f32)]
+    #[arg(long, value_parser = nonneg_f32, allow_negative_numbers = true)]
     pub risk_rate: Option<f32>,
     /// Weight of the positive-definiteness term in the Lyapunov risk (0 = off).
-    #[arg(long, value_parser = nonneg_f32)]
+    #[arg(long, value_parser = nonneg_f32, allow_negative_numbers = true)]
     pub risk_pd_weight: Option<f32>,
     /// Lagrangian step size for β (0 = fixed β).
-    #[arg(long, value_parser = nonneg_f32)]
+    #[arg(long, value_parser = nonneg_f32, allow_negative_numbers = true)]
     pub beta_lr: Option<f32>,
 }
 

@@ -115,10 +115,10 @@ pub struct CertArgs {
     #[arg(long, value_parser = grid)]
     grid: Option<std::vec::Vec<usize>>,
     /// Exponential rate a > 0.
-    #[arg(long, value_parser = positive_f32)]
+    #[arg(long, value_parser = positive_f32, allow_negative_numbers = true)]
     rate: Option<f32>,
     /// Largest violation-component volume, as a fraction of the domain.
-    #[arg(long, value_parser = positive_f32)]
+    #[arg(long, value_parser = positive_f32, allow_negative_numbers = true)]
     epsilon_fraction: Option<f32>,
     /// Monte-Carlo trajectories per certificate.
     #[arg(long, value_parser = positive_usize)]

@@ -124,12 +124,16 @@ pub async fn run(a: UpArgs) -> Result<()> {
     if endpoints.listen.is_empty() {
         endpoints.listen = vec!["tcp/127.0.0.1:7447".into()];
     }
+    let env = envs::make(&a.env)?;
+    let solved_return = env.spec().solved_return;
+    a.cert
+        .config()
+        .validate(env.spec())
+        .context("certifier settings")?;
     let session = endpoints.open().await?;
     let batch_size = a
         .batch_size
         .unwrap_or(a.actors * a.envs_per_actor * a.n_steps);
-    let env = envs::make(&a.env)?;
-    let solved_return = env.spec().solved_return;
     eprintln!(
         "polyc up: run {run} ({algo_name}, env {}, seed {}), {} actors × {} envs, listening on {}",
         a.env,

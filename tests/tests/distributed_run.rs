@@ -102,9 +102,11 @@ async fn learner_certifier_and_two_actors() {
         versions.push(m.policy_version);
         last = m;
     }
+    // One metrics message per update, each one version up, from the very first update.
+    assert_eq!(versions[0], 1, "first metrics: {versions:?}");
     assert!(
-        versions.windows(2).all(|w| w[1] > w[0]),
-        "policy versions must rise with every update: {versions:?}"
+        versions.windows(2).all(|w| w[1] == w[0] + 1),
+        "policy versions must rise by one with every update: {versions:?}"
     );
     assert_eq!(last.workers_seen, ["w0", "w1"], "{last:?}");
     assert_eq!(last.dropped_malformed, 0, "{last:?}");
