@@ -73,13 +73,13 @@ struct Shared {
 /// Why an incoming batch was not used.
 enum Refused {
     Malformed(String),
-    Stale,
+    /// Too old; carries its length, since its steps were still simulated.
+    Stale(usize),
 }
 
 struct Learner {
     cfg: LearnerConfig,
-    /// Always `Some`; an `Option` only so an update can hand back its result.
-    agent: Option<Polyc>,
+    agent: Polyc,
     version: u64,
     counters: Counters,
     pending: Vec<TransitionBatch>,
@@ -114,7 +114,7 @@ impl Learner {
             )));
         }
         if self.version - b.policy_version > self.cfg.max_policy_lag {
-            return Err(Refused::Stale);
+            return Err(Refused::Stale(b.len()));
         }
         Ok(b)
     }
@@ -134,11 +134,9 @@ impl Learner {
                 self.pending_len += b.len();
                 self.pending.push(b);
             }
-            Err(Refused::Stale) => {
+            Err(Refused::Stale(len)) => {
                 // Stale data was still simulated: count its steps, do not train on it.
-                if let Ok(h) = proto::decode::<TransitionBatch>(bytes) {
-                    self.counters.env_steps += h.len() as u64;
-                }
+                self.counters.env_steps += len as u64;
                 self.counters.dropped_stale += 1;
             }
             Err(Refused::Malformed(why)) => {
@@ -164,7 +162,7 @@ impl Learner {
     }
 
     fn weights(&self) -> PolicyWeights {
-        let a = self.agent.as_ref().expect("agent present between updates");
+        let a = &self.agent;
         PolicyWeights {
             run: self.cfg.run.clone(),
             env: self.cfg.env.clone(),
@@ -177,7 +175,7 @@ impl Learner {
     }
 
     fn checkpoint_bytes(&self) -> Vec<u8> {
-        let a = self.agent.as_ref().expect("agent present between updates");
+        let a = &self.agent;
         let c = checkpoint::to_checkpoint(
             a,
             &self.cfg.run,
@@ -287,7 +285,7 @@ pub async fn run(
     let mut l = Learner {
         obs_dim: spec.obs_dim,
         act_dim: spec.act_dim,
-        agent: Some(agent),
+        agent,
         version,
         counters,
         pending: Vec::new(),
@@ -368,7 +366,7 @@ pub async fn run(
                 batches.sort_by(|a, b| (&a.worker, a.seq).cmp(&(&b.worker, b.seq)));
                 l.pending_len = 0;
                 // The update works on a copy; `l.agent` keeps serving weights meanwhile.
-                let mut agent = l.agent.clone().expect("agent present");
+                let mut agent = l.agent.clone();
                 agent.anneal(l.counters.env_steps);
                 updating = Some(tokio::task::spawn_blocking(move || {
                     let t = Instant::now();
@@ -402,7 +400,7 @@ pub async fn run(
             done = async { updating.as_mut().expect("guarded").await }, if updating.is_some() => {
                 updating = None;
                 let (agent, result, update_s) = done.context("update task panicked")?;
-                l.agent = Some(agent);
+                l.agent = agent;
                 let stats = result?;
                 l.version += 1;
                 l.counters.updates += 1;

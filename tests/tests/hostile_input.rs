@@ -250,6 +250,51 @@ async fn hostile_transitions_are_dropped_and_counted() {
         .unwrap();
     assert_eq!(w.iter().map(|w| w.version).collect::<Vec<_>>(), [1]);
     learner.check_alive().unwrap();
+
+    // Stale data: with the default --max-policy-lag 1, a batch collected with version 0
+    // is dropped once the learner is at version 2, counted, and never trained on.
+    let stamped = |version: u64, seed: u64| {
+        let mut b = pendulum_batch("good", 2, 1024, seed);
+        b.policy_version = version;
+        proto::encode(&b)
+    };
+    publisher.put(stamped(1, 43)).await.unwrap();
+    wait_json::<LearnerMetrics>(
+        &metrics,
+        Duration::from_secs(45),
+        &mut [&mut learner],
+        "version 2",
+        |_, m| m.policy_version >= 2,
+    )
+    .await
+    .unwrap();
+    publisher.put(stamped(0, 44)).await.unwrap();
+    publisher.put(stamped(2, 45)).await.unwrap();
+    let (_, m) = wait_json::<LearnerMetrics>(
+        &metrics,
+        Duration::from_secs(45),
+        &mut [&mut learner],
+        "version 3",
+        |_, m| m.policy_version >= 3,
+    )
+    .await
+    .unwrap();
+    assert_eq!(m.policy_version, 3, "{m:?}");
+    assert_eq!(
+        m.dropped_stale, 1,
+        "the version-0 batch must be dropped as stale: {m:?}"
+    );
+    assert_eq!(
+        m.transitions_trained,
+        3 * 2048,
+        "the stale batch was trained on: {m:?}"
+    );
+    assert_eq!(
+        m.env_steps,
+        4 * 2048,
+        "stale steps were still simulated and count: {m:?}"
+    );
+
     let stderr = learner.stderr();
     assert!(
         stderr.contains("dropped a transition message"),
