@@ -638,6 +638,12 @@ pub fn certify(
     let roa = empirical_roa(env.as_ref(), policy, cfg, &mut rng);
 
     let validated = best.is_some() && reasons.is_empty();
+    // Nothing is certified by a certificate that does not validate: c1 and c2 then name
+    // the levels that were examined, but the certified set is empty.
+    if !validated {
+        certified.iter_mut().for_each(|c| *c = false);
+    }
+    let cells_certified = if validated { cells_certified } else { 0 };
     let cert = Certificate {
         schema_version: CERTIFICATE_SCHEMA_VERSION,
         run: run.to_string(),
