@@ -43,18 +43,7 @@ fn bench(c: &mut Criterion) {
             bench.iter_batched(
                 || agent.clone(),
                 |mut a| {
-                    let seg = Segment {
-                        n_envs: b.n_envs as usize,
-                        n_steps: b.n_steps as usize,
-                        obs: &b.obs,
-                        next_obs: &b.next_obs,
-                        actions: &b.actions,
-                        log_probs: &b.log_probs,
-                        rewards: &b.rewards,
-                        terminated: &b.terminated,
-                        truncated: &b.truncated,
-                        next_obs_mean: &b.next_obs_mean,
-                    };
+                    let seg = Segment::of(&b);
                     a.update(&[seg]).unwrap()
                 },
                 criterion::BatchSize::LargeInput,

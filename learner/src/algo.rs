@@ -160,6 +160,24 @@ pub struct Segment<'a> {
     pub next_obs_mean: &'a [f32],
 }
 
+impl<'a> Segment<'a> {
+    /// A view of a worker's batch (already validated by the decoder).
+    pub fn of(b: &'a proto::TransitionBatch) -> Self {
+        Self {
+            n_envs: b.n_envs as usize,
+            n_steps: b.n_steps as usize,
+            obs: &b.obs,
+            next_obs: &b.next_obs,
+            actions: &b.actions,
+            log_probs: &b.log_probs,
+            rewards: &b.rewards,
+            terminated: &b.terminated,
+            truncated: &b.truncated,
+            next_obs_mean: &b.next_obs_mean,
+        }
+    }
+}
+
 /// What one update reports.
 #[derive(Clone, Debug, Default, Serialize, Deserialize)]
 pub struct UpdateStats {

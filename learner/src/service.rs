@@ -370,21 +370,7 @@ pub async fn run(
                 agent.anneal(l.counters.env_steps);
                 updating = Some(tokio::task::spawn_blocking(move || {
                     let t = Instant::now();
-                    let segs: Vec<Segment> = batches
-                        .iter()
-                        .map(|b| Segment {
-                            n_envs: b.n_envs as usize,
-                            n_steps: b.n_steps as usize,
-                            obs: &b.obs,
-                            next_obs: &b.next_obs,
-                            actions: &b.actions,
-                            log_probs: &b.log_probs,
-                            rewards: &b.rewards,
-                            terminated: &b.terminated,
-                            truncated: &b.truncated,
-                            next_obs_mean: &b.next_obs_mean,
-                        })
-                        .collect();
+                    let segs: Vec<Segment> = batches.iter().map(Segment::of).collect();
                     let r = agent.update(&segs);
                     (agent, r, t.elapsed().as_secs_f64())
                 }));
