@@ -13,6 +13,7 @@
 //! way. What it deliberately is not (yet): a formal verifier — the grid check covers the
 //! cell centres, and the certificate lists the assumptions it rests on.
 
+pub mod candidates;
 pub mod grid;
 pub mod service;
 

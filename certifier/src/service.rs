@@ -36,10 +36,29 @@ pub fn certify_checkpoint_landscape(
     ckpt: &Checkpoint,
     cfg: &CertifyConfig,
 ) -> Result<(Certificate, Landscape)> {
+    certify_checkpoint_with(ckpt, cfg, "critic")
+}
+
+/// Certifies the checkpoint's controller with a named candidate: `critic` (the learned
+/// V_θ) or `lqr` (xᵀPx from LQR on the linearised system, the classical baseline).
+pub fn certify_checkpoint_with(
+    ckpt: &Checkpoint,
+    cfg: &CertifyConfig,
+    candidate: &str,
+) -> Result<(Certificate, Landscape)> {
     let env = envs::make(&ckpt.env)?;
     let policy = Policy::from_checkpoint(ckpt)?;
-    let critic = CriticCandidate(Critic::from_checkpoint(ckpt)?);
-    certify(&env, &policy, &critic, cfg, &ckpt.run, ckpt.version)
+    match candidate {
+        "critic" => {
+            let critic = CriticCandidate(Critic::from_checkpoint(ckpt)?);
+            certify(&env, &policy, &critic, cfg, &ckpt.run, ckpt.version)
+        }
+        "lqr" => {
+            let q = crate::candidates::lqr(env.as_ref())?;
+            certify(&env, &policy, &q, cfg, &ckpt.run, ckpt.version)
+        }
+        other => anyhow::bail!("unknown candidate {other:?}; known: critic, lqr"),
+    }
 }
 
 /// Runs until `stop` turns true. Only the newest checkpoint is kept while one is being

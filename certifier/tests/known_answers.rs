@@ -13,7 +13,7 @@ struct Linear {
 }
 
 impl Linear {
-    fn new(a: [[f64; 2]; 2]) -> Arc<dyn Env> {
+    fn env(a: [[f64; 2]; 2]) -> Arc<dyn Env> {
         Arc::new(Self {
             a,
             spec: EnvSpec {
@@ -85,7 +85,7 @@ fn zero_policy() -> Policy {
     Policy {
         version: 0,
         norm: RunningNorm::new(2, 10.0, false),
-        mean: Mlp::from_flat(&sizes, &vec![0.0; 2 * 4 + 4 + 4 + 1]).unwrap(),
+        mean: Mlp::from_flat(&sizes, &[0.0; 2 * 4 + 4 + 4 + 1]).unwrap(),
         dist: DiagGaussian::new(1, 0.0),
     }
 }
@@ -103,7 +103,7 @@ fn config(n: usize) -> CertifyConfig {
 
 #[test]
 fn stable_linear_system_certifies_the_analytic_level_set() {
-    let env = Linear::new([[-1.0, 0.0], [0.0, -1.0]]);
+    let env = Linear::env([[-1.0, 0.0], [0.0, -1.0]]);
     let n = 201;
     let (cert, _) = certify(
         &env,
@@ -131,7 +131,7 @@ fn stable_linear_system_certifies_the_analytic_level_set() {
 
 #[test]
 fn a_system_with_an_unstable_direction_does_not_validate() {
-    let env = Linear::new([[0.5, 0.0], [0.0, -1.0]]);
+    let env = Linear::env([[0.5, 0.0], [0.0, -1.0]]);
     let (cert, _) = certify(
         &env,
         &zero_policy(),
@@ -147,7 +147,7 @@ fn a_system_with_an_unstable_direction_does_not_validate() {
 
 #[test]
 fn a_planted_violation_blob_larger_than_epsilon_leaves_no_component_above_epsilon_in_the_band() {
-    let env = Linear::new([[-1.0, 0.0], [0.0, -1.0]]);
+    let env = Linear::env([[-1.0, 0.0], [0.0, -1.0]]);
     let cand = Quadratic {
         bump: Some(([0.6, 0.0], 0.15, 0.3)),
     };

@@ -180,6 +180,9 @@ struct CertifyArgs {
     /// Write the per-cell landscape (V, L V, flags) as CSV here.
     #[arg(long)]
     landscape_csv: Option<PathBuf>,
+    /// Lyapunov candidate: the learned critic, or LQR's xᵀPx on the linearised system.
+    #[arg(long, default_value = "critic", value_parser = ["critic", "lqr"])]
+    candidate: String,
     #[command(flatten)]
     cert: CertArgs,
 }
@@ -306,8 +309,9 @@ async fn dispatch(cmd: Cmd) -> Result<()> {
         Cmd::Certify(a) => {
             let ckpt = learner::checkpoint::load(&a.checkpoint)?;
             let cfg = a.cert.config();
+            let candidate = a.candidate.clone();
             let (cert, land) = tokio::task::spawn_blocking(move || {
-                certifier::service::certify_checkpoint_landscape(&ckpt, &cfg)
+                certifier::service::certify_checkpoint_with(&ckpt, &cfg, &candidate)
             })
             .await??;
             if a.ascii {
