@@ -152,11 +152,9 @@ pub async fn run(a: UpArgs) -> Result<()> {
         ProgressBar::new(a.max_env_steps)
     };
     bar.set_style(
-        ProgressStyle::with_template(
-            "{elapsed_precise} [{bar:30}] {pos}/{len} steps {per_sec} | {msg}",
-        )
-        .expect("valid template")
-        .progress_chars("=> "),
+        ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} steps | {msg}")
+            .expect("valid template")
+            .progress_chars("=> "),
     );
     let started = Instant::now();
     let eval_seed = 1_000_000 + a.seed;
@@ -201,7 +199,8 @@ pub async fn run(a: UpArgs) -> Result<()> {
                 })
                 .unwrap_or_else(|| "cert -".into());
             let msg = format!(
-                "v{} ret {} {eval_msg} | {cert}",
+                "{:.0} steps/s | v{} ret {} {eval_msg} | {cert}",
+                m.env_steps as f64 / started.elapsed().as_secs_f64().max(1e-9),
                 m.policy_version,
                 m.mean_return
                     .map(|r| format!("{r:.0}"))
