@@ -257,7 +257,7 @@ impl Polyc {
         }
     }
 
-    /// Sets both learning rates for linear annealing at `env_steps`.
+    /// Sets the learning rates of all three optimisers for linear annealing at `env_steps`.
     pub fn anneal(&mut self, env_steps: u64) {
         if self.cfg.anneal_steps == 0 {
             return;
