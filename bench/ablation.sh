@@ -1,0 +1,56 @@
+#!/usr/bin/env bash
+# Critic-learning ablation on Pendulum: each ingredient of polyc's default Lyapunov risk
+# switched off in turn, plus the paper's plain recipe and plain PPO, over seeds 0..4.
+# Prints a markdown table (medians over seeds) of certified / empirical region of
+# attraction, Monte-Carlo success, eval return, env steps and wall time.
+#
+#   bench/ablation.sh                 # seeds 0 1 2 3 4
+#   SEEDS="0 1" bench/ablation.sh
+set -euo pipefail
+here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
+root="$(cd "$here/.." && pwd)"
+SEEDS="${SEEDS:-0 1 2 3 4}"
+RUNS_DIR="${RUNS_DIR:-/tmp/ablation-runs}"
+polyc="$root/target/release/polyc"
+(cd "$root" && cargo build --release -p polyc >&2)
+tmp="$(mktemp -d)"
+echo '{"critic_mean_transitions": false}' > "$tmp/no-mean.json"
+
+configs=(
+  "defaults|"
+  "no risk margin a (risk_rate 0)|--risk-rate 0"
+  "no positive-definiteness term|--risk-pd-weight 0"
+  "critic on sampled transitions|--algo-config $tmp/no-mean.json"
+  "paper's plain recipe (β 0.5, plain risk, sampled transitions)|--risk-rate 0 --risk-pd-weight 0 --algo-config $tmp/no-mean.json"
+  "plain PPO (β 0), default critic|--beta 0"
+)
+rows=()
+for entry in "${configs[@]}"; do
+  name="${entry%%|*}"; flags="${entry#*|}"
+  for s in $SEEDS; do
+    run="abl-$(echo "$name" | tr -c 'a-zA-Z0-9' '-' | cut -c1-40)-s$s"
+    rm -rf "$RUNS_DIR/$run"
+    # shellcheck disable=SC2086
+    "$polyc" up --env pendulum --seed "$s" --no-progress --runs-dir "$RUNS_DIR" --run "$run" $flags >/dev/null 2>&1
+    rows+=("$name|$RUNS_DIR/$run/summary.json")
+  done
+done
+python3 - "$SEEDS" "${rows[@]}" <<'PY'
+import json, statistics, sys
+seeds = sys.argv[1].split()
+by = {}
+for arg in sys.argv[2:]:
+    name, path = arg.split("|", 1)
+    by.setdefault(name, []).append(json.load(open(path)))
+def med(xs):
+    xs = [x for x in xs if x is not None]
+    return statistics.median(xs) if xs else float("nan")
+print(f"Seeds {' '.join(seeds)}; medians over seeds. certified/empirical = certified volume fraction / empirical ROA fraction (0 when not validated).\n")
+print("| configuration | validated | certified / empirical (almost) | strict | Monte-Carlo success | eval return | solved | env steps | wall s |")
+print("|---|---|---|---|---|---|---|---|---|")
+for name, ss in by.items():
+    ratio = [ (s["certified_volume_fraction"] or 0) / s["empirical_roa_fraction"] if s.get("empirical_roa_fraction") else 0 for s in ss]
+    val = sum(1 for s in ss if s.get("verdict") == "validated")
+    mc = [s.get("mc_success_fraction") for s in ss if s.get("verdict") == "validated"]
+    print(f"| {name} | {val}/{len(ss)} | {med(ratio):.4f} | n/a | {med(mc) if mc else float('nan'):.3f} | {med([s['eval_mean_return'] for s in ss]):.1f} | {sum(s['solved'] for s in ss)}/{len(ss)} | {med([s['env_steps'] for s in ss]):.0f} | {med([s['wall_s'] for s in ss]):.1f} |")
+PY
