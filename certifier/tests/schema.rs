@@ -1,74 +1,15 @@
-//! The certifier's JSON validates against `docs/certificate.schema.json`, with a small
-//! validator for the subset of JSON Schema the file uses (type, enum, required,
-//! properties, additionalProperties: false, items).
+//! The certifier's JSON validates against `docs/certificate.schema.json`, with the small
+//! validator in `proto::schema` (the subset of JSON Schema the documented schemas use).
 
 use nn::{Critic, DiagGaussian, Mlp, Policy, RunningNorm};
 use polyc_certifier::grid::certify;
 use polyc_certifier::CriticCandidate;
+use proto::schema::validate;
 use rand::rngs::StdRng;
 use rand::SeedableRng;
 use serde_json::Value;
 
 const SCHEMA: &str = include_str!("../../docs/certificate.schema.json");
-
-fn type_ok(t: &str, v: &Value) -> bool {
-    match t {
-        "object" => v.is_object(),
-        "array" => v.is_array(),
-        "string" => v.is_string(),
-        "integer" => v.is_u64() || v.is_i64(),
-        "number" => v.is_number(),
-        "null" => v.is_null(),
-        "boolean" => v.is_boolean(),
-        other => panic!("schema uses unsupported type {other}"),
-    }
-}
-
-fn validate(schema: &Value, v: &Value, path: &str, errors: &mut Vec<String>) {
-    if let Some(t) = schema.get("type") {
-        let ok = match t {
-            Value::String(t) => type_ok(t, v),
-            Value::Array(ts) => ts.iter().any(|t| type_ok(t.as_str().unwrap(), v)),
-            _ => panic!("bad type in schema at {path}"),
-        };
-        if !ok {
-            errors.push(format!("{path}: {v} is not of type {t}"));
-            return;
-        }
-    }
-    if let Some(e) = schema.get("enum").and_then(Value::as_array) {
-        if !e.contains(v) {
-            errors.push(format!("{path}: {v} not in {e:?}"));
-        }
-    }
-    if let Some(obj) = v.as_object() {
-        let props = schema.get("properties").and_then(Value::as_object);
-        for r in schema
-            .get("required")
-            .and_then(Value::as_array)
-            .into_iter()
-            .flatten()
-        {
-            if !obj.contains_key(r.as_str().unwrap()) {
-                errors.push(format!("{path}: missing required {r}"));
-            }
-        }
-        for (k, val) in obj {
-            match props.and_then(|p| p.get(k)) {
-                Some(s) => validate(s, val, &format!("{path}.{k}"), errors),
-                None if schema.get("additionalProperties") == Some(&Value::Bool(false)) => {
-                    errors.push(format!("{path}: unexpected property {k}"))
-                }
-                None => {}
-            }
-        }
-    }
-    if let (Some(items), Some(arr)) = (schema.get("items"), v.as_array()) {
-        for (i, x) in arr.iter().enumerate() {
-            validate(items, x, &format!("{path}[{i}]"), errors);
-        }
-    }
-}
 
 fn certificate_json() -> Value {
     let mut rng = StdRng::seed_from_u64(3);
@@ -98,8 +39,7 @@ fn certificate_json() -> Value {
 fn certificates_validate_against_the_documented_schema() {
     let schema: Value = serde_json::from_str(SCHEMA).expect("the schema is valid JSON");
     let cert = certificate_json();
-    let mut errors = Vec::new();
-    validate(&schema, &cert, "$", &mut errors);
+    let errors = validate(&schema, &cert);
     assert!(errors.is_empty(), "{errors:#?}\n{cert:#}");
 }
 
@@ -111,7 +51,6 @@ fn the_validator_rejects_what_the_schema_forbids() {
     obj.remove("verdict");
     obj.insert("surprise".into(), Value::Bool(true));
     obj.insert("grid".into(), serde_json::json!(["301"]));
-    let mut errors = Vec::new();
-    validate(&schema, &cert, "$", &mut errors);
+    let errors = validate(&schema, &cert);
     assert_eq!(errors.len(), 3, "{errors:#?}");
 }
