@@ -257,15 +257,21 @@ pub fn reports(procs: &[&Proc]) -> String {
 
 /// Runs `polyc <args>` to completion (killed after `timeout`), in `dir`.
 pub fn run_polyc(dir: &Path, args: &[&str], timeout: Duration) -> Output {
-    let mut child = Command::new(polyc_bin())
-        .args(args)
-        .current_dir(dir)
-        .env("NO_COLOR", "1")
+    let mut cmd = Command::new(polyc_bin());
+    cmd.args(args).current_dir(dir).env("NO_COLOR", "1");
+    run_command(cmd, timeout)
+}
+
+/// Runs `cmd` to completion with stdin closed and stdout/stderr captured; kills it and
+/// panics after `timeout`.
+pub fn run_command(mut cmd: Command, timeout: Duration) -> Output {
+    let what = format!("{cmd:?}");
+    let mut child = cmd
         .stdin(Stdio::null())
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
-        .unwrap_or_else(|e| panic!("spawning polyc {args:?}: {e}"));
+        .unwrap_or_else(|e| panic!("spawning {what}: {e}"));
     // Drain the pipes on threads so a chatty child cannot block on a full pipe.
     let mut out = child.stdout.take().expect("piped");
     let mut err = child.stderr.take().expect("piped");
@@ -287,7 +293,7 @@ pub fn run_polyc(dir: &Path, args: &[&str], timeout: Duration) -> Output {
         if Instant::now() >= deadline {
             let _ = child.kill();
             let _ = child.wait();
-            panic!("polyc {args:?} did not finish within {timeout:?}");
+            panic!("{what} did not finish within {timeout:?}");
         }
         std::thread::sleep(Duration::from_millis(20));
     };

@@ -1,0 +1,115 @@
+#!/usr/bin/env python3
+"""A live table of polyc runs, from their Zenoh topics (see docs/topics.md).
+
+    python3 -m venv venv && venv/bin/pip install eclipse-zenoh==1.10.2
+    venv/bin/python examples/dashboard.py                              # `polyc up` on this machine
+    venv/bin/python examples/dashboard.py --connect tcp/ROUTER:7447 --run demo
+
+One row per learner update (policy version, env steps, mean return, actors seen) and one
+per certificate (checkpoint version, verdict, certified volume, empirical region of
+attraction). All payloads read here are JSON with encoding application/json.
+"""
+
+import argparse
+import json
+import queue
+import sys
+import time
+
+import zenoh
+
+COLUMNS = "{:<8}  {:<26}  {:<11}  {:>7}  {:>10}  {:>11}  {:>6}  {:<13}  {:>9}  {:>8}"
+HEADER = COLUMNS.format(
+    "time", "run", "event", "version", "env steps", "mean return", "actors",
+    "verdict", "certified", "emp. ROA",
+)
+
+
+def pct(x):
+    return "-" if x is None else f"{100 * x:.2f}%"
+
+
+def num(x, fmt="{:.1f}"):
+    return "-" if x is None else fmt.format(x)
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--connect", default="tcp/127.0.0.1:7447",
+                   help="Zenoh endpoint of polyc up or a router (default %(default)s)")
+    p.add_argument("--run", default="*", help="run id, or * for every run (default)")
+    p.add_argument("--until-certificate", action="store_true",
+                   help="exit 0 once a certificate has been shown")
+    p.add_argument("--timeout", type=float, metavar="S",
+                   help="give up after S seconds (exit 1 with a message)")
+    p.add_argument("--every", type=float, default=1.0, metavar="S",
+                   help="at most one learner row per run every S seconds (default 1)")
+    args = p.parse_args()
+
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"client"')
+    conf.insert_json5("connect/endpoints", json.dumps([args.connect]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    try:
+        session = zenoh.open(conf)
+    except zenoh.ZError as e:
+        sys.exit(f"dashboard: cannot connect to {args.connect}: {e}")
+
+    # Subscriber callbacks run on Zenoh's threads: hand samples to the main thread.
+    samples = queue.Queue()
+    prefix = f"polyc/{args.run}"
+    subs = [session.declare_subscriber(f"{prefix}/{topic}/**", samples.put)
+            for topic in ("metrics", "certificates")]
+    # A certificate published before we subscribed: the certifier answers `get` with its latest.
+    for reply in session.get(f"{prefix}/certificates/**"):
+        if reply.ok is not None:
+            samples.put(reply.ok)
+
+    actors = {}        # run -> set of worker ids
+    last_row = {}      # run -> time of its last learner row
+    deadline = None if args.timeout is None else time.monotonic() + args.timeout
+    print(f"dashboard: watching {prefix}/{{metrics,certificates}}/** via {args.connect}", flush=True)
+    print(HEADER, flush=True)
+    try:
+        while True:
+            wait = None if deadline is None else deadline - time.monotonic()
+            if wait is not None and wait <= 0:
+                what = "a certificate" if args.until_certificate else "the end of --timeout"
+                sys.exit(f"dashboard: timed out after {args.timeout:g} s waiting for {what}")
+            try:
+                sample = samples.get(timeout=wait)
+            except queue.Empty:
+                continue
+            key = str(sample.key_expr).split("/")   # polyc/<run>/<topic>/...
+            try:
+                msg = json.loads(sample.payload.to_bytes())
+            except ValueError:
+                print(f"dashboard: {'/'.join(key)} is not JSON, skipped", file=sys.stderr)
+                continue
+            run, topic, now = key[1], key[2], time.strftime("%H:%M:%S")
+            if topic == "metrics" and key[3] == "actor":
+                actors.setdefault(run, set()).add(msg["worker"])
+            elif topic == "metrics" and key[3] == "learner":
+                if time.monotonic() - last_row.get(run, -1e9) < args.every:
+                    continue
+                last_row[run] = time.monotonic()
+                print(COLUMNS.format(
+                    now, run, "learner", msg["policy_version"], msg["env_steps"],
+                    num(msg["mean_return"]), len(actors.get(run, ())), "", "", ""), flush=True)
+            elif topic == "certificates":
+                print(COLUMNS.format(
+                    now, run, "certificate", msg["checkpoint_version"], "", "", "",
+                    msg["verdict"], pct(msg["certified_volume_fraction"]),
+                    pct(msg["empirical_roa_fraction"])), flush=True)
+                if args.until_certificate:
+                    return
+    except KeyboardInterrupt:
+        pass
+    finally:
+        for s in subs:
+            s.undeclare()
+        session.close()
+
+
+if __name__ == "__main__":
+    main()
