@@ -3,6 +3,7 @@
 
 mod args;
 mod bench;
+mod router;
 mod up;
 
 use anyhow::{Context, Result};
@@ -38,6 +39,8 @@ enum Cmd {
     Certify(CertifyArgs),
     /// Benchmarks that need real processes (criterion covers the rest).
     Bench(bench::BenchArgs),
+    /// A Zenoh router with the REST plugin built in (for clusters and dashboards).
+    Router(router::RouterArgs),
 }
 
 #[derive(clap::Args)]
@@ -48,7 +51,8 @@ struct ActorArgs {
     /// Environment id.
     #[arg(long, default_value = "pendulum", value_parser = env_id)]
     env: String,
-    /// Worker id, unique in the run (default: actor-<pid>).
+    /// Worker id, unique in the run (default: <hostname>-<pid>, so containers, whose
+    /// pid is 1, still differ by hostname).
     #[arg(long, value_parser = run_id)]
     worker: Option<String>,
     /// Environments simulated by this worker.
@@ -57,9 +61,10 @@ struct ActorArgs {
     /// Steps per environment in one segment.
     #[arg(long, default_value_t = 1024, value_parser = positive_usize)]
     n_steps: usize,
-    /// Random seed.
-    #[arg(long, default_value_t = 0)]
-    seed: u64,
+    /// Random seed (default: derived from the worker id, so that workers started
+    /// alike, e.g. scaled containers, still collect different data).
+    #[arg(long)]
+    seed: Option<u64>,
     /// Wait at most this long (ms) for new weights before collecting with old ones.
     #[arg(long, default_value_t = 3000)]
     max_wait_ms: u64,
@@ -207,6 +212,34 @@ fn main() {
     }
 }
 
+/// `<hostname>-<pid>`, reduced to the characters a key chunk allows; `actor-<pid>`
+/// when the host has no usable name.
+fn default_worker_id() -> String {
+    let host = std::fs::read_to_string("/proc/sys/kernel/hostname")
+        .ok()
+        .or_else(|| std::env::var("HOSTNAME").ok())
+        .unwrap_or_default();
+    let host: String = host
+        .trim()
+        .chars()
+        .filter(|c| c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.'))
+        .take(64)
+        .collect();
+    let host = if host.is_empty() {
+        "actor".into()
+    } else {
+        host
+    };
+    format!("{host}-{}", std::process::id())
+}
+
+/// A seed that depends only on `name` (FNV-1a), stable across builds and platforms.
+fn seed_of(name: &str) -> u64 {
+    name.bytes().fold(0xcbf2_9ce4_8422_2325, |h, b| {
+        (h ^ b as u64).wrapping_mul(0x0100_0000_01b3)
+    })
+}
+
 /// A stop signal that turns true on Ctrl-C or SIGTERM.
 fn stop_on_signal() -> watch::Receiver<bool> {
     let (tx, rx) = watch::channel(false);
@@ -232,17 +265,17 @@ async fn dispatch(cmd: Cmd) -> Result<()> {
     match cmd {
         Cmd::Up(a) => up::run(a).await,
         Cmd::Bench(a) => bench::run(a).await,
+        Cmd::Router(a) => router::run(a, stop_on_signal()).await,
         Cmd::Actor(a) => {
             let session = a.net.endpoints().open().await?;
+            let worker = a.worker.unwrap_or_else(default_worker_id);
             let cfg = actor::ActorConfig {
                 run: a.run,
-                worker: a
-                    .worker
-                    .unwrap_or_else(|| format!("actor-{}", std::process::id())),
+                seed: a.seed.unwrap_or_else(|| seed_of(&worker)),
+                worker,
                 env: a.env,
                 n_envs: a.n_envs,
                 n_steps: a.n_steps,
-                seed: a.seed,
                 max_wait_ms: a.max_wait_ms,
                 max_segments: a.max_segments,
                 mean_transitions: !a.no_mean_transitions,

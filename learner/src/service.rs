@@ -261,7 +261,7 @@ pub async fn run(
             counters = serde_json::from_str(&c.counters_json).unwrap_or_default();
             tracing::info!("resumed from {} (version {version}, {} env steps)", path.display(), counters.env_steps);
         }
-        (true, None) => tracing::warn!("--resume: no checkpoint in {}, starting fresh", cfg.run_dir.display()),
+        (true, None) => tracing::info!("--resume: no checkpoint in {} yet, starting a new run", cfg.run_dir.display()),
         (false, Some((path, _))) => bail!(
             "run directory {} already holds checkpoint {}; pass --resume to continue it or choose another --run",
             cfg.run_dir.display(),
