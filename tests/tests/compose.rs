@@ -1,0 +1,195 @@
+//! The docker-compose cluster of `deploy/docker-compose.yml`, for real: the image built
+//! by `deploy/build-images.sh`, a router, a learner, a certifier and actors in
+//! containers on a private network. Through the router's REST plugin (plain HTTP from
+//! this test, as a dashboard would) a certificate arrives; scaling actors from 1 to 3
+//! brings the third actor's transitions into training; `down` keeps the runs volume
+//! and `up` again resumes the learner where it stopped; `down -v` cleans up (always,
+//! also when the test fails).
+//!
+//! Needs Docker and docker-compose: outside CI a machine without them skips with a
+//! message; under `CI=true` the test fails instead.
+
+use polyc_tests::compose::{build_image, docker_or_skip, in_ci, repo_root, Compose};
+use polyc_tests::http::{self, next_put, open_sse};
+use polyc_tests::*;
+use proto::status::{Certificate, LearnerMetrics};
+use std::collections::BTreeSet;
+use std::time::{Duration, Instant};
+
+/// Waits for learner metrics on `sse` satisfying `pred`.
+fn wait_learner(
+    sse: &http::Sse,
+    run: &str,
+    timeout: Duration,
+    what: &str,
+    mut pred: impl FnMut(&LearnerMetrics) -> bool,
+) -> LearnerMetrics {
+    let started = Instant::now();
+    let mut last = None;
+    loop {
+        let left = timeout.saturating_sub(started.elapsed());
+        let (key, value) = next_put(sse, left)
+            .unwrap_or_else(|e| panic!("waiting for {what}: {e:#}; last learner metrics {last:?}"));
+        assert!(
+            key.starts_with(&format!("polyc/{run}/metrics/learner/")),
+            "{key}"
+        );
+        let m: LearnerMetrics = serde_json::from_value(value.clone())
+            .unwrap_or_else(|e| panic!("learner metrics on {key} ({e}): {value}"));
+        if pred(&m) {
+            return m;
+        }
+        last = Some(m);
+    }
+}
+
+#[test]
+fn compose_cluster_trains_scales_and_resumes() {
+    if !docker_or_skip("compose_cluster_trains_scales_and_resumes") {
+        return;
+    }
+    build_image().unwrap();
+    let run = unique_run("compose");
+    let (zport, hport) = (free_port(), free_port());
+    let rest = format!("127.0.0.1:{hport}");
+    // Small updates, a coarse certifier grid and frequent checkpoints keep the test at
+    // a few minutes; the file's defaults are the full-size ones.
+    let cluster = Compose::new(
+        &run,
+        &repo_root().join("deploy/docker-compose.yml"),
+        &[
+            ("POLYC_RUN", run.clone()),
+            ("POLYC_ZENOH_PORT", zport.to_string()),
+            ("POLYC_REST_PORT", hport.to_string()),
+            ("POLYC_BATCH_SIZE", "1024".into()),
+            ("POLYC_N_STEPS", "256".into()),
+            ("POLYC_CHECKPOINT_EVERY", "2".into()),
+            ("POLYC_CERT_GRID", "51x51".into()),
+            ("POLYC_MC_TRIALS", "100".into()),
+        ],
+    );
+    let long = Duration::from_secs(180);
+    cluster
+        .run(&["up", "-d", "--scale", "actor=1"], long)
+        .unwrap();
+
+    // A certificate, through the router's REST plugin.
+    let path = format!("/polyc/{run}/certificates/**");
+    let sample = http::wait_first_sample(&rest, &path, long, || Ok(())).unwrap();
+    assert_eq!(sample["encoding"], "application/json", "{sample}");
+    let cert: Certificate = serde_json::from_value(sample["value"].clone())
+        .unwrap_or_else(|e| panic!("certificate JSON ({e}): {sample}"));
+    assert_eq!(cert.run, run);
+    assert_eq!(cert.grid, [51, 51]);
+    assert!(matches!(
+        cert.verdict.as_str(),
+        "validated" | "not_validated"
+    ));
+
+    // The Python dashboard (examples/dashboard.py, eclipse-zenoh) sees it too.
+    dashboard_sees_certificate(&run, zport);
+
+    // Scale 1 → 3: the learner's metrics name all three workers, i.e. it trained on
+    // the transitions of the two new ones. Worker ids are `<hostname>-1` and a
+    // container's hostname is its short id.
+    let sse = open_sse(&rest, &format!("/polyc/{run}/metrics/learner/**"), long).unwrap();
+    let first = wait_learner(&sse, &run, long, "learner metrics", |_| true);
+    assert_eq!(first.workers_seen.len(), 1, "{first:?}");
+    cluster
+        .run(&["up", "-d", "--no-recreate", "--scale", "actor=3"], long)
+        .unwrap();
+    let actors = cluster.containers("actor").unwrap();
+    assert_eq!(actors.len(), 3, "{actors:?}");
+    let expected: BTreeSet<String> = actors.iter().map(|id| format!("{}-1", &id[..12])).collect();
+    let scaled = wait_learner(&sse, &run, long, "all three actors seen", |m| {
+        m.workers_seen.len() >= 3
+    });
+    let seen: BTreeSet<String> = scaled.workers_seen.iter().cloned().collect();
+    assert_eq!(seen, expected, "{scaled:?}");
+    assert_eq!(scaled.dropped_malformed, 0, "{scaled:?}");
+    drop(sse);
+
+    // `down` keeps the volume; the learner's final checkpoint is on it.
+    let before = scaled.policy_version;
+    cluster.run(&["down", "-t", "30"], long).unwrap();
+    assert!(
+        cluster.volume_exists("runs").unwrap(),
+        "down removed the runs volume"
+    );
+
+    // `up` again: the learner resumes from that checkpoint — its versions continue
+    // above the last one seen before `down` instead of starting again at 1.
+    cluster
+        .run(&["up", "-d", "--scale", "actor=1"], long)
+        .unwrap();
+    let sse = open_sse(&rest, &format!("/polyc/{run}/metrics/learner/**"), long).unwrap();
+    let resumed = wait_learner(&sse, &run, long, "the resumed learner's metrics", |_| true);
+    assert!(
+        resumed.policy_version > before && resumed.env_steps > scaled.env_steps,
+        "after up again the learner is at version {} ({} env steps); before down it was at \
+         {before} ({} env steps)",
+        resumed.policy_version,
+        resumed.env_steps,
+        scaled.env_steps
+    );
+    let logs = cluster.logs(Some("learner"));
+    assert!(
+        logs.contains("resumed from /runs/"),
+        "the learner's logs do not say it resumed:\n{logs}"
+    );
+    drop(sse);
+
+    // `down -v` removes everything, volume included.
+    cluster.run(&["down", "-v", "-t", "30"], long).unwrap();
+    assert!(!cluster.volume_exists("runs").unwrap());
+}
+
+/// Runs `examples/dashboard.py --until-certificate` against the cluster's router and
+/// checks it printed the run's certificate.
+// HOOK (dashboard): examples/dashboard.py comes from the dashboard branch. Until it is
+// in this checkout, this says so and returns; once it is, the check runs (and needs
+// `import zenoh` in $POLYC_PYTHON or python3; under CI=true a missing package fails).
+fn dashboard_sees_certificate(run: &str, zport: u16) {
+    let script = repo_root().join("examples/dashboard.py");
+    if !script.is_file() {
+        eprintln!(
+            "NOTE: {} does not exist in this checkout; the compose test skips the Python \
+             dashboard check",
+            script.display()
+        );
+        return;
+    }
+    let python = std::env::var("POLYC_PYTHON").unwrap_or_else(|_| "python3".into());
+    let mut probe = std::process::Command::new(&python);
+    probe.args(["-c", "import zenoh"]);
+    let ok = polyc_tests::compose::run_timeout(probe, Duration::from_secs(60))
+        .is_ok_and(|o| o.status.success());
+    if !ok {
+        let msg = format!(
+            "{python} cannot `import zenoh` (pip install eclipse-zenoh==1.10.2 and set \
+             POLYC_PYTHON)"
+        );
+        assert!(!in_ci(), "CI=true: {msg}");
+        eprintln!("SKIPPED the Python dashboard check: {msg}");
+        return;
+    }
+    let mut cmd = std::process::Command::new(&python);
+    cmd.arg(&script)
+        .args(["--connect", &endpoint(zport), "--run", run])
+        .args(["--until-certificate", "--timeout", "120"])
+        .env("PYTHONUNBUFFERED", "1");
+    let out = polyc_tests::compose::run_timeout(cmd, Duration::from_secs(180)).unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "dashboard.py failed ({}):\n{stdout}\n{}",
+        out.status,
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        stdout
+            .lines()
+            .any(|l| l.contains(run) && l.contains("validated")),
+        "dashboard.py printed no certificate row for {run}:\n{stdout}"
+    );
+}

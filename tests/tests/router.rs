@@ -1,0 +1,198 @@
+//! `polyc router`: a learner, a certifier and an actor connect to it as Zenoh clients
+//! (no other links between them), and a plain HTTP client reads the run through the
+//! router's REST plugin the way a browser dashboard does: a `GET` of the certificates
+//! and a Server-Sent Event stream of the metrics.
+
+use polyc_tests::http::{self, Sse};
+use polyc_tests::*;
+use std::time::{Duration, Instant};
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn roles_through_the_router_and_its_rest_plugin() {
+    let dir = TestDir::new("router");
+    let run = unique_run("router");
+    let zport = free_port();
+    let hport = free_port();
+    let ep = endpoint(zport);
+    let rest = format!("127.0.0.1:{hport}");
+    let runs = dir.path().join("runs");
+    let runs = runs.to_str().unwrap();
+
+    let mut router = Proc::spawn(
+        "router",
+        dir.path(),
+        &["router", "--listen", &ep, "--rest-http-port", &rest],
+    );
+    wait_listening(zport, Duration::from_secs(20), &mut [&mut router])
+        .await
+        .unwrap();
+    wait_listening(hport, Duration::from_secs(20), &mut [&mut router])
+        .await
+        .unwrap();
+
+    // Subscribe before anything publishes, so the first update's metrics are seen.
+    let sse = Sse::open(&rest, &format!("/polyc/{run}/metrics/**")).unwrap();
+
+    let client = ["--mode", "client", "--connect", &ep];
+    let mut learner = Proc::spawn(
+        "learner",
+        dir.path(),
+        &[
+            &["learner", "--run", &run, "--runs-dir", runs][..],
+            &["--batch-size", "1024", "--checkpoint-every", "1"],
+            &client,
+        ]
+        .concat(),
+    );
+    let mut certifier = Proc::spawn(
+        "certifier",
+        dir.path(),
+        &[
+            &["certifier", "--run", &run, "--runs-dir", runs][..],
+            &["--grid", "51x51", "--mc-trials", "100"],
+            &client,
+        ]
+        .concat(),
+    );
+    let mut actor = Proc::spawn(
+        "actor",
+        dir.path(),
+        &[
+            &["actor", "--run", &run, "--worker", "w0", "--seed", "1"][..],
+            &["--n-envs", "2", "--n-steps", "256", "--max-wait-ms", "500"],
+            &client,
+        ]
+        .concat(),
+    );
+
+    // The metrics stream: `event: PUT` samples whose `value` is the metrics JSON itself
+    // (the plugin parses application/json payloads), keyed by the publisher's key.
+    let started = Instant::now();
+    let mut learner_versions = Vec::new();
+    let mut actor_seen = false;
+    while learner_versions.len() < 2 || !actor_seen {
+        for p in [&mut router, &mut learner, &mut certifier, &mut actor] {
+            p.check_alive().unwrap();
+        }
+        assert!(
+            started.elapsed() < Duration::from_secs(60),
+            "within 60 s the SSE stream brought learner versions {learner_versions:?}, \
+             actor metrics seen: {actor_seen}\n{}",
+            reports(&[&router, &learner, &actor])
+        );
+        let Some(ev) = sse.next(Duration::from_millis(500)).unwrap() else {
+            continue;
+        };
+        assert_eq!(ev.event, "PUT", "{ev:?}");
+        let sample: serde_json::Value = serde_json::from_str(&ev.data)
+            .unwrap_or_else(|e| panic!("SSE data is not JSON ({e}): {}", ev.data));
+        assert_eq!(sample["encoding"], "application/json", "{sample}");
+        let key = sample["key"].as_str().expect("sample.key");
+        let value = &sample["value"];
+        if key.starts_with(&format!("polyc/{run}/metrics/learner/")) {
+            let m: proto::status::LearnerMetrics = serde_json::from_value(value.clone())
+                .unwrap_or_else(|e| panic!("learner metrics value ({e}): {sample}"));
+            assert_eq!(m.run, run);
+            learner_versions.push(m.policy_version);
+            if m.policy_version >= 1 {
+                assert_eq!(m.workers_seen, ["w0"], "{m:?}");
+            }
+        } else if key == format!("polyc/{run}/metrics/actor/w0") {
+            let m: proto::status::ActorMetrics = serde_json::from_value(value.clone())
+                .unwrap_or_else(|e| panic!("actor metrics value ({e}): {sample}"));
+            assert_eq!(m.worker, "w0");
+            actor_seen = true;
+        } else {
+            panic!("unexpected key {key} on the metrics stream: {sample}");
+        }
+    }
+    assert!(
+        learner_versions.windows(2).all(|w| w[1] > w[0]),
+        "learner versions on the stream do not rise: {learner_versions:?}"
+    );
+
+    // The certificates: a GET is a Zenoh `get` on the key expression, answered by the
+    // certifier with its latest certificate, returned as a JSON array of samples.
+    let path = format!("/polyc/{run}/certificates/**");
+    let started = Instant::now();
+    let cert = loop {
+        for p in [&mut router, &mut learner, &mut certifier, &mut actor] {
+            p.check_alive().unwrap();
+        }
+        let body = http::get_json(&rest, &path, Duration::from_secs(15)).unwrap();
+        let samples = body
+            .as_array()
+            .unwrap_or_else(|| panic!("GET {path} is not a JSON array: {body}"));
+        if let Some(s) = samples.first() {
+            break s.clone();
+        }
+        assert!(
+            started.elapsed() < Duration::from_secs(60),
+            "no certificate through GET {path} within 60 s\n{}",
+            reports(&[&learner, &certifier])
+        );
+        tokio::time::sleep(Duration::from_millis(500)).await;
+    };
+    assert_eq!(cert["encoding"], "application/json", "{cert}");
+    let c: proto::status::Certificate = serde_json::from_value(cert["value"].clone())
+        .unwrap_or_else(|e| panic!("the certificate value does not parse ({e}): {cert}"));
+    assert_eq!(c.run, run);
+    assert_eq!(
+        cert["key"],
+        format!("polyc/{run}/certificates/{}", c.checkpoint_version),
+        "{cert}"
+    );
+    assert!(matches!(c.verdict.as_str(), "validated" | "not_validated"));
+    assert_eq!(c.grid, [51, 51]);
+
+    // The roles are clients: the router is their only link, so they never listened.
+    let local = http::get_json(&rest, "/@/local/router", Duration::from_secs(5)).unwrap();
+    let sessions = local[0]["value"]["sessions"]
+        .as_array()
+        .unwrap_or_else(|| panic!("admin space without sessions: {local}"));
+    let clients = sessions.iter().filter(|s| s["whatami"] == "client").count();
+    assert!(clients >= 3, "router sessions: {local}");
+
+    // SIGTERM stops the router cleanly.
+    drop(sse);
+    router.terminate();
+    let status = router.wait_exit(Duration::from_secs(15)).await;
+    assert!(
+        status.is_some_and(|s| s.success()),
+        "router did not stop cleanly on SIGTERM: {status:?}\n{}",
+        router.report()
+    );
+}
+
+#[test]
+fn bad_router_flags_are_named() {
+    let dir = TestDir::new("router-flags");
+    for (args, needle) in [
+        (&["router", "--rest-http-port", "eighty"][..], "eighty"),
+        (&["router", "--rest-http-port", "0"][..], "\"0\""),
+        (&["router", "--listen", "tcp/0.0.0.0"][..], "tcp/0.0.0.0"),
+    ] {
+        let out = run_polyc(dir.path(), args, Duration::from_secs(20));
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "polyc {args:?}:\n{stderr}");
+        assert!(stderr.contains(needle), "polyc {args:?}:\n{stderr}");
+    }
+    // A taken HTTP port is an error naming it, not a router without REST.
+    let taken = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let addr = taken.local_addr().unwrap().to_string();
+    let zport = free_port();
+    let out = run_polyc(
+        dir.path(),
+        &[
+            "router",
+            "--listen",
+            &endpoint(zport),
+            "--rest-http-port",
+            &addr,
+        ],
+        Duration::from_secs(20),
+    );
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{stderr}");
+    assert!(stderr.contains(&addr), "{stderr}");
+}
