@@ -9,6 +9,7 @@
 //! `-p polyc-tests` alone, add `-p polyc` (or `cargo build --release -p polyc` first).
 //! [`polyc_bin`] refuses a missing or out-of-date binary rather than testing old code.
 
+pub mod cdp;
 pub mod compose;
 pub mod http;
 

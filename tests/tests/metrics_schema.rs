@@ -99,5 +99,7 @@ async fn learner_and_actor_metrics_validate_against_the_documented_schema() {
             !validate_def(&schema, other, &v).is_empty(),
             "{key} also passes as {other}"
         );
+        checked += 1;
     }
+    eprintln!("{checked} metrics messages validated");
 }
