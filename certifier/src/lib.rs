@@ -15,6 +15,7 @@
 
 pub mod candidates;
 pub mod grid;
+pub mod plot;
 pub mod service;
 
 pub use grid::{certify, Candidate, CertifyConfig, CriticCandidate, Landscape};

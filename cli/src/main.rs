@@ -3,6 +3,7 @@
 
 mod args;
 mod bench;
+mod plot;
 mod up;
 
 use anyhow::{Context, Result};
@@ -36,6 +37,8 @@ enum Cmd {
     Eval(EvalArgs),
     /// Certify one checkpoint and print the certificate JSON.
     Certify(CertifyArgs),
+    /// Certify a checkpoint and draw it: landscape and phase plane, PNG and SVG.
+    Plot(plot::PlotArgs),
     /// Benchmarks that need real processes (criterion covers the rest).
     Bench(bench::BenchArgs),
 }
@@ -183,6 +186,11 @@ struct CertifyArgs {
     /// Lyapunov candidate: the learned critic, or LQR's xᵀPx on the linearised system.
     #[arg(long, default_value = "critic", value_parser = ["critic", "lqr"])]
     candidate: String,
+    /// Also write the pictures (landscape.png/.svg, phase.png/.svg) into this directory.
+    #[arg(long)]
+    pictures: Option<PathBuf>,
+    #[command(flatten)]
+    picture_opts: plot::PictureArgs,
     #[command(flatten)]
     cert: CertArgs,
 }
@@ -232,6 +240,7 @@ async fn dispatch(cmd: Cmd) -> Result<()> {
     match cmd {
         Cmd::Up(a) => up::run(a).await,
         Cmd::Bench(a) => bench::run(a).await,
+        Cmd::Plot(a) => plot::run(a).await,
         Cmd::Actor(a) => {
             let session = a.net.endpoints().open().await?;
             let cfg = actor::ActorConfig {
@@ -310,10 +319,27 @@ async fn dispatch(cmd: Cmd) -> Result<()> {
             let ckpt = learner::checkpoint::load(&a.checkpoint)?;
             let cfg = a.cert.config();
             let candidate = a.candidate.clone();
-            let (cert, land) = tokio::task::spawn_blocking(move || {
-                certifier::service::certify_checkpoint_with(&ckpt, &cfg, &candidate)
-            })
-            .await??;
+            let (cert, land) = match &a.pictures {
+                Some(dir) => {
+                    let opts = a.picture_opts.options();
+                    opts.validate(envs::make(&ckpt.env)?.spec())
+                        .context("picture settings")?;
+                    let (cert, land, pics) = tokio::task::spawn_blocking(move || {
+                        certifier::plot::checkpoint_pictures(&ckpt, &cfg, &candidate, &opts)
+                    })
+                    .await??;
+                    for p in pics.write_to(dir)? {
+                        eprintln!("wrote {}", p.display());
+                    }
+                    (cert, land)
+                }
+                None => {
+                    tokio::task::spawn_blocking(move || {
+                        certifier::service::certify_checkpoint_with(&ckpt, &cfg, &candidate)
+                    })
+                    .await??
+                }
+            };
             if a.ascii {
                 eprint!("{}", land.ascii(100, 40));
             }
