@@ -386,8 +386,14 @@ pub fn contour(
     for i in 0..nx - 1 {
         for j in 0..ny - 1 {
             // Corners a=(i,j), b=(i+1,j), c=(i+1,j+1), d=(i,j+1).
-            let (a, b, c, d) = (below(i, j), below(i + 1, j), below(i + 1, j + 1), below(i, j + 1));
-            let (bottom, right, top, left) = (h_id(i, j), v_id(i + 1, j), h_id(i, j + 1), v_id(i, j));
+            let (a, b, c, d) = (
+                below(i, j),
+                below(i + 1, j),
+                below(i + 1, j + 1),
+                below(i, j + 1),
+            );
+            let (bottom, right, top, left) =
+                (h_id(i, j), v_id(i + 1, j), h_id(i, j + 1), v_id(i, j));
             let mut crossing = Vec::with_capacity(4);
             if a != b {
                 crossing.push(bottom);
@@ -534,7 +540,8 @@ pub fn trajectories(env: &dyn Env, policy: &Policy, opts: &PlotOptions) -> Resul
             scratch.copy_from_slice(&states[t * d..(t + 1) * d]);
             env.canonicalize(&mut scratch);
             let near = (0..d).all(|q| {
-                (scratch[q] - sp.equilibrium[q]).abs() <= opts.converge_tolerance_fraction * width(q)
+                (scratch[q] - sp.equilibrium[q]).abs()
+                    <= opts.converge_tolerance_fraction * width(q)
             });
             near_streak[t] = if near { near_streak[t] + 1 } else { 0 };
             let p = (scratch[a], scratch[b]);
@@ -547,9 +554,9 @@ pub fn trajectories(env: &dyn Env, policy: &Policy, opts: &PlotOptions) -> Resul
                 continue;
             }
             let last = tr.pieces.last_mut().expect("one piece at least");
-            let jump = last
-                .last()
-                .is_some_and(|q| (q.0 - p.0).abs() > width(a) / 2.0 || (q.1 - p.1).abs() > width(b) / 2.0);
+            let jump = last.last().is_some_and(|q| {
+                (q.0 - p.0).abs() > width(a) / 2.0 || (q.1 - p.1).abs() > width(b) / 2.0
+            });
             if jump {
                 tr.pieces.push(vec![p]);
             } else {
@@ -577,7 +584,8 @@ fn png<F: Figure>(fig: &F, w: u32, h: u32) -> Result<Vec<u8>> {
     ensure_font();
     let mut buf = vec![255u8; w as usize * h as usize * 3];
     {
-        let root = typeset::Typeset::new(BitMapBackend::with_buffer(&mut buf, (w, h))).into_drawing_area();
+        let root =
+            typeset::Typeset::new(BitMapBackend::with_buffer(&mut buf, (w, h))).into_drawing_area();
         fig.draw(&root)?;
         root.present().map_err(perr)?;
     }
@@ -619,7 +627,11 @@ fn split<DB: DrawingBackend>(
     for (k, line) in lines.iter().enumerate() {
         let size = if k == 0 { 20 } else { 15 };
         title
-            .draw(&Text::new(line.clone(), (16, 10 + 26 * k as i32), font(size)))
+            .draw(&Text::new(
+                line.clone(),
+                (16, 10 + 26 * k as i32),
+                font(size),
+            ))
             .map_err(perr)?;
     }
     let (plot, legend) = rest.split_horizontally(w.saturating_sub(LEGEND_W));
@@ -635,7 +647,10 @@ enum Swatch {
     None,
 }
 
-fn legend<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, rows: &[(Swatch, String)]) -> Result<()> {
+fn legend<DB: DrawingBackend>(
+    area: &DrawingArea<DB, Shift>,
+    rows: &[(Swatch, String)],
+) -> Result<()> {
     let mut y = 24;
     for (sw, text) in rows {
         let (x, c) = (8, y + 8);
@@ -644,8 +659,11 @@ fn legend<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, rows: &[(Swatch, St
                 area.draw(&Rectangle::new([(x, y), (x + 22, y + 16)], fill.filled()))
                     .map_err(perr)?;
                 if let Some(b) = border {
-                    area.draw(&Rectangle::new([(x, y), (x + 22, y + 16)], b.stroke_width(2)))
-                        .map_err(perr)?;
+                    area.draw(&Rectangle::new(
+                        [(x, y), (x + 22, y + 16)],
+                        b.stroke_width(2),
+                    ))
+                    .map_err(perr)?;
                 }
             }
             Swatch::Line(col, w, dashed) => {
@@ -658,8 +676,11 @@ fn legend<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, rows: &[(Swatch, St
                     ))
                     .map_err(perr)?;
                 } else {
-                    area.draw(&PathElement::new(vec![(x, c), (x + 22, c)], col.stroke_width(*w)))
-                        .map_err(perr)?;
+                    area.draw(&PathElement::new(
+                        vec![(x, c), (x + 22, c)],
+                        col.stroke_width(*w),
+                    ))
+                    .map_err(perr)?;
                 }
             }
             Swatch::Cross => {
@@ -672,14 +693,23 @@ fn legend<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, rows: &[(Swatch, St
                 } else {
                     col.stroke_width(1)
                 };
-                area.draw(&Circle::new((x + 11, c), 4, style)).map_err(perr)?;
+                area.draw(&Circle::new((x + 11, c), 4, style))
+                    .map_err(perr)?;
             }
             Swatch::None => {}
         }
-        let tx = if matches!(sw, Swatch::None) { x } else { x + 32 };
+        let tx = if matches!(sw, Swatch::None) {
+            x
+        } else {
+            x + 32
+        };
         for (k, line) in text.lines().enumerate() {
-            area.draw(&Text::new(line.to_string(), (tx, y + 1 + 18 * k as i32), font(14)))
-                .map_err(perr)?;
+            area.draw(&Text::new(
+                line.to_string(),
+                (tx, y + 1 + 18 * k as i32),
+                font(14),
+            ))
+            .map_err(perr)?;
         }
         y += 18 * text.lines().count().max(1) as i32 + 10;
     }
@@ -697,7 +727,12 @@ struct Frame<'a> {
 }
 
 impl<'a> Frame<'a> {
-    fn new(land: &Landscape, spec: &'a EnvSpec, caption: &'a Caption, opts: &PlotOptions) -> Result<Self> {
+    fn new(
+        land: &Landscape,
+        spec: &'a EnvSpec,
+        caption: &'a Caption,
+        opts: &PlotOptions,
+    ) -> Result<Self> {
         opts.validate(spec)?;
         if land.grid.len() != spec.state_dim {
             bail!(
@@ -731,7 +766,16 @@ impl<'a> Frame<'a> {
     fn chart<'b, DB: DrawingBackend>(
         &self,
         area: &'b DrawingArea<DB, Shift>,
-    ) -> Result<ChartContext<'b, DB, Cartesian2d<plotters::coord::types::RangedCoordf64, plotters::coord::types::RangedCoordf64>>> {
+    ) -> Result<
+        ChartContext<
+            'b,
+            DB,
+            Cartesian2d<
+                plotters::coord::types::RangedCoordf64,
+                plotters::coord::types::RangedCoordf64,
+            >,
+        >,
+    > {
         let [(x0, x1), (y0, y1)] = self.slice.range;
         let mut chart = ChartBuilder::on(area)
             .margin(14)
@@ -757,13 +801,23 @@ impl<'a> Frame<'a> {
     /// The certified set's outline, the target set's, and the equilibrium.
     fn draw_sets<DB: DrawingBackend>(
         &self,
-        chart: &mut ChartContext<'_, DB, Cartesian2d<plotters::coord::types::RangedCoordf64, plotters::coord::types::RangedCoordf64>>,
+        chart: &mut ChartContext<
+            '_,
+            DB,
+            Cartesian2d<
+                plotters::coord::types::RangedCoordf64,
+                plotters::coord::types::RangedCoordf64,
+            >,
+        >,
     ) -> Result<()> {
         if self.any_certified() {
             let cert = &self.slice.certified;
             for line in self.slice.outline(|k| cert[k]) {
                 chart
-                    .draw_series(std::iter::once(PathElement::new(line, CERT_LINE.stroke_width(3))))
+                    .draw_series(std::iter::once(PathElement::new(
+                        line,
+                        CERT_LINE.stroke_width(3),
+                    )))
                     .map_err(perr)?;
             }
             for line in self.slice.outline(self.target_mask()) {
@@ -790,7 +844,11 @@ impl<'a> Frame<'a> {
             }
         }
         chart
-            .draw_series(std::iter::once(Cross::new(self.equilibrium, 7, BLACK.stroke_width(3))))
+            .draw_series(std::iter::once(Cross::new(
+                self.equilibrium,
+                7,
+                BLACK.stroke_width(3),
+            )))
             .map_err(perr)?;
         Ok(())
     }
@@ -803,7 +861,13 @@ impl<'a> Frame<'a> {
                 Swatch::Fill(CERT_FILL, Some(CERT_LINE)),
                 format!("certified set {{V ≤ c2}}\nc2 = {}", fmt(self.c2)),
             ));
-            if self.slice.certified.iter().enumerate().any(|(k, _)| self.target_mask()(k)) {
+            if self
+                .slice
+                .certified
+                .iter()
+                .enumerate()
+                .any(|(k, _)| self.target_mask()(k))
+            {
                 rows.push((
                     Swatch::Line(CERT_LINE, 2, true),
                     format!("target set {{V ≤ c1}}\nc1 = {}", fmt(self.c1)),
@@ -846,7 +910,10 @@ impl Figure for LandscapeFigure<'_> {
         let violating = s.values.len() - holds;
         if holds > 0 {
             chart
-                .draw_series(std::iter::once(Rectangle::new([(x0, y0), (x1, y1)], HOLDS.filled())))
+                .draw_series(std::iter::once(Rectangle::new(
+                    [(x0, y0), (x1, y1)],
+                    HOLDS.filled(),
+                )))
                 .map_err(perr)?;
         }
         // The certified set under the violations, so violations inside it stay red.
@@ -867,7 +934,10 @@ impl Figure for LandscapeFigure<'_> {
         for &level in &self.levels {
             for line in s.contour(&s.values, level) {
                 chart
-                    .draw_series(std::iter::once(PathElement::new(line, LEVEL_LINE.stroke_width(1))))
+                    .draw_series(std::iter::once(PathElement::new(
+                        line,
+                        LEVEL_LINE.stroke_width(1),
+                    )))
                     .map_err(perr)?;
             }
         }
@@ -879,20 +949,32 @@ impl Figure for LandscapeFigure<'_> {
         if holds > 0 {
             rows.push((
                 Swatch::Fill(HOLDS, None),
-                format!("L V < −a·V holds (a = {})\n{holds} cells, {:.1}%", f.caption.rate_a, pct(holds)),
+                format!(
+                    "L V < −a·V holds (a = {})\n{holds} cells, {:.1}%",
+                    f.caption.rate_a,
+                    pct(holds)
+                ),
             ));
         }
         if violating > 0 {
             rows.push((
                 Swatch::Fill(VIOLATES, None),
-                format!("L V ≥ −a·V: violation\n{violating} cells, {:.2}%", pct(violating)),
+                format!(
+                    "L V ≥ −a·V: violation\n{violating} cells, {:.2}%",
+                    pct(violating)
+                ),
             ));
         }
         if !self.levels.is_empty() {
             let shown: Vec<String> = self
                 .levels
                 .chunks(3)
-                .map(|c| c.iter().map(|l| format!("{l:.3}")).collect::<Vec<_>>().join(", "))
+                .map(|c| {
+                    c.iter()
+                        .map(|l| format!("{l:.3}"))
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                })
                 .collect();
             rows.push((
                 Swatch::Line(LEVEL_LINE, 1, false),
@@ -900,10 +982,7 @@ impl Figure for LandscapeFigure<'_> {
             ));
         }
         rows.extend(f.set_legend());
-        rows.push((
-            Swatch::None,
-            format!("grid {} × {} cells", s.n[0], s.n[1]),
-        ));
+        rows.push((Swatch::None, format!("grid {} × {} cells", s.n[0], s.n[1])));
         legend(&legend_area, &rows)
     }
 }
@@ -931,18 +1010,33 @@ impl Figure for PhaseFigure<'_> {
         // Diverging trajectories on top: they are the ones to see.
         for converged in [true, false] {
             let col = if converged { CONVERGED } else { DIVERGED };
-            for tr in self.trajectories.iter().filter(|t| t.converged == converged) {
+            for tr in self
+                .trajectories
+                .iter()
+                .filter(|t| t.converged == converged)
+            {
                 for piece in &tr.pieces {
                     chart
-                        .draw_series(std::iter::once(PathElement::new(piece.clone(), col.stroke_width(1))))
+                        .draw_series(std::iter::once(PathElement::new(
+                            piece.clone(),
+                            col.stroke_width(1),
+                        )))
                         .map_err(perr)?;
                 }
                 chart
-                    .draw_series(std::iter::once(Circle::new(tr.start, 3, col.stroke_width(1))))
+                    .draw_series(std::iter::once(Circle::new(
+                        tr.start,
+                        3,
+                        col.stroke_width(1),
+                    )))
                     .map_err(perr)?;
-                chart
-                    .draw_series(std::iter::once(Circle::new(tr.end, 3, col.filled())))
-                    .map_err(perr)?;
+                // A trajectory that left the domain has no end inside the picture.
+                let [(x0, x1), (y0, y1)] = s.range;
+                if (x0..=x1).contains(&tr.end.0) && (y0..=y1).contains(&tr.end.1) {
+                    chart
+                        .draw_series(std::iter::once(Circle::new(tr.end, 3, col.filled())))
+                        .map_err(perr)?;
+                }
             }
         }
         f.draw_sets(&mut chart)?;
@@ -961,14 +1055,15 @@ impl Figure for PhaseFigure<'_> {
             (Swatch::Dot(CONVERGED, false), "start".into()),
             (
                 Swatch::Dot(CONVERGED, true),
-                format!("after {} steps ({:.1} s)", self.horizon, self.horizon as f64 * self.dt),
+                format!(
+                    "after {} steps ({:.1} s)",
+                    self.horizon,
+                    self.horizon as f64 * self.dt
+                ),
             ),
         ];
         rows.extend(f.set_legend());
-        rows.push((
-            Swatch::None,
-            "policy mean, actions clipped".to_string(),
-        ));
+        rows.push((Swatch::None, "policy mean, actions clipped".to_string()));
         legend(&legend_area, &rows)
     }
 }
@@ -985,13 +1080,31 @@ fn landscape_figure<'a>(
 }
 
 /// The landscape picture (Fig. 1) as PNG bytes.
-pub fn landscape_png(land: &Landscape, spec: &EnvSpec, caption: &Caption, opts: &PlotOptions) -> Result<Vec<u8>> {
-    png(&landscape_figure(land, spec, caption, opts)?, opts.width, opts.height)
+pub fn landscape_png(
+    land: &Landscape,
+    spec: &EnvSpec,
+    caption: &Caption,
+    opts: &PlotOptions,
+) -> Result<Vec<u8>> {
+    png(
+        &landscape_figure(land, spec, caption, opts)?,
+        opts.width,
+        opts.height,
+    )
 }
 
 /// The landscape picture (Fig. 1) as an SVG document.
-pub fn landscape_svg(land: &Landscape, spec: &EnvSpec, caption: &Caption, opts: &PlotOptions) -> Result<String> {
-    svg(&landscape_figure(land, spec, caption, opts)?, opts.width, opts.height)
+pub fn landscape_svg(
+    land: &Landscape,
+    spec: &EnvSpec,
+    caption: &Caption,
+    opts: &PlotOptions,
+) -> Result<String> {
+    svg(
+        &landscape_figure(land, spec, caption, opts)?,
+        opts.width,
+        opts.height,
+    )
 }
 
 fn phase_figure<'a>(
@@ -1017,7 +1130,11 @@ pub fn phase_png(
     caption: &Caption,
     opts: &PlotOptions,
 ) -> Result<Vec<u8>> {
-    png(&phase_figure(land, spec, trajectories, caption, opts)?, opts.width, opts.height)
+    png(
+        &phase_figure(land, spec, trajectories, caption, opts)?,
+        opts.width,
+        opts.height,
+    )
 }
 
 /// The phase-plane picture (Fig. 2) as an SVG document.
@@ -1028,7 +1145,23 @@ pub fn phase_svg(
     caption: &Caption,
     opts: &PlotOptions,
 ) -> Result<String> {
-    svg(&phase_figure(land, spec, trajectories, caption, opts)?, opts.width, opts.height)
+    svg(
+        &phase_figure(land, spec, trajectories, caption, opts)?,
+        opts.width,
+        opts.height,
+    )
+}
+
+/// The landscape picture of a certificate as (PNG, SVG), with default options: what the
+/// certifier service writes and publishes after each certificate.
+pub fn landscape_pictures(land: &Landscape, cert: &Certificate) -> Result<(Vec<u8>, String)> {
+    let env = envs::make(&cert.env)?;
+    let (opts, caption) = (PlotOptions::default(), Caption::of(cert));
+    let fig = landscape_figure(land, env.spec(), &caption, &opts)?;
+    Ok((
+        png(&fig, opts.width, opts.height)?,
+        svg(&fig, opts.width, opts.height)?,
+    ))
 }
 
 /// Both pictures of one certificate, in both formats.
@@ -1103,15 +1236,19 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     let tmp = dir.join(format!(
         ".{}.tmp-{}",
-        path.file_name().and_then(|s| s.to_str()).unwrap_or("picture"),
+        path.file_name()
+            .and_then(|s| s.to_str())
+            .unwrap_or("picture"),
         std::process::id()
     ));
     {
-        let mut f = std::fs::File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
+        let mut f =
+            std::fs::File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
         f.write_all(bytes)
             .with_context(|| format!("writing {}", tmp.display()))?;
     }
-    std::fs::rename(&tmp, path).with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))
+    std::fs::rename(&tmp, path)
+        .with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))
 }
 
 #[cfg(test)]
@@ -1134,7 +1271,9 @@ mod tests {
     #[test]
     fn contour_of_a_cone_is_one_closed_circle() {
         let n = 41;
-        let xs: Vec<f64> = (0..n).map(|i| -1.0 + 2.0 * i as f64 / (n - 1) as f64).collect();
+        let xs: Vec<f64> = (0..n)
+            .map(|i| -1.0 + 2.0 * i as f64 / (n - 1) as f64)
+            .collect();
         let field: Vec<f64> = (0..n * n)
             .map(|k| (xs[k / n].powi(2) + xs[k % n].powi(2)).sqrt())
             .collect();
@@ -1204,7 +1343,11 @@ mod typeset {
                     let b = outline.px_bounds();
                     outline.draw(|x, y, c| {
                         if c > 0.0 {
-                            cov.push((b.min.x as i32 + x as i32, b.min.y as i32 + y as i32, c.min(1.0)));
+                            cov.push((
+                                b.min.x as i32 + x as i32,
+                                b.min.y as i32 + y as i32,
+                                c.min(1.0),
+                            ));
                         }
                     });
                 }

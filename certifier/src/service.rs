@@ -109,6 +109,28 @@ pub async fn run(
         });
     }
 
+    // The latest landscape picture, answered on `get` so a dashboard has one at once.
+    let latest_picture: Arc<Mutex<Option<ZBytes>>> = Arc::new(Mutex::new(None));
+    {
+        let q = session
+            .declare_queryable(keys::pictures_landscape(&cfg.run))
+            .await
+            .map_err(proto::net::zerr)?;
+        let latest = latest_picture.clone();
+        let key = keys::pictures_landscape(&cfg.run);
+        tokio::spawn(async move {
+            while let Ok(query) = q.recv_async().await {
+                let png = latest.lock().unwrap().clone();
+                if let Some(png) = png {
+                    let _ = query
+                        .reply(key.clone(), png)
+                        .encoding(Encoding::IMAGE_PNG)
+                        .await;
+                }
+            }
+        });
+    }
+
     // Start from the learner's latest checkpoint if one exists.
     let mut pending: Option<Checkpoint> = None;
     if let Ok(replies) = session.get(&ckey).timeout(Duration::from_secs(3)).await {
@@ -154,10 +176,19 @@ pub async fn run(
         }
         let c = cfg.certify.clone();
         let version = ckpt.version;
-        let cert = tokio::task::spawn_blocking(move || certify_checkpoint(&ckpt, &c))
-            .await
-            .context("certification task panicked")?;
-        let cert = match cert {
+        let cert = tokio::task::spawn_blocking(move || {
+            let (cert, land) = certify_checkpoint_landscape(&ckpt, &c)?;
+            // A picture that fails to render must not cost the certificate.
+            let pictures = crate::plot::landscape_pictures(&land, &cert)
+                .map_err(|e| {
+                    tracing::warn!("no landscape picture for version {}: {e:#}", ckpt.version)
+                })
+                .ok();
+            anyhow::Ok((cert, pictures))
+        })
+        .await
+        .context("certification task panicked")?;
+        let (cert, pictures) = match cert {
             Ok(c) => c,
             Err(e) => {
                 tracing::warn!("could not certify checkpoint {version}: {e:#}");
@@ -180,6 +211,9 @@ pub async fn run(
             certified = cert.certified_volume_fraction,
             "certificate published on {key}"
         );
+        if let Some((png, svg)) = pictures {
+            publish_landscape(&session, &cfg, version, png, svg, &latest_picture).await?;
+        }
         certified += 1;
         if let Some(tx) = &live {
             let _ = tx.send(Some(cert));
@@ -189,4 +223,32 @@ pub async fn run(
         }
     }
     Ok(certified)
+}
+
+/// Writes `landscape-v<version>.png` and `.svg` into the run directory (temp-then-rename)
+/// and publishes the PNG on `pictures/landscape`.
+async fn publish_landscape(
+    session: &Session,
+    cfg: &CertifierConfig,
+    version: u64,
+    png: Vec<u8>,
+    svg: String,
+    latest: &Mutex<Option<ZBytes>>,
+) -> Result<()> {
+    for (ext, bytes) in [("png", png.as_slice()), ("svg", svg.as_bytes())] {
+        let path = cfg.run_dir.join(format!("landscape-v{version}.{ext}"));
+        if let Err(e) = crate::plot::write_atomic(&path, bytes) {
+            tracing::warn!("{e:#}");
+        }
+    }
+    let bytes = ZBytes::from(png);
+    *latest.lock().unwrap() = Some(bytes.clone());
+    let key = keys::pictures_landscape(&cfg.run);
+    session
+        .put(&key, bytes)
+        .encoding(Encoding::IMAGE_PNG)
+        .await
+        .map_err(proto::net::zerr)?;
+    tracing::debug!(version, "landscape picture published on {key}");
+    Ok(())
 }

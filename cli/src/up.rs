@@ -365,6 +365,26 @@ pub async fn run(a: UpArgs) -> Result<()> {
     };
     let json = serde_json::to_string_pretty(&summary)?;
     learner::checkpoint::write_atomic(&run_dir.join("summary.json"), json.as_bytes())?;
+    // The final checkpoint's pictures. Certifying again costs about a second and gives
+    // the same certificate (it is seeded), with the landscape the phase plane needs.
+    if let (Some(p), Some(_)) = (&learner_summary.last_checkpoint, &final_cert) {
+        let ckpt = learner::checkpoint::load(p)?;
+        let drawn = crate::plot::write_pictures(
+            ckpt,
+            a.cert.config(),
+            "critic".into(),
+            Default::default(),
+            &run_dir,
+        )
+        .await;
+        match drawn {
+            Ok((_, paths)) => {
+                let names: Vec<String> = paths.iter().map(|p| p.display().to_string()).collect();
+                eprintln!("pictures: {}", names.join(", "));
+            }
+            Err(e) => eprintln!("could not draw the final pictures: {e:#}"),
+        }
+    }
     println!(
         "{} {}: eval mean return {:.1} ± {:.1} over {} episodes after {} env steps in {:.1} s",
         if solved { "SOLVED" } else { "NOT SOLVED" },

@@ -7,6 +7,7 @@
 //! | `checkpoints` | [`crate::Checkpoint`], binary; also answered on `get` |
 //! | `certificates/<version>` | certificate JSON; a `get` returns the latest |
 //! | `metrics/<role>/<id>` | metrics JSON |
+//! | `pictures/landscape` | the latest certificate's landscape picture, PNG (`image/png`); a `get` returns it |
 //! | `alive/<role>/<id>` | liveliness token |
 
 /// Root of every polyc key.
@@ -45,6 +46,9 @@ pub fn certificate(run: &str, version: u64) -> String {
 }
 pub fn certificates_all(run: &str) -> String {
     format!("{ROOT}/{run}/certificates/**")
+}
+pub fn pictures_landscape(run: &str) -> String {
+    format!("{ROOT}/{run}/pictures/landscape")
 }
 pub fn metrics(run: &str, role: &str, id: &str) -> String {
     format!("{ROOT}/{run}/metrics/{role}/{id}")
