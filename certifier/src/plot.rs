@@ -17,6 +17,7 @@ use crate::grid::{closed_loop_step, Landscape};
 use anyhow::{anyhow, bail, Context, Result};
 use envs::{Env, EnvSpec};
 use nn::Policy;
+use plotters::coord::types::RangedCoordf64;
 use plotters::coord::Shift;
 use plotters::element::DashedPathElement;
 use plotters::prelude::*;
@@ -547,7 +548,7 @@ pub fn trajectories(env: &dyn Env, policy: &Policy, opts: &PlotOptions) -> Resul
             let p = (scratch[a], scratch[b]);
             let tr = &mut out[t];
             tr.end = p;
-            if !(p.0.is_finite() && p.1.is_finite()) || !inside(&scratch) {
+            if !(p.0.is_finite() && p.1.is_finite() && inside(&scratch)) {
                 if tr.pieces.last().is_some_and(|l| !l.is_empty()) {
                     tr.pieces.push(Vec::new());
                 }
@@ -716,6 +717,9 @@ fn legend<DB: DrawingBackend>(
     Ok(())
 }
 
+/// A chart over two state axes, in state coordinates.
+type Chart<'b, DB> = ChartContext<'b, DB, Cartesian2d<RangedCoordf64, RangedCoordf64>>;
+
 /// The drawn part shared by both pictures: certified set, target set, equilibrium.
 struct Frame<'a> {
     slice: Slice,
@@ -766,16 +770,7 @@ impl<'a> Frame<'a> {
     fn chart<'b, DB: DrawingBackend>(
         &self,
         area: &'b DrawingArea<DB, Shift>,
-    ) -> Result<
-        ChartContext<
-            'b,
-            DB,
-            Cartesian2d<
-                plotters::coord::types::RangedCoordf64,
-                plotters::coord::types::RangedCoordf64,
-            >,
-        >,
-    > {
+    ) -> Result<Chart<'b, DB>> {
         let [(x0, x1), (y0, y1)] = self.slice.range;
         let mut chart = ChartBuilder::on(area)
             .margin(14)
@@ -799,17 +794,7 @@ impl<'a> Frame<'a> {
     }
 
     /// The certified set's outline, the target set's, and the equilibrium.
-    fn draw_sets<DB: DrawingBackend>(
-        &self,
-        chart: &mut ChartContext<
-            '_,
-            DB,
-            Cartesian2d<
-                plotters::coord::types::RangedCoordf64,
-                plotters::coord::types::RangedCoordf64,
-            >,
-        >,
-    ) -> Result<()> {
+    fn draw_sets<DB: DrawingBackend>(&self, chart: &mut Chart<'_, DB>) -> Result<()> {
         if self.any_certified() {
             let cert = &self.slice.certified;
             for line in self.slice.outline(|k| cert[k]) {
@@ -1312,6 +1297,8 @@ mod typeset {
         BackendColor, BackendCoord, BackendStyle, BackendTextStyle, DrawingErrorKind,
     };
 
+    type Coverage = (i32, i32, f32);
+
     pub struct Typeset<B> {
         pub inner: B,
         font: FontRef<'static>,
@@ -1325,9 +1312,9 @@ mod typeset {
             }
         }
 
-        /// Glyph coverage in layout coordinates (origin top-left, baseline at the
-        /// ascent), and the layout's (width, height).
-        fn layout(&self, text: &str, size: f64) -> (Vec<(i32, i32, f32)>, (i32, i32)) {
+        /// Glyph coverage `(x, y, coverage)` in layout coordinates (origin top-left,
+        /// baseline at the ascent), and the layout's (width, height).
+        fn layout(&self, text: &str, size: f64) -> (Vec<Coverage>, (i32, i32)) {
             let font = self.font.as_scaled(PxScale::from(size as f32));
             let ascent = font.ascent();
             let mut pen = 0.0f32;
