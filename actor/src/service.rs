@@ -36,6 +36,13 @@ pub struct ActorConfig {
     /// Also send where the policy mean would have led from each state, for the
     /// Lyapunov critic (one extra simulated step per transition).
     pub mean_transitions: bool,
+    /// Fraction of episodes started uniformly over the environment's certification
+    /// domain instead of its reset distribution (0 = the task's own starts).
+    #[serde(default)]
+    pub uniform_start_fraction: f64,
+    /// Truncate uniform-start episodes after this many steps (0 = the env's limit).
+    #[serde(default)]
+    pub uniform_start_steps: u32,
 }
 
 /// What a worker did, when it stops.
@@ -158,7 +165,8 @@ pub async fn run(
     }
 
     let mut rollout = Some(Rollout::new(
-        VecEnv::new(env, cfg.n_envs, cfg.seed),
+        VecEnv::new(env, cfg.n_envs, cfg.seed)
+            .with_uniform_starts(cfg.uniform_start_fraction, cfg.uniform_start_steps),
         cfg.mean_transitions,
     ));
     let mut rng = Some(StdRng::seed_from_u64(cfg.seed ^ 0x9e37_79b9_7f4a_7c15));

@@ -8,7 +8,7 @@
 use anyhow::{bail, Result};
 use envs::Env;
 use nn::{Critic, Mat, Policy};
-use proto::status::{Certificate, Interval, CERTIFICATE_SCHEMA_VERSION};
+use proto::status::{Certificate, Interval, LipschitzReport, CERTIFICATE_SCHEMA_VERSION};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
@@ -22,6 +22,11 @@ pub trait Candidate: Sync {
     fn name(&self) -> &str;
     /// V at `n` states (`state_dim` numbers each, consecutive).
     fn values(&self, env: &dyn Env, states: &[f64]) -> Vec<f64>;
+    /// A proven upper bound on V's Lipschitz constant over the domain (Euclidean norm in
+    /// state coordinates), if the candidate has one.
+    fn lipschitz_bound(&self, _env: &dyn Env) -> Option<f64> {
+        None
+    }
 }
 
 /// The learned critic V_θ, evaluated on the observation of each state.
@@ -47,12 +52,69 @@ impl Candidate for CriticCandidate {
             .map(|v| v as f64)
             .collect()
     }
+    /// Product of the layers' spectral norms (tanh is 1-Lipschitz), times the largest
+    /// normaliser scale, times the observation map's Lipschitz constant.
+    fn lipschitz_bound(&self, env: &dyn Env) -> Option<f64> {
+        let norm = &self.0.norm;
+        let scale = if norm.enabled {
+            norm.var
+                .iter()
+                .map(|v| 1.0 / (v + 1e-8).sqrt())
+                .fold(0.0, f64::max)
+        } else {
+            1.0
+        };
+        Some(self.0.net.lipschitz_bound() as f64 * scale * env.spec().observation_lipschitz)
+    }
+}
+
+/// Which conditions a certificate checks.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Mode {
+    /// The paper's Almost Lyapunov conditions: violation components in B of volume ≤ ε
+    /// are tolerated; conditions are checked at cell centres.
+    #[default]
+    Almost,
+    /// No violation anywhere in B, with a Lipschitz margin so that the check at a cell
+    /// centre covers the whole cell.
+    Strict,
+}
+
+impl Mode {
+    pub fn name(self) -> &'static str {
+        match self {
+            Mode::Almost => "almost",
+            Mode::Strict => "strict",
+        }
+    }
+}
+
+impl std::str::FromStr for Mode {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "almost" => Ok(Mode::Almost),
+            "strict" => Ok(Mode::Strict),
+            other => Err(format!("unknown mode {other:?}; known: almost, strict")),
+        }
+    }
 }
 
 /// How to certify.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct CertifyConfig {
+    /// `almost` (the paper's conditions) or `strict`.
+    pub mode: Mode,
+    /// Strict mode: the slope of the decrease function F = L V + a·V (and of V) inside
+    /// a cell is assumed to be at most this factor times the largest slope measured
+    /// between the cell's centre and its neighbours' centres.
+    pub lipschitz_safety: f64,
+    /// Let the certified set touch the faces of D that the dynamics cannot cross
+    /// (`EnvSpec::invariant`); when false every non-periodic face is a boundary to keep
+    /// off, as for a domain the system could leave.
+    pub use_invariant_faces: bool,
     /// Cells per state axis.
     pub grid: Vec<usize>,
     /// Exponential rate a > 0: a cell violates when L V ≥ −a·V.
@@ -67,19 +129,51 @@ pub struct CertifyConfig {
     pub roa_samples: usize,
     /// Steps simulated from each of those starts.
     pub roa_horizon: usize,
-    /// A trajectory has converged when every coordinate is within this fraction of the
-    /// domain width of the equilibrium.
+    /// The equilibrium's neighbourhood N: every coordinate within this fraction of its
+    /// domain width of the equilibrium. A trajectory has converged when it stays in N;
+    /// the certificate's target set {V ≤ c1} must lie in N.
     pub roa_tolerance_fraction: f64,
     /// Minimum Monte-Carlo success fraction for a `validated` verdict.
     pub mc_required: f64,
+    /// `grid` or `sampling` (for domains a grid cannot cover).
+    pub method: Method,
+    /// Sampling method: uniform samples of the domain.
+    pub samples: usize,
+    /// Sampling method: 1 − confidence of the violating-measure bound.
+    pub sampling_beta: f64,
+    /// Sampling method: the outer layer of each non-periodic axis (fraction of its
+    /// width) that {V < c2} must keep off.
+    pub boundary_layer_fraction: f64,
     pub seed: u64,
+}
+
+/// How the domain is covered.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Method {
+    /// An ε-net of cells with connected components.
+    #[default]
+    Grid,
+    /// Uniform samples with a statistical bound.
+    Sampling,
+}
+
+impl std::str::FromStr for Method {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "grid" => Ok(Method::Grid),
+            "sampling" => Ok(Method::Sampling),
+            other => Err(format!("unknown method {other:?}; known: grid, sampling")),
+        }
+    }
 }
 
 impl CertifyConfig {
     /// Rejects settings that cannot certify `spec`'s domain, naming the value.
     pub fn validate(&self, spec: &envs::EnvSpec) -> Result<()> {
         let d = spec.state_dim;
-        if self.grid.len() != d || self.grid.iter().any(|&n| n < 3) {
+        if self.method == Method::Grid && self.grid.len() != d || self.grid.iter().any(|&n| n < 3) {
             bail!(
                 "grid {:?} must give at least 3 cells for each of the {d} state axes of {} (e.g. {})",
                 self.grid,
@@ -99,6 +193,12 @@ impl CertifyConfig {
                 self.epsilon_fraction
             );
         }
+        if !(self.lipschitz_safety.is_finite() && self.lipschitz_safety >= 1.0) {
+            bail!(
+                "Lipschitz safety factor {} must be at least 1",
+                self.lipschitz_safety
+            );
+        }
         if !(0.0..=1.0).contains(&self.mc_required) {
             bail!(
                 "required Monte-Carlo success {} must be in [0, 1]",
@@ -112,6 +212,9 @@ impl CertifyConfig {
 impl Default for CertifyConfig {
     fn default() -> Self {
         Self {
+            mode: Mode::Almost,
+            lipschitz_safety: 2.0,
+            use_invariant_faces: true,
             grid: vec![301, 301],
             rate_a: 0.1,
             epsilon_fraction: 1e-3,
@@ -119,8 +222,12 @@ impl Default for CertifyConfig {
             mc_horizon: 400,
             roa_samples: 2000,
             roa_horizon: 400,
-            roa_tolerance_fraction: 0.01,
+            roa_tolerance_fraction: 0.05,
             mc_required: 0.99,
+            method: Method::Grid,
+            samples: 200_000,
+            sampling_beta: 1e-3,
+            boundary_layer_fraction: 0.01,
             seed: 0,
         }
     }
@@ -140,16 +247,27 @@ pub struct Landscape {
     pub c2: Option<f64>,
 }
 
-/// A cell grid over a box, row-major with the last axis fastest.
+/// A cell grid over a box, row-major with the last axis fastest. Periodic axes wrap:
+/// their first and last cells are neighbours and they have no boundary.
 struct Grid {
     n: Vec<usize>,
     lo: Vec<f64>,
     h: Vec<f64>,
+    periodic: Vec<bool>,
     strides: Vec<usize>,
     total: usize,
 }
 
 impl Grid {
+    fn of(spec: &envs::EnvSpec, n: &[usize]) -> Self {
+        let mut g = Self::new(&spec.domain, n);
+        g.periodic = spec.periodic.clone();
+        g
+    }
+    /// Whether axis `k` has a boundary the certified set must keep off.
+    fn has_faces(spec: &envs::EnvSpec, cfg: &CertifyConfig, k: usize) -> bool {
+        !spec.periodic[k] && !(cfg.use_invariant_faces && spec.invariant[k])
+    }
     fn new(domain: &[(f64, f64)], n: &[usize]) -> Self {
         let d = n.len();
         let mut strides = vec![1; d];
@@ -164,6 +282,7 @@ impl Grid {
                 .zip(n)
                 .map(|(r, &k)| (r.1 - r.0) / k as f64)
                 .collect(),
+            periodic: vec![false; d],
             total: n.iter().product(),
             strides,
         }
@@ -185,7 +304,10 @@ impl Grid {
     fn cell_of(&self, x: &[f64]) -> Option<usize> {
         let mut idx = 0;
         for i in 0..self.n.len() {
-            let k = ((x[i] - self.lo[i]) / self.h[i]).floor();
+            let mut k = ((x[i] - self.lo[i]) / self.h[i]).floor();
+            if self.periodic[i] {
+                k = k.rem_euclid(self.n[i] as f64);
+            }
             if !(0.0..self.n[i] as f64).contains(&k) {
                 return None;
             }
@@ -196,15 +318,20 @@ impl Grid {
     fn cell_volume(&self) -> f64 {
         self.h.iter().product()
     }
-    fn on_boundary(&self, idx: usize, scratch: &mut [usize]) -> bool {
+    fn on_boundary(&self, idx: usize, scratch: &mut [usize], faces: &[bool]) -> bool {
         self.coords(idx, scratch);
         scratch
             .iter()
             .zip(&self.n)
-            .any(|(&k, &n)| k == 0 || k + 1 == n)
+            .zip(faces)
+            .any(|((&k, &n), &f)| f && (k == 0 || k + 1 == n))
     }
     /// Calls `f` for each of the up to 3^d − 1 neighbours of `idx`.
     fn for_neighbours(&self, idx: usize, scratch: &mut [usize], mut f: impl FnMut(usize)) {
+        self.for_neighbours_at(idx, scratch, |j, _| f(j));
+    }
+    /// As [`Grid::for_neighbours`], also passing the distance between the two centres.
+    fn for_neighbours_at(&self, idx: usize, scratch: &mut [usize], mut f: impl FnMut(usize, f64)) {
         let d = self.n.len();
         self.coords(idx, scratch);
         let combos = 3usize.pow(d as u32);
@@ -214,17 +341,49 @@ impl Grid {
             }
             let mut rem = c;
             let mut j = 0usize;
+            let mut dist2 = 0.0;
             for i in 0..d {
                 let off = (rem % 3) as isize - 1;
                 rem /= 3;
-                let k = scratch[i] as isize + off;
-                if k < 0 || k >= self.n[i] as isize {
+                dist2 += (off as f64 * self.h[i]).powi(2);
+                let mut k = scratch[i] as isize + off;
+                if self.periodic[i] {
+                    k = k.rem_euclid(self.n[i] as isize);
+                } else if k < 0 || k >= self.n[i] as isize {
                     continue 'outer;
                 }
                 j += k as usize * self.strides[i];
             }
-            f(j);
+            f(j, dist2.sqrt());
         }
+    }
+    /// Half the diagonal of a cell: every point of a cell is this close to its centre.
+    fn cell_radius(&self) -> f64 {
+        0.5 * self.h.iter().map(|h| h * h).sum::<f64>().sqrt()
+    }
+    /// For each cell, the largest slope |g(j) − g(i)| / dist(i, j) to a neighbour.
+    fn local_slopes(&self, g: &[f64]) -> Vec<f64> {
+        let threads = std::thread::available_parallelism()
+            .map(|t| t.get())
+            .unwrap_or(1);
+        let mut out = vec![0.0; self.total];
+        let per = self.total.div_ceil(threads).max(1);
+        std::thread::scope(|scope| {
+            for (t, chunk) in out.chunks_mut(per).enumerate() {
+                scope.spawn(move || {
+                    let mut scratch = vec![0usize; self.n.len()];
+                    for (k, o) in chunk.iter_mut().enumerate() {
+                        let i = t * per + k;
+                        let mut m: f64 = 0.0;
+                        self.for_neighbours_at(i, &mut scratch, |j, dist| {
+                            m = m.max((g[j] - g[i]).abs() / dist);
+                        });
+                        *o = if m.is_finite() { m } else { f64::INFINITY };
+                    }
+                });
+            }
+        });
+        out
     }
 }
 
@@ -321,7 +480,7 @@ pub fn evaluate_cells(
 ) -> (Vec<f64>, Vec<f64>) {
     let sp = env.spec();
     let d = sp.state_dim;
-    let grid = Grid::new(&sp.domain, grid);
+    let grid = Grid::of(sp, grid);
     let n = grid.total;
     let mut values = vec![0.0; n];
     let mut lie = vec![0.0; n];
@@ -370,23 +529,76 @@ pub fn certify(
     run: &str,
     version: u64,
 ) -> Result<(Certificate, Landscape)> {
+    if cfg.method == Method::Sampling {
+        let cert = crate::sampling::certify_sampled(env, policy, candidate, cfg, run, version)?;
+        // No cells, so no landscape: pictures need the grid method.
+        let landscape = Landscape {
+            grid: Vec::new(),
+            domain: env.spec().domain.clone(),
+            values: Vec::new(),
+            lie: Vec::new(),
+            violating: Vec::new(),
+            certified: Vec::new(),
+            c1: cert.c1,
+            c2: cert.c2,
+        };
+        return Ok((cert, landscape));
+    }
     let started = Instant::now();
     let sp = env.spec().clone();
     let d = sp.state_dim;
     cfg.validate(&sp)?;
-    let grid = Grid::new(&sp.domain, &cfg.grid);
+    let grid = Grid::of(&sp, &cfg.grid);
     let n = grid.total;
     let dt = sp.dt;
     let domain_volume: f64 = sp.domain.iter().map(|r| r.1 - r.0).product();
-    let epsilon = cfg.epsilon_fraction * domain_volume;
+    // Strict mode tolerates no violation component at all.
+    let epsilon = match cfg.mode {
+        Mode::Almost => cfg.epsilon_fraction * domain_volume,
+        Mode::Strict => 0.0,
+    };
     let cell_vol = grid.cell_volume();
 
     // 1–2. V and L V at every cell centre.
     let (values, lie) = evaluate_cells(env.as_ref(), policy, candidate, &cfg.grid);
     // 3. Violation set Ω = {L V ≥ −a·V}.
+    // In strict mode a cell satisfies the condition only if it holds with a margin that
+    // covers the whole cell: F(centre) + κ·s·r < 0, where F = L V + a·V, s is F's largest
+    // slope to a neighbouring centre, κ the safety factor and r the cell radius; and
+    // V > 0 in B likewise becomes V(centre) − κ·s_V·r > 0.
+    let decrease: Vec<f64> = (0..n).map(|i| lie[i] + cfg.rate_a * values[i]).collect();
+    let radius = grid.cell_radius();
+    let (margin, v_margin) = match cfg.mode {
+        Mode::Almost => (vec![0.0; n], vec![0.0; n]),
+        Mode::Strict => {
+            let k = cfg.lipschitz_safety * radius;
+            let m = grid
+                .local_slopes(&decrease)
+                .into_iter()
+                .map(|s| k * s)
+                .collect();
+            let vm = grid
+                .local_slopes(&values)
+                .into_iter()
+                .map(|s| k * s)
+                .collect();
+            (m, vm)
+        }
+    };
     let violating: Vec<bool> = (0..n)
-        .map(|i| lie[i] >= -cfg.rate_a * values[i] || !lie[i].is_finite() || !values[i].is_finite())
+        .map(|i| {
+            decrease[i] + margin[i] >= 0.0 || !decrease[i].is_finite() || !values[i].is_finite()
+        })
         .collect();
+    let lipschitz = lipschitz_report(
+        env.as_ref(),
+        policy,
+        candidate,
+        cfg,
+        &grid,
+        &decrease,
+        &mut StdRng::seed_from_u64(cfg.seed ^ 0x5eed),
+    );
     let cells_violating = violating.iter().filter(|&&b| b).count() as u64;
 
     // 4. Sublevel components containing the equilibrium: a priority flood gives, for
@@ -395,6 +607,7 @@ pub fn certify(
     let mut scratch = vec![0usize; d];
     let mut reasons = Vec::new();
     let eq_cell = grid.cell_of(&sp.equilibrium);
+    let faces: Vec<bool> = (0..d).map(|k| Grid::has_faces(&sp, cfg, k)).collect();
     let mut order: Vec<usize> = Vec::new();
     let mut join = vec![f64::INFINITY; n];
     let mut boundary_level = f64::INFINITY;
@@ -408,7 +621,7 @@ pub fn certify(
                 continue;
             }
             done[i] = true;
-            if grid.on_boundary(i, &mut scratch) {
+            if grid.on_boundary(i, &mut scratch, &faces) {
                 boundary_level = lv;
                 break;
             }
@@ -428,6 +641,25 @@ pub fn certify(
     }
     // Prefix lengths of `order` whose levels stay strictly below the boundary level.
     let interior_len = order.partition_point(|&i| join[i] < boundary_level);
+    // The target {V ≤ c1} must lie in the equilibrium's neighbourhood N (the box the
+    // empirical region of attraction counts as converged): otherwise "reaches {V ≤ c1}"
+    // says nothing about reaching the equilibrium, and a large c1 would make the band
+    // B thin and the check trivial. c1 must stay below the level at which the
+    // equilibrium's component first takes in a cell outside N.
+    let in_n: Vec<bool> = {
+        let mut x = vec![0.0; d];
+        (0..n)
+            .map(|i| {
+                grid.centre(i, &mut x);
+                in_target(&sp, cfg, &mut x)
+            })
+            .collect()
+    };
+    let target_level = order
+        .iter()
+        .find(|&&i| !in_n[i])
+        .map(|&i| join[i])
+        .unwrap_or(boundary_level);
 
     // For a candidate prefix (the component {V ≤ c2}), the smallest c1 such that V > 0
     // on B = {c1 ≤ V ≤ c2} and every violation component in B has volume ≤ ε.
@@ -448,7 +680,7 @@ pub fn certify(
         let mut viol: Vec<usize> = Vec::new();
         for &i in cells {
             in_p[i] = true;
-            if values[i] <= 0.0 {
+            if values[i] - v_margin[i] <= 0.0 {
                 c1 = c1.max(next_up(values[i]));
             }
             if violating[i] {
@@ -490,25 +722,66 @@ pub fn certify(
     // satisfy the grid conditions.
     let mut feasible: Vec<(usize, f64, f64)> = Vec::new();
     if interior_len > 0 {
-        let steps = 256.min(interior_len);
-        let mut cands: Vec<usize> = (1..=steps).map(|k| k * interior_len / steps).collect();
-        cands.dedup();
-        for &len in cands.iter().rev() {
-            // A prefix must end at a level boundary: extend over ties.
+        // A prefix must end at a level boundary: extend over ties. Returns the prefix
+        // with its c1 and largest band component when the conditions hold.
+        let check = |len: usize| -> Option<(usize, f64, f64)> {
             let c2 = join[order[len - 1]];
             let len = order[..interior_len].partition_point(|&i| join[i] <= c2);
             let (c1, largest) = min_c1(len);
             tracing::debug!(len, c2, c1, largest, "candidate level");
-            if c1 < c2
+            // The certified set must reach beyond N (else it certifies nothing the
+            // target does not already say), and hold cells of {V ≤ c1}.
+            let ok = c1 < c2
+                && c1 < target_level
+                && c2 >= target_level
                 && order[..len].iter().any(|&i| values[i] <= c1)
-                && feasible.last().is_none_or(|f| f.0 != len)
-            {
-                feasible.push((len, c1, largest));
+                // Below c1 the set may hold only cells of N: a pocket of low V elsewhere
+                // would be a second target the band conditions never see.
+                && order[..len].iter().all(|&i| values[i] >= c1 || in_n[i]);
+            ok.then_some((len, c1, largest))
+        };
+        let steps = 256.min(interior_len);
+        let mut cands: Vec<usize> = (1..=steps).map(|k| k * interior_len / steps).collect();
+        cands.dedup();
+        let mut above: Option<usize> = None;
+        for &len in cands.iter().rev() {
+            match check(len) {
+                Some(f) if feasible.last().is_none_or(|l| l.0 != f.0) => {
+                    if feasible.is_empty() {
+                        above.get_or_insert(interior_len + 1);
+                    }
+                    feasible.push(f)
+                }
+                Some(_) => {}
+                None if feasible.is_empty() => above = Some(len),
+                None => {}
             }
+        }
+        // Refine between the largest feasible coarse level and the coarse level above
+        // it, which failed: the coarse scan only resolves 1/256 of the cells.
+        if let (Some(&(lo, _, _)), Some(hi)) = (feasible.first(), above) {
+            let hi = hi.min(interior_len + 1);
+            let mut refined = Vec::new();
+            for k in (1..64).rev() {
+                let len = lo + (hi - lo) * k / 64;
+                if len > lo && len <= interior_len {
+                    if let Some(f) = check(len) {
+                        if f.0 > lo
+                            && refined
+                                .last()
+                                .is_none_or(|l: &(usize, f64, f64)| l.0 != f.0)
+                        {
+                            refined.push(f);
+                        }
+                    }
+                }
+            }
+            refined.extend(feasible);
+            feasible = refined;
         }
         if feasible.is_empty() {
             reasons.push(format!(
-                "no level c2 below the domain boundary (reached at V = {boundary_level:.4}, {interior_len} cells below it) admits a c1 < c2 with V > 0 and violation components ≤ ε in between"
+                "no level c2 below the domain boundary (reached at V = {boundary_level:.4}, {interior_len} cells below it) admits a c1 < c2 with V > 0 and violation components ≤ ε in between, {{V ≤ c1}} inside the equilibrium's neighbourhood N and {{V ≤ c2}} beyond it (N is left at V = {target_level:.4})"
             ));
         }
     } else if eq_cell.is_some() {
@@ -650,16 +923,20 @@ pub fn certify(
         env: sp.id.to_string(),
         checkpoint_version: version,
         created: rfc3339_now(),
-        mode: "almost".into(),
+        mode: cfg.mode.name().into(),
+        method: "grid".into(),
         candidate: candidate.name().to_string(),
         domain: sp
             .domain
             .iter()
             .zip(&sp.state_names)
-            .map(|(r, name)| Interval {
+            .enumerate()
+            .map(|(k, (r, name))| Interval {
                 name: name.to_string(),
                 low: r.0,
                 high: r.1,
+                periodic: sp.periodic[k],
+                invariant: cfg.use_invariant_faces && sp.invariant[k],
             })
             .collect(),
         grid: cfg.grid.iter().map(|&k| k as u64).collect(),
@@ -676,16 +953,44 @@ pub fn certify(
         empirical_roa_fraction: roa,
         mc_trials,
         mc_success_fraction: mc_success,
-        verdict: if validated { "validated" } else { "not_validated" }.into(),
+        verdict: if validated {
+            "validated"
+        } else {
+            "not_validated"
+        }
+        .into(),
         reasons,
-        assumptions: vec![
-            format!(
-                "conditions are checked at the {} cell centres of a {:?} grid only; the space between centres is covered by continuity, not by a Lipschitz margin",
-                n, cfg.grid
-            ),
-            format!("the discretised Lie derivative (V(x') − V(x))/Δt with Δt = {dt} stands for the continuous one"),
-            format!("the closed loop is the policy mean with actions clipped to [{:?}, {:?}]", sp.action_low, sp.action_high),
-        ],
+        assumptions: {
+            let mut a = Vec::new();
+            match cfg.mode {
+                Mode::Almost => a.push(format!(
+                    "conditions are checked at the {n} cell centres of a {:?} grid only; the space between centres is covered by continuity, not by a Lipschitz margin",
+                    cfg.grid
+                )),
+                Mode::Strict => a.push(format!(
+                    "inside each of the {n} cells of a {:?} grid, F = L V + a·V and V change no faster than {} times their largest slope to a neighbouring centre (cell radius {radius:.4}); the proven global bound on F's Lipschitz constant ({}) would need a {} grid for the same margin",
+                    cfg.grid,
+                    cfg.lipschitz_safety,
+                    lipschitz.decrease_bound.map_or("none".into(), |b| format!("{b:.3e}")),
+                    lipschitz.global_bound_grid.as_ref().map_or("(no bound)".into(), |g| format!("{g:?}")),
+                )),
+            }
+            a.push(format!(
+                "the closed-loop one-step map is {:.3}-Lipschitz (the largest ratio over {} sampled pairs of states {:.4} apart), not proven",
+                lipschitz.closed_loop_estimate, lipschitz.closed_loop_pairs, radius
+            ));
+            if faces.iter().zip(&sp.periodic).any(|(&f, &p)| !f && !p) {
+                a.push("the certified set may touch the faces of D marked invariant: the simulator clips those coordinates, so no trajectory leaves D across them".into());
+            }
+            a.push(format!("the discretised Lie derivative (V(x') − V(x))/Δt with Δt = {dt} stands for the continuous one"));
+            a.push(format!(
+                "the closed loop is the policy mean with actions clipped to [{:?}, {:?}]",
+                sp.action_low, sp.action_high
+            ));
+            a
+        },
+        lipschitz: Some(lipschitz),
+        sampling: None,
         elapsed_s: started.elapsed().as_secs_f64(),
     };
     let landscape = Landscape {
@@ -699,6 +1004,114 @@ pub fn certify(
         c2,
     };
     Ok((cert, landscape))
+}
+
+/// The Lipschitz facts a certificate states: V's proven bound (if the candidate has
+/// one), the closed loop's constant estimated from sampled pairs, the global bound on the
+/// decrease function F = L V + a·V they imply, and F's largest measured local slope.
+fn lipschitz_report(
+    env: &dyn Env,
+    policy: &Policy,
+    candidate: &dyn Candidate,
+    cfg: &CertifyConfig,
+    grid: &Grid,
+    decrease: &[f64],
+    rng: &mut StdRng,
+) -> LipschitzReport {
+    let sp = env.spec();
+    let d = sp.state_dim;
+    const PAIRS: usize = 2000;
+    let delta = grid.cell_radius();
+    let mut xs = Vec::with_capacity(2 * PAIRS * d);
+    let mut dir = vec![0.0; d];
+    for _ in 0..PAIRS {
+        let x: Vec<f64> = sp.domain.iter().map(|r| rng.gen_range(r.0..r.1)).collect();
+        for v in dir.iter_mut() {
+            *v = rng.gen::<f64>() * 2.0 - 1.0;
+        }
+        let len = dir.iter().map(|v| v * v).sum::<f64>().sqrt().max(1e-12);
+        xs.extend_from_slice(&x);
+        xs.extend(x.iter().zip(&dir).map(|(a, b)| a + delta * b / len));
+    }
+    let before = xs.clone();
+    closed_loop_step(env, policy, &mut xs);
+    let wrapped = |k: usize, v: f64| {
+        if sp.periodic[k] {
+            let w = sp.domain[k].1 - sp.domain[k].0;
+            v - w * (v / w).round()
+        } else {
+            v
+        }
+    };
+    let mut closed_loop: f64 = 0.0;
+    for p in 0..PAIRS {
+        let (a, b) = (2 * p * d, (2 * p + 1) * d);
+        let dist = |z: &[f64]| {
+            (0..d)
+                .map(|k| wrapped(k, z[b + k] - z[a + k]).powi(2))
+                .sum::<f64>()
+                .sqrt()
+        };
+        let (d0, d1) = (dist(&before), dist(&xs));
+        if d0 > 0.0 && d1.is_finite() {
+            closed_loop = closed_loop.max(d1 / d0);
+        }
+    }
+    let candidate_bound = candidate.lipschitz_bound(env);
+    let decrease_bound =
+        candidate_bound.map(|lv| lv * (closed_loop + 1.0) / sp.dt + cfg.rate_a * lv);
+    let slopes = grid.local_slopes(decrease);
+    let decrease_local_max = slopes
+        .iter()
+        .copied()
+        .filter(|s| s.is_finite())
+        .fold(0.0, f64::max);
+    // The grid a sound global margin would need: spacing at which L_F·r falls below the
+    // median |F|.
+    let global_bound_grid = decrease_bound.and_then(|lf| {
+        let mut mags: Vec<f64> = decrease
+            .iter()
+            .map(|f| f.abs())
+            .filter(|f| f.is_finite())
+            .collect();
+        if mags.is_empty() || lf <= 0.0 {
+            return None;
+        }
+        let mid = mags.len() / 2;
+        let median = *mags.select_nth_unstable_by(mid, f64::total_cmp).1;
+        let factor = grid.cell_radius() * lf / median.max(1e-300);
+        Some(grid.n.iter().map(|&k| (k as f64 * factor).ceil()).collect())
+    });
+    LipschitzReport {
+        candidate_bound,
+        closed_loop_estimate: closed_loop,
+        closed_loop_pairs: PAIRS as u64,
+        decrease_bound,
+        decrease_local_max,
+        cell_radius: grid.cell_radius(),
+        safety_factor: cfg.lipschitz_safety,
+        global_bound_grid,
+    }
+}
+
+/// Whether canonicalised `x` lies in the equilibrium's neighbourhood N: every coordinate
+/// within `roa_tolerance_fraction` of its domain width (canonicalises `x` in place).
+pub(crate) fn in_target(sp: &envs::EnvSpec, cfg: &CertifyConfig, x: &mut [f64]) -> bool {
+    wrap_periodic(sp, x);
+    (0..x.len()).all(|k| {
+        (x[k] - sp.equilibrium[k]).abs()
+            <= cfg.roa_tolerance_fraction * (sp.domain[k].1 - sp.domain[k].0)
+    })
+}
+
+/// Maps periodic coordinates into their domain interval.
+fn wrap_periodic(sp: &envs::EnvSpec, x: &mut [f64]) {
+    for k in 0..x.len() {
+        if sp.periodic[k] {
+            let (lo, hi) = sp.domain[k];
+            x[k] = lo + (x[k] - lo).rem_euclid(hi - lo);
+        }
+    }
 }
 
 /// Fraction of uniform random starts in D whose trajectory ends near the equilibrium.
@@ -715,21 +1128,24 @@ pub fn empirical_roa(env: &dyn Env, policy: &Policy, cfg: &CertifyConfig, rng: &
             states.push(rng.gen_range(r.0..r.1));
         }
     }
+    // Converged = near the equilibrium at every one of the last `SETTLE` steps (a
+    // trajectory swinging through the neighbourhood does not count).
+    const SETTLE: usize = 20;
+    let mut near_streak = vec![0usize; n];
+    let mut s = vec![0.0; d];
     for _ in 0..cfg.roa_horizon {
         closed_loop_step(env, policy, &mut states);
-    }
-    let mut hits = 0;
-    for i in 0..n {
-        let s = &mut states[i * d..(i + 1) * d];
-        env.canonicalize(s);
-        let near = (0..d).all(|k| {
-            (s[k] - sp.equilibrium[k]).abs()
-                <= cfg.roa_tolerance_fraction * (sp.domain[k].1 - sp.domain[k].0)
-        });
-        if near {
-            hits += 1;
+        for i in 0..n {
+            s.copy_from_slice(&states[i * d..(i + 1) * d]);
+            env.canonicalize(&mut s);
+            let near = in_target(sp, cfg, &mut s);
+            near_streak[i] = if near { near_streak[i] + 1 } else { 0 };
         }
     }
+    let hits = near_streak
+        .iter()
+        .filter(|&&k| k >= SETTLE.min(cfg.roa_horizon))
+        .count();
     hits as f64 / n as f64
 }
 

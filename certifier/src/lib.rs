@@ -15,7 +15,8 @@
 
 pub mod candidates;
 pub mod grid;
+pub mod sampling;
 pub mod service;
 
-pub use grid::{certify, Candidate, CertifyConfig, CriticCandidate, Landscape};
+pub use grid::{certify, Candidate, CertifyConfig, CriticCandidate, Landscape, Method, Mode};
 pub use service::{run, CertifierConfig};

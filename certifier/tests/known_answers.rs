@@ -28,6 +28,9 @@ impl Linear {
                 state_names: vec!["x", "y"],
                 action_names: vec!["u"],
                 domain: vec![(-1.0, 1.0), (-1.0, 1.0)],
+                periodic: vec![false, false],
+                invariant: vec![false, false],
+                observation_lipschitz: 1.0,
                 equilibrium: vec![0.0, 0.0],
                 solved_return: 0.0,
             },
@@ -218,4 +221,123 @@ fn a_planted_violation_blob_larger_than_epsilon_leaves_no_component_above_epsilo
         "{cert:#?}"
     );
     assert_eq!(cert.verdict, "validated", "{cert:#?}");
+}
+
+/// V(x) = |x|² plus many small Gaussian bumps at `centres` (radius `r`, height `h`).
+struct Bumpy {
+    centres: Vec<[f64; 2]>,
+    r: f64,
+    h: f64,
+}
+
+impl Candidate for Bumpy {
+    fn name(&self) -> &str {
+        "bumpy"
+    }
+    fn values(&self, _env: &dyn Env, states: &[f64]) -> Vec<f64> {
+        states
+            .chunks_exact(2)
+            .map(|s| {
+                let mut v = s[0] * s[0] + s[1] * s[1];
+                for c in &self.centres {
+                    let d2 = (s[0] - c[0]).powi(2) + (s[1] - c[1]).powi(2);
+                    if d2 < 16.0 * self.r * self.r {
+                        v += self.h * (-d2 / (self.r * self.r)).exp();
+                    }
+                }
+                v
+            })
+            .collect()
+    }
+}
+
+fn lattice(spacing: f64, keep: impl Fn(f64, f64) -> bool) -> Vec<[f64; 2]> {
+    let k = (1.0 / spacing) as i64;
+    let mut out = Vec::new();
+    for i in -k..=k {
+        for j in -k..=k {
+            let (x, y) = (i as f64 * spacing, j as f64 * spacing);
+            if keep(x, y) {
+                out.push([x, y]);
+            }
+        }
+    }
+    out
+}
+
+#[test]
+fn sparse_small_violations_validate_in_almost_mode_but_not_in_strict_mode() {
+    use polyc_certifier::grid::Mode;
+    let env = Linear::env([[-1.0, 0.0], [0.0, -1.0]]);
+    // Tiny bumps every 0.1 outside the equilibrium's neighbourhood N (|x|∞ ≤ 0.1 here)
+    // and eight on the circle of radius 0.1 at N's edge: each makes a violation
+    // component of a few cells, far below ε.
+    let mut centres = lattice(0.1, |x, y| x.abs().max(y.abs()) > 0.15);
+    centres.extend((0..8).map(|k| {
+        let t = k as f64 * std::f64::consts::TAU / 8.0;
+        [0.1 * t.cos(), 0.1 * t.sin()]
+    }));
+    let cand = Bumpy {
+        centres,
+        r: 0.012,
+        h: 0.02,
+    };
+    let cfg = config(201);
+    let (almost, _) = certify(&env, &zero_policy(), &cand, &cfg, "t", 0).unwrap();
+    assert_eq!(almost.verdict, "validated", "{almost:#?}");
+    assert!(almost.violations_in_band > 0, "{almost:#?}");
+    assert!(
+        almost.largest_violation_component_volume <= almost.epsilon,
+        "{almost:#?}"
+    );
+    assert!(almost.certified_volume_fraction > 0.5, "{almost:#?}");
+    let strict_cfg = CertifyConfig {
+        mode: Mode::Strict,
+        ..config(201)
+    };
+    let (strict, _) = certify(&env, &zero_policy(), &cand, &strict_cfg, "t", 0).unwrap();
+    assert_eq!(strict.mode, "strict");
+    // Bumps sit on N's edge: no band reaching beyond N avoids them.
+    assert_eq!(strict.verdict, "not_validated", "{strict:#?}");
+    assert_eq!(strict.certified_volume_fraction, 0.0);
+    // Without the bumps, strict mode certifies the smooth bowl.
+    let (smooth, _) = certify(
+        &env,
+        &zero_policy(),
+        &Quadratic { bump: None },
+        &strict_cfg,
+        "t",
+        0,
+    )
+    .unwrap();
+    assert_eq!(smooth.verdict, "validated", "{smooth:#?}");
+    assert!(smooth.certified_volume_fraction > 0.7, "{smooth:#?}");
+}
+
+#[test]
+fn a_violation_blob_larger_than_epsilon_around_the_target_does_not_validate() {
+    let env = Linear::env([[-1.0, 0.0], [0.0, -1.0]]);
+    // A ring of bumps on the edge of the equilibrium's neighbourhood N (|x|∞ ≤ 0.1
+    // here) whose outer flanks merge into one violation component far larger than ε:
+    // every set that reaches beyond N must cross it.
+    let ring: Vec<[f64; 2]> = (0..48)
+        .map(|k| {
+            let t = k as f64 * std::f64::consts::TAU / 48.0;
+            [0.1 * t.cos(), 0.1 * t.sin()]
+        })
+        .collect();
+    let cand = Bumpy {
+        centres: ring,
+        r: 0.03,
+        h: 0.05,
+    };
+    let (cert, land) = certify(&env, &zero_policy(), &cand, &config(201), "t", 0).unwrap();
+    let blob_cells = land.violating.iter().filter(|&&v| v).count();
+    let h = 2.0 / 201.0;
+    assert!(
+        blob_cells as f64 * h * h > 5.0 * cert.epsilon,
+        "{blob_cells} violating cells"
+    );
+    assert_eq!(cert.verdict, "not_validated", "{cert:#?}");
+    assert_eq!(cert.certified_volume_fraction, 0.0);
 }

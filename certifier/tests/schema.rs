@@ -71,6 +71,10 @@ fn validate(schema: &Value, v: &Value, path: &str, errors: &mut Vec<String>) {
 }
 
 fn certificate_json() -> Value {
+    certificate_json_with(Default::default(), Default::default())
+}
+
+fn certificate_json_with(mode: polyc_certifier::Mode, method: polyc_certifier::Method) -> Value {
     let mut rng = StdRng::seed_from_u64(3);
     let norm = RunningNorm::new(3, 10.0, true);
     let policy = Policy {
@@ -88,6 +92,9 @@ fn certificate_json() -> Value {
         grid: vec![41, 41],
         mc_trials: 50,
         roa_samples: 50,
+        samples: 5000,
+        mode,
+        method,
         ..Default::default()
     };
     let (cert, _) = certify(&env, &policy, &critic, &cfg, "schema-test", 7).unwrap();
@@ -96,11 +103,22 @@ fn certificate_json() -> Value {
 
 #[test]
 fn certificates_validate_against_the_documented_schema() {
+    use polyc_certifier::{Method, Mode};
     let schema: Value = serde_json::from_str(SCHEMA).expect("the schema is valid JSON");
-    let cert = certificate_json();
-    let mut errors = Vec::new();
-    validate(&schema, &cert, "$", &mut errors);
-    assert!(errors.is_empty(), "{errors:#?}\n{cert:#}");
+    for (mode, method) in [
+        (Mode::Almost, Method::Grid),
+        (Mode::Strict, Method::Grid),
+        (Mode::Almost, Method::Sampling),
+    ] {
+        let cert = certificate_json_with(mode, method);
+        let mut errors = Vec::new();
+        validate(&schema, &cert, "$", &mut errors);
+        assert!(
+            errors.is_empty(),
+            "{mode:?} {method:?}: {errors:#?}\n{cert:#}"
+        );
+        assert_eq!(cert["mode"], mode.name());
+    }
 }
 
 #[test]

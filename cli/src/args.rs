@@ -69,6 +69,13 @@ pub fn positive_u64(s: &str) -> Result<u64, String> {
     }
 }
 
+pub fn fraction(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(v) if (0.0..=1.0).contains(&v) => Ok(v),
+        _ => Err(format!("{s:?} is not a fraction in [0, 1]")),
+    }
+}
+
 pub fn unit_f32(s: &str) -> Result<f32, String> {
     match s.parse::<f32>() {
         Ok(v) if (0.0..=1.0).contains(&v) => Ok(v),

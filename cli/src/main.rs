@@ -69,6 +69,12 @@ struct ActorArgs {
     /// Do not send mean-action successors (saves one simulated step per transition).
     #[arg(long)]
     no_mean_transitions: bool,
+    /// Fraction of episodes started uniformly over the certification domain.
+    #[arg(long, default_value_t = 0.0, value_parser = fraction)]
+    uniform_starts: f64,
+    /// Truncate uniform-start episodes after this many steps (0 = the env's limit).
+    #[arg(long, default_value_t = 0)]
+    uniform_start_steps: u32,
     #[command(flatten)]
     net: NetArgs,
 }
@@ -101,6 +107,10 @@ struct LearnerArgs {
     /// Continue from the newest checkpoint of this run.
     #[arg(long)]
     resume: bool,
+    /// Once the step budget is spent, train only the Lyapunov critic for this many more
+    /// updates on the frozen final policy.
+    #[arg(long, default_value_t = 0)]
+    critic_polish_updates: u64,
     #[command(flatten)]
     algo: AlgoArgs,
     #[command(flatten)]
@@ -123,6 +133,21 @@ pub struct CertArgs {
     /// Monte-Carlo trajectories per certificate.
     #[arg(long, value_parser = positive_usize)]
     mc_trials: Option<usize>,
+    /// `almost` (the paper's conditions, violation components ≤ ε tolerated) or
+    /// `strict` (no violation in B, with a Lipschitz margin per cell).
+    #[arg(long, default_value = "almost")]
+    mode: certifier::Mode,
+    /// `grid` (ε-net of cells) or `sampling` (uniform samples with a statistical bound,
+    /// for domains a grid cannot cover).
+    #[arg(long, default_value = "grid")]
+    method: certifier::Method,
+    /// Uniform samples for `--method sampling`.
+    #[arg(long, value_parser = positive_usize)]
+    samples: Option<usize>,
+    /// Treat every non-periodic face of the domain as a boundary to keep off, even
+    /// where the dynamics cannot cross it (e.g. Pendulum's clipped speed).
+    #[arg(long)]
+    no_invariant_faces: bool,
 }
 
 impl CertArgs {
@@ -140,6 +165,12 @@ impl CertArgs {
         if let Some(m) = self.mc_trials {
             c.mc_trials = m;
         }
+        if let Some(s) = self.samples {
+            c.samples = s;
+        }
+        c.mode = self.mode;
+        c.method = self.method;
+        c.use_invariant_faces = !self.no_invariant_faces;
         c
     }
 }
@@ -246,6 +277,8 @@ async fn dispatch(cmd: Cmd) -> Result<()> {
                 max_wait_ms: a.max_wait_ms,
                 max_segments: a.max_segments,
                 mean_transitions: !a.no_mean_transitions,
+                uniform_start_fraction: a.uniform_starts,
+                uniform_start_steps: a.uniform_start_steps,
             };
             let s = actor::run(cfg, session, stop_on_signal()).await?;
             println!("{}", serde_json::to_string(&s)?);
@@ -265,6 +298,7 @@ async fn dispatch(cmd: Cmd) -> Result<()> {
                 checkpoint_every: a.checkpoint_every,
                 max_env_steps: a.max_env_steps,
                 resume: a.resume,
+                critic_polish_updates: a.critic_polish_updates,
                 algo,
             };
             let s = learner::run(cfg, session, stop_on_signal(), None).await?;

@@ -52,6 +52,16 @@ pub struct UpArgs {
     /// Seconds to wait for the final certificate.
     #[arg(long, default_value_t = 600)]
     certify_timeout_s: u64,
+    /// Fraction of actor episodes started uniformly over the certification domain.
+    #[arg(long, default_value_t = 1.0, value_parser = fraction)]
+    uniform_starts: f64,
+    /// Truncate uniform-start episodes after this many steps (0 = the env's limit).
+    #[arg(long, default_value_t = 50)]
+    uniform_start_steps: u32,
+    /// Once solved (or out of budget), train only the Lyapunov critic for this many more
+    /// updates on the frozen final policy before the final certificate.
+    #[arg(long, default_value_t = 20)]
+    critic_polish_updates: u64,
     /// Keep training to the step budget even once solved.
     #[arg(long)]
     no_early_stop: bool,
@@ -233,6 +243,7 @@ pub async fn run(a: UpArgs) -> Result<()> {
         max_env_steps: Some(a.max_env_steps),
         run_dir: run_dir.clone(),
         resume: false,
+        critic_polish_updates: a.critic_polish_updates,
         algo,
     };
     let mut learner_task = tokio::spawn(learner::run(
@@ -267,6 +278,8 @@ pub async fn run(a: UpArgs) -> Result<()> {
             max_wait_ms: 3000,
             max_segments: None,
             mean_transitions: true,
+            uniform_start_fraction: a.uniform_starts,
+            uniform_start_steps: a.uniform_start_steps,
         };
         actor_tasks.push(tokio::spawn(actor::run(
             acfg,

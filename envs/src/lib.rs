@@ -41,6 +41,17 @@ pub struct EnvSpec {
     pub action_names: Vec<&'static str>,
     /// Certification domain D: one `(low, high)` per state coordinate.
     pub domain: Vec<(f64, f64)>,
+    /// Per state coordinate: whether it is an angle whose domain interval wraps around
+    /// (`low` and `high` are the same point). D is then a cylinder, not a box: a set may
+    /// cross `low`/`high` and only the other axes have a boundary.
+    pub periodic: Vec<bool>,
+    /// Per state coordinate: whether the dynamics itself keeps it inside its domain
+    /// interval (the simulator clips it, as Pendulum clips θ̇ to ±8). No trajectory can
+    /// leave D across such a face, so a certified set may touch it.
+    pub invariant: Vec<bool>,
+    /// Lipschitz constant of the state → observation map (Euclidean norms), so a bound
+    /// on a function of observations gives one on the same function of states.
+    pub observation_lipschitz: f64,
     /// The equilibrium the controller should stabilise, in state coordinates.
     pub equilibrium: Vec<f64>,
     /// Mean evaluation return at which the task counts as solved.

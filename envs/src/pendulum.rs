@@ -32,6 +32,11 @@ impl Default for Pendulum {
                 state_names: vec!["theta", "theta_dot"],
                 action_names: vec!["torque"],
                 domain: vec![(-PI, PI), (-8.0, 8.0)],
+                periodic: vec![true, false],
+                // θ̇' = clip(…, −8, 8): the speed never leaves [−8, 8].
+                invariant: vec![false, true],
+                // (θ, θ̇) ↦ (cos θ, sin θ, θ̇) has Jacobian norm 1.
+                observation_lipschitz: 1.0,
                 equilibrium: vec![0.0, 0.0],
                 solved_return: -200.0,
             },

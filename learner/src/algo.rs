@@ -56,6 +56,11 @@ pub struct PolycConfig {
     /// Weight μ of the positive-definiteness term `max(0, μ‖x − x*‖² − V(x))`
     /// (0 = off; distances in normalised observation space).
     pub risk_pd_weight: f32,
+    /// Weight λ of a term `λ·V(s)` that presses V down wherever the other terms allow,
+    /// so V settles on the smallest function that still decreases along transitions and
+    /// stays above the positive-definiteness floor: its sublevel sets then follow the
+    /// floor's bowl instead of the narrow valley along the swing-up (0 = off).
+    pub risk_shrink_weight: f32,
     /// Normalise observations with running statistics.
     pub normalize_obs: bool,
     /// Train the critic on mean-action successors where workers send them (the
@@ -83,8 +88,9 @@ impl Default for PolycConfig {
             critic_epochs: 10,
             critic_minibatch: 64,
             critic_lr: 1e-3,
-            risk_rate: 0.1,
-            risk_pd_weight: 0.05,
+            risk_rate: 0.3,
+            risk_pd_weight: 0.2,
+            risk_shrink_weight: 0.0,
             normalize_obs: true,
             critic_mean_transitions: true,
         }
@@ -118,6 +124,7 @@ impl PolycConfig {
             ("beta_lr", self.beta_lr),
             ("risk_rate", self.risk_rate),
             ("risk_pd_weight", self.risk_pd_weight),
+            ("risk_shrink_weight", self.risk_shrink_weight),
         ] {
             if !(v.is_finite() && v >= 0.0) {
                 bail!("{name} = {v} must be a non-negative number");
@@ -215,6 +222,10 @@ pub struct Polyc {
     pub value_opt: Adam,
     pub critic_opt: Adam,
     pub beta: f32,
+    /// When set, [`Polyc::update`] trains only the Lyapunov critic: policy, value net and
+    /// observation normaliser stay fixed (the critic-consolidation phase, see
+    /// `LearnerConfig::critic_polish_updates`).
+    pub policy_frozen: bool,
     pub rng: StdRng,
 }
 
@@ -244,6 +255,7 @@ impl Polyc {
             critic_opt: Adam::new(critic.n_params(), cfg.critic_lr),
             norm: RunningNorm::new(od, 10.0, cfg.normalize_obs),
             beta: cfg.beta,
+            policy_frozen: false,
             obs_dim: od,
             act_dim: ad,
             dt: spec.dt as f32,
@@ -297,8 +309,11 @@ impl Polyc {
         let actions = Mat::from_vec(ad, n, actions);
         let old_logp = Vector::from_vec(old_logp);
 
-        // Observation statistics include this batch (as VecNormalize does on collection).
-        self.norm.update(&raw_obs);
+        // Observation statistics include this batch (as VecNormalize does on collection),
+        // unless the policy is frozen: the normaliser is part of the policy.
+        if !self.policy_frozen {
+            self.norm.update(&raw_obs);
+        }
         let obs = self.norm.normalized(&raw_obs);
         let next = self.norm.normalized(&raw_next);
         let critic_next = self.norm.normalized(&Mat::from_vec(od, n, critic_next));
@@ -312,6 +327,12 @@ impl Polyc {
 
         // Lines 10–12: train V_θ on the discretised Lyapunov risk over the buffer.
         stats.lyapunov_risk = self.train_critic(&obs, &critic_next, &eq, &mut stats);
+        if self.policy_frozen {
+            let lie = self.lie_derivative(&obs, &critic_next);
+            self.critic_stats(&obs, &eq, &lie, &mut stats);
+            stats.beta = self.beta as f64;
+            return Ok(stats);
+        }
 
         // Line 14–16: GAE(λ) advantages and returns under the value net V^r.
         let v_obs = self.value.forward(&obs);
@@ -320,11 +341,7 @@ impl Polyc {
 
         // Line 17: A_L = (1 − β)·Â + β·min(0, −L V_θ), with L V_θ under the updated critic.
         let lie = self.lie_derivative(&obs, &next);
-        let crit_obs = self.critic.forward(&obs);
-        stats.critic_min = crit_obs.min() as f64;
-        stats.critic_max = crit_obs.max() as f64;
-        stats.critic_at_equilibrium = self.critic.forward(&eq)[0] as f64;
-        stats.lie_violation_fraction = lie.iter().filter(|&&l| l >= 0.0).count() as f64 / n as f64;
+        self.critic_stats(&obs, &eq, &lie, &mut stats);
         let beta = self.beta;
         let adv_l: Vec<f32> = adv
             .iter()
@@ -342,6 +359,15 @@ impl Polyc {
         // Lines 18–21: PPO-clip on the policy, regression of V^r on the returns.
         self.train_policy_and_value(&obs, &actions, &old_logp, &adv_l, &returns, &mut stats);
         Ok(stats)
+    }
+
+    fn critic_stats(&self, obs: &Mat, eq: &Mat, lie: &[f32], stats: &mut UpdateStats) {
+        let crit_obs = self.critic.forward(obs);
+        stats.critic_min = crit_obs.min() as f64;
+        stats.critic_max = crit_obs.max() as f64;
+        stats.critic_at_equilibrium = self.critic.forward(eq)[0] as f64;
+        stats.lie_violation_fraction =
+            lie.iter().filter(|&&l| l >= 0.0).count() as f64 / lie.len().max(1) as f64;
     }
 
     /// (V_θ(s') − V_θ(s)) / Δt for every transition, under the current critic.
@@ -392,6 +418,7 @@ impl Polyc {
         let od = self.obs_dim;
         let mb = self.cfg.critic_minibatch.min(n);
         let (dt, a, mu) = (self.dt, self.cfg.risk_rate, self.cfg.risk_pd_weight);
+        let shrink = self.cfg.risk_shrink_weight;
         let mut idx: Vec<usize> = (0..n).collect();
         let mut grads = self.critic.zero_grads();
         let mut last_epoch_risk = 0.0;
@@ -422,6 +449,10 @@ impl Polyc {
                         risk += lie as f64;
                         g[m + k] += inv / dt;
                         g[k] += inv * (a - 1.0 / dt);
+                    }
+                    if shrink > 0.0 {
+                        risk += (shrink * v) as f64;
+                        g[k] += inv * shrink;
                     }
                     if mu > 0.0 {
                         let d2: f32 = (0..od).map(|r| (x[(r, k)] - x[(r, 2 * m)]).powi(2)).sum();

@@ -37,6 +37,12 @@ pub struct LearnerConfig {
     pub run_dir: PathBuf,
     /// Continue from the newest checkpoint in `run_dir`.
     pub resume: bool,
+    /// When training ends (the after-update hook asks to stop, or the step budget is
+    /// spent), this many more updates train only the Lyapunov critic on transitions of
+    /// the final, frozen policy, so the critic the certifier checks has caught up with
+    /// the controller it certifies (0 = stop at once).
+    #[serde(default)]
+    pub critic_polish_updates: u64,
     pub algo: PolycConfig,
 }
 
@@ -343,6 +349,22 @@ pub async fn run(
     let mut last_checkpoint = None;
     let mut updating: Option<tokio::task::JoinHandle<(Polyc, Result<UpdateStats>, f64)>> = None;
     let mut stopping = false;
+    // Critic-only updates left once training has ended (None: still training).
+    let mut polish_left: Option<u64> = None;
+    let polish = |l: &mut Learner, left: &mut Option<u64>| -> bool {
+        if left.is_none() && l.cfg.critic_polish_updates > 0 {
+            tracing::info!(
+                version = l.version,
+                updates = l.cfg.critic_polish_updates,
+                "policy final; training the critic only"
+            );
+            l.agent.policy_frozen = true;
+            *left = Some(l.cfg.critic_polish_updates);
+            true
+        } else {
+            false
+        }
+    };
     tracing::info!(run = %run, version = l.version, "learner up; waiting for transitions");
 
     loop {
@@ -353,10 +375,15 @@ pub async fn run(
             break;
         }
         if updating.is_none() {
-            if l.cfg
-                .max_env_steps
-                .is_some_and(|m| l.counters.env_steps >= m)
+            if polish_left.is_none()
+                && l.cfg
+                    .max_env_steps
+                    .is_some_and(|m| l.counters.env_steps >= m)
+                && !polish(&mut l, &mut polish_left)
             {
+                break;
+            }
+            if polish_left == Some(0) {
                 break;
             }
             l.prune_stale();
@@ -403,8 +430,12 @@ pub async fn run(
                 if l.version.is_multiple_of(l.cfg.checkpoint_every.max(1)) {
                     last_checkpoint = Some(save_and_publish(&l, &shared, &ckpt_pub).await?);
                 }
-                if let Some(hook) = after_update.as_mut() {
-                    if tokio::task::block_in_place(|| hook(&m, &wa)) {
+                if let Some(left) = polish_left.as_mut() {
+                    *left = left.saturating_sub(1);
+                } else if let Some(hook) = after_update.as_mut() {
+                    if tokio::task::block_in_place(|| hook(&m, &wa))
+                        && !polish(&mut l, &mut polish_left)
+                    {
                         stopping = true;
                     }
                 }

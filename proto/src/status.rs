@@ -5,7 +5,7 @@
 
 use serde::{Deserialize, Serialize};
 
-pub const CERTIFICATE_SCHEMA_VERSION: u32 = 1;
+pub const CERTIFICATE_SCHEMA_VERSION: u32 = 2;
 
 /// One axis of a box in state coordinates.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -13,6 +13,55 @@ pub struct Interval {
     pub name: String,
     pub low: f64,
     pub high: f64,
+    /// An angle whose interval wraps around (`low` and `high` are the same point).
+    #[serde(default)]
+    pub periodic: bool,
+    /// The dynamics never leaves the interval along this axis (e.g. a clipped speed),
+    /// so a certified set may touch its ends.
+    #[serde(default)]
+    pub invariant: bool,
+}
+
+fn grid_method() -> String {
+    "grid".into()
+}
+
+/// What the sampling method states: zero violations among `samples` uniform samples
+/// bound the violating measure of the band by `violating_fraction_bound` of the domain
+/// with confidence 1 − `beta`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SamplingReport {
+    pub samples: u64,
+    pub beta: f64,
+    /// ln(1/β) / samples.
+    pub violating_fraction_bound: f64,
+    /// Samples that fell in B = {c1 ≤ V < c2}.
+    pub samples_in_band: u64,
+}
+
+/// Lipschitz facts stated in a certificate (state coordinates, Euclidean norm).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LipschitzReport {
+    /// Proven bound on V's Lipschitz constant (for the critic: the product of its
+    /// layers' spectral norms times the normaliser's largest scale times the observation
+    /// map's constant); null when the candidate has none.
+    pub candidate_bound: Option<f64>,
+    /// The closed-loop one-step map's Lipschitz constant, estimated as the largest
+    /// ratio over sampled pairs of nearby states: an assumption, not a proof.
+    pub closed_loop_estimate: f64,
+    pub closed_loop_pairs: u64,
+    /// Bound on the Lipschitz constant of F = L V + a·V implied by the two above:
+    /// L_V·(L_f + 1)/Δt + a·L_V (1/s per state unit).
+    pub decrease_bound: Option<f64>,
+    /// F's largest slope between neighbouring cell centres.
+    pub decrease_local_max: f64,
+    /// Half a cell's diagonal: every state is this close to a cell centre.
+    pub cell_radius: f64,
+    /// Strict mode's factor on the measured local slopes.
+    pub safety_factor: f64,
+    /// Cells per axis at which `decrease_bound` × cell radius would fall below the
+    /// median |F|: the ε-net the global bound alone would ask for.
+    pub global_bound_grid: Option<Vec<f64>>,
 }
 
 /// The outcome of validating the Almost Lyapunov conditions for one checkpoint.
@@ -26,6 +75,10 @@ pub struct Certificate {
     pub created: String,
     /// `almost` or `strict`.
     pub mode: String,
+    /// `grid` (an ε-net of cells, connected components) or `sampling` (uniform samples,
+    /// a statistical bound).
+    #[serde(default = "grid_method")]
+    pub method: String,
     /// `critic` (the learned V_θ) or another candidate function.
     pub candidate: String,
     /// Certification domain D (state coordinates).
@@ -58,6 +111,12 @@ pub struct Certificate {
     pub reasons: Vec<String>,
     /// Assumptions the certificate rests on (e.g. the sampled Lipschitz constant).
     pub assumptions: Vec<String>,
+    /// The Lipschitz constants behind the grid's spacing and strict mode's margin.
+    #[serde(default)]
+    pub lipschitz: Option<LipschitzReport>,
+    /// The sampling method's statistics (null for the grid method).
+    #[serde(default)]
+    pub sampling: Option<SamplingReport>,
     pub elapsed_s: f64,
 }
 

@@ -1,0 +1,197 @@
+//! The sampling certificate, for domains where a grid is infeasible (a 12-D grid of even
+//! 10 cells per axis is 10¹² cells). It gives up connectivity (every component of
+//! {V ≤ c2} must satisfy the conditions, not only the equilibrium's) and trades the
+//! ε-volume test for a statistical statement: with zero violating samples among N
+//! uniform samples of the domain, the violating part of the band has measure at most
+//! ln(1/β)/N of the domain, with confidence 1 − β.
+
+use crate::grid::{
+    closed_loop_step, empirical_roa, in_target, rfc3339_now, Candidate, CertifyConfig, Mode,
+};
+use anyhow::{bail, Result};
+use envs::Env;
+use nn::Policy;
+use proto::status::{Certificate, Interval, SamplingReport, CERTIFICATE_SCHEMA_VERSION};
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+use std::sync::Arc;
+use std::time::Instant;
+
+/// Certifies with `cfg.samples` uniform samples of the domain instead of a grid.
+pub fn certify_sampled(
+    env: &Arc<dyn Env>,
+    policy: &Policy,
+    candidate: &dyn Candidate,
+    cfg: &CertifyConfig,
+    run: &str,
+    version: u64,
+) -> Result<Certificate> {
+    let started = Instant::now();
+    let sp = env.spec().clone();
+    let d = sp.state_dim;
+    if cfg.samples == 0 {
+        bail!("sampling needs at least one sample");
+    }
+    if cfg.mode == Mode::Strict {
+        bail!("strict mode needs a grid (its margin comes from neighbouring cells); use --method grid");
+    }
+    if !(cfg.sampling_beta > 0.0 && cfg.sampling_beta < 1.0) {
+        bail!("sampling β = {} must be in (0, 1)", cfg.sampling_beta);
+    }
+    let n = cfg.samples;
+    let mut rng = StdRng::seed_from_u64(cfg.seed ^ 0x5a4d);
+    let mut xs = Vec::with_capacity(n * d);
+    for _ in 0..n {
+        for r in &sp.domain {
+            xs.push(rng.gen_range(r.0..r.1));
+        }
+    }
+    let values = candidate.values(env.as_ref(), &xs);
+    let mut next = xs.clone();
+    closed_loop_step(env.as_ref(), policy, &mut next);
+    let next_values = candidate.values(env.as_ref(), &next);
+    let violating: Vec<bool> = (0..n)
+        .map(|i| {
+            let lie = (next_values[i] - values[i]) / sp.dt;
+            !(lie < -cfg.rate_a * values[i])
+        })
+        .collect();
+
+    // {V ≤ c2} must keep off the boundary of every non-periodic axis: no sample in the
+    // outer layer (one `boundary_layer_fraction` of the width) may lie below c2. And
+    // {V ≤ c1} must lie in the equilibrium's neighbourhood: no sample outside it below c1.
+    let layer = cfg.boundary_layer_fraction;
+    let mut boundary_level = f64::INFINITY;
+    let mut target_level = f64::INFINITY;
+    let mut x = vec![0.0; d];
+    for i in 0..n {
+        let s = &xs[i * d..(i + 1) * d];
+        let near_edge = (0..d).any(|k| {
+            let (lo, hi) = sp.domain[k];
+            let faces = !sp.periodic[k] && !(cfg.use_invariant_faces && sp.invariant[k]);
+            faces && (s[k] - lo < layer * (hi - lo) || hi - s[k] < layer * (hi - lo))
+        });
+        if near_edge {
+            boundary_level = boundary_level.min(values[i]);
+        }
+        x.copy_from_slice(s);
+        if !in_target(&sp, cfg, &mut x) {
+            target_level = target_level.min(values[i]);
+        }
+    }
+    // c1 just below the target level (as large as the target allows, so violations
+    // near the equilibrium fall below it); c2 below the boundary level and below the
+    // first violating or non-positive sample above c1.
+    let mut reasons = Vec::new();
+    let c1 = target_level * (1.0 - 1e-9);
+    let mut c2 = boundary_level;
+    for i in 0..n {
+        if values[i] >= c1 && (violating[i] || values[i] <= 0.0) {
+            c2 = c2.min(values[i]);
+        }
+    }
+    let ok_levels = c1.is_finite() && c2.is_finite() && c1 > 0.0 && c1 < c2;
+    if !ok_levels {
+        reasons.push(format!(
+            "no c1 < c2: the target neighbourhood is left at V = {target_level:.4}, the boundary layer is reached at V = {boundary_level:.4}, and the first violation above c1 is at V = {c2:.4}"
+        ));
+    }
+    // Levels are strict inequalities on the samples: B = {c1 ≤ V < c2}.
+    let in_set = |v: f64| ok_levels && v < c2;
+    let certified = values.iter().filter(|&&v| in_set(v)).count();
+    let in_band = values.iter().filter(|&&v| in_set(v) && v >= c1).count();
+    let bound = (1.0 / cfg.sampling_beta).ln() / n as f64;
+
+    // Monte-Carlo from samples in {V < c2}.
+    let (mut mc_success, mut mc_trials) = (0.0, 0u64);
+    if ok_levels && certified > 0 && cfg.mc_trials > 0 {
+        let pool: Vec<usize> = (0..n).filter(|&i| in_set(values[i])).collect();
+        let trials = cfg.mc_trials;
+        let mut states = Vec::with_capacity(trials * d);
+        for _ in 0..trials {
+            let i = pool[rng.gen_range(0..pool.len())];
+            states.extend_from_slice(&xs[i * d..(i + 1) * d]);
+        }
+        let mut ok = vec![true; trials];
+        let mut reached = vec![false; trials];
+        for _ in 0..=cfg.mc_horizon {
+            let v = candidate.values(env.as_ref(), &states);
+            for t in 0..trials {
+                ok[t] &= v[t] <= c2;
+                reached[t] |= v[t] <= c1;
+            }
+            closed_loop_step(env.as_ref(), policy, &mut states);
+        }
+        let good = ok.iter().zip(&reached).filter(|(&a, &b)| a && b).count();
+        mc_success = good as f64 / trials as f64;
+        mc_trials = trials as u64;
+        if mc_success < cfg.mc_required {
+            reasons.push(format!(
+                "Monte-Carlo success {mc_success:.4} is below the required {:.4}",
+                cfg.mc_required
+            ));
+        }
+    }
+    let roa = empirical_roa(env.as_ref(), policy, cfg, &mut rng);
+    let validated = reasons.is_empty();
+    let domain_volume: f64 = sp.domain.iter().map(|r| r.1 - r.0).product();
+    Ok(Certificate {
+        schema_version: CERTIFICATE_SCHEMA_VERSION,
+        run: run.to_string(),
+        env: sp.id.to_string(),
+        checkpoint_version: version,
+        created: rfc3339_now(),
+        mode: cfg.mode.name().into(),
+        method: "sampling".into(),
+        candidate: candidate.name().to_string(),
+        domain: sp
+            .domain
+            .iter()
+            .zip(&sp.state_names)
+            .enumerate()
+            .map(|(k, (r, name))| Interval {
+                name: name.to_string(),
+                low: r.0,
+                high: r.1,
+                periodic: sp.periodic[k],
+                invariant: cfg.use_invariant_faces && sp.invariant[k],
+            })
+            .collect(),
+        grid: Vec::new(),
+        rate_a: cfg.rate_a,
+        epsilon: bound * domain_volume,
+        c1: ok_levels.then_some(c1),
+        c2: ok_levels.then_some(c2),
+        cells_total: n as u64,
+        cells_violating: violating.iter().filter(|&&v| v).count() as u64,
+        cells_certified: if validated { certified as u64 } else { 0 },
+        violations_in_band: 0,
+        largest_violation_component_volume: 0.0,
+        certified_volume_fraction: if validated { certified as f64 / n as f64 } else { 0.0 },
+        empirical_roa_fraction: roa,
+        mc_trials,
+        mc_success_fraction: mc_success,
+        verdict: if validated { "validated" } else { "not_validated" }.into(),
+        reasons,
+        assumptions: vec![
+            format!(
+                "with zero violating samples among {n} uniform samples of D, the violating part of B has measure ≤ ln(1/β)/N = {bound:.3e} of D with confidence 1 − β = {}; c1 and c2 are chosen from the same samples, which the bound does not account for",
+                1.0 - cfg.sampling_beta
+            ),
+            "every component of {V < c2} is held to the conditions (no connectivity is computed)".into(),
+            format!(
+                "keeping off the domain boundary is checked on samples in the outer {:.1} % of each non-periodic axis",
+                100.0 * layer
+            ),
+            format!("the discretised Lie derivative (V(x') − V(x))/Δt with Δt = {} stands for the continuous one", sp.dt),
+        ],
+        lipschitz: None,
+        sampling: Some(SamplingReport {
+            samples: n as u64,
+            beta: cfg.sampling_beta,
+            violating_fraction_bound: bound,
+            samples_in_band: in_band as u64,
+        }),
+        elapsed_s: started.elapsed().as_secs_f64(),
+    })
+}
