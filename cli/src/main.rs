@@ -103,7 +103,7 @@ struct LearnerArgs {
     /// Parent of run directories.
     #[arg(long, default_value = "runs")]
     runs_dir: PathBuf,
-    /// Continue from the newest checkpoint of this run.
+    /// Continue from the newest checkpoint of this run (or start it if there is none).
     #[arg(long)]
     resume: bool,
     #[command(flatten)]

@@ -186,10 +186,9 @@ fn dashboard_sees_certificate(run: &str, zport: u16) {
         out.status,
         String::from_utf8_lossy(&out.stderr)
     );
-    assert!(
-        stdout
-            .lines()
-            .any(|l| l.contains(run) && l.contains("validated")),
-        "dashboard.py printed no certificate row for {run}:\n{stdout}"
-    );
+    let row = stdout
+        .lines()
+        .find(|l| l.contains(run) && l.contains("validated"))
+        .unwrap_or_else(|| panic!("dashboard.py printed no certificate row for {run}:\n{stdout}"));
+    eprintln!("dashboard.py saw the certificate: {row}");
 }

@@ -60,7 +60,9 @@ async fn roles_through_the_router_and_its_rest_plugin() {
         &[
             &["actor", "--run", &run, "--worker", "w0", "--seed", "1"][..],
             &["--n-envs", "2", "--n-steps", "256", "--max-wait-ms", "500"],
-            &client,
+            // What the README promises a new worker needs: nothing but --connect
+            // (a peer that does not listen, so its only link is the router).
+            &["--connect", &ep],
         ]
         .concat(),
     );
@@ -145,13 +147,17 @@ async fn roles_through_the_router_and_its_rest_plugin() {
     assert!(matches!(c.verdict.as_str(), "validated" | "not_validated"));
     assert_eq!(c.grid, [51, 51]);
 
-    // The roles are clients: the router is their only link, so they never listened.
+    // The router's admin space (through REST, as zenohd's) lists the three roles'
+    // sessions: learner and certifier as clients, the actor as a peer.
     let local = http::get_json(&rest, "/@/local/router", Duration::from_secs(5)).unwrap();
     let sessions = local[0]["value"]["sessions"]
         .as_array()
         .unwrap_or_else(|| panic!("admin space without sessions: {local}"));
-    let clients = sessions.iter().filter(|s| s["whatami"] == "client").count();
-    assert!(clients >= 3, "router sessions: {local}");
+    let count = |w: &str| sessions.iter().filter(|s| s["whatami"] == w).count();
+    assert!(
+        count("client") == 2 && count("peer") == 1,
+        "router sessions: {local}"
+    );
 
     // SIGTERM stops the router cleanly.
     drop(sse);
