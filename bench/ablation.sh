@@ -11,17 +11,21 @@ here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 root="$(cd "$here/.." && pwd)"
 SEEDS="${SEEDS:-0 1 2 3 4}"
 RUNS_DIR="${RUNS_DIR:-/tmp/ablation-runs}"
-polyc="$root/target/release/polyc"
-(cd "$root" && cargo build --release -p polyc >&2)
+polyc="${POLYC:-$root/target/release/polyc}"
+[ -n "${POLYC:-}" ] || (cd "$root" && cargo build --release -p polyc >&2)
 tmp="$(mktemp -d)"
 echo '{"critic_mean_transitions": false}' > "$tmp/no-mean.json"
 
 configs=(
   "defaults|"
+  "no uniform starts (task's reset distribution only)|--uniform-starts 0"
+  "uniform starts, full 200-step episodes|--uniform-start-steps 0"
+  "no critic polish phase|--critic-polish-updates 0"
+  "training margin = certifier's a (risk_rate 0.1)|--risk-rate 0.1"
   "no risk margin a (risk_rate 0)|--risk-rate 0"
   "no positive-definiteness term|--risk-pd-weight 0"
   "critic on sampled transitions|--algo-config $tmp/no-mean.json"
-  "paper's plain recipe (β 0.5, plain risk, sampled transitions)|--risk-rate 0 --risk-pd-weight 0 --algo-config $tmp/no-mean.json"
+  "paper's plain recipe (β 0.5, plain risk, sampled transitions, task starts, no polish)|--uniform-starts 0 --critic-polish-updates 0 --risk-rate 0 --risk-pd-weight 0 --algo-config $tmp/no-mean.json"
   "plain PPO (β 0), default critic|--beta 0"
 )
 rows=()
@@ -31,8 +35,8 @@ for entry in "${configs[@]}"; do
     run="abl-$(echo "$name" | tr -c 'a-zA-Z0-9' '-' | cut -c1-40)-s$s"
     rm -rf "$RUNS_DIR/$run"
     # shellcheck disable=SC2086
-    "$polyc" up --env pendulum --seed "$s" --no-progress --runs-dir "$RUNS_DIR" --run "$run" $flags >/dev/null 2>&1
-    rows+=("$name|$RUNS_DIR/$run/summary.json")
+    "$polyc" up --env pendulum --seed "$s" --no-progress --runs-dir "$RUNS_DIR" --run "$run" $flags >/dev/null 2>&1 || true
+    [ -f "$RUNS_DIR/$run/summary.json" ] && rows+=("$name|$RUNS_DIR/$run/summary.json")
   done
 done
 python3 - "$SEEDS" "${rows[@]}" <<'PY'
@@ -46,11 +50,13 @@ def med(xs):
     xs = [x for x in xs if x is not None]
     return statistics.median(xs) if xs else float("nan")
 print(f"Seeds {' '.join(seeds)}; medians over seeds. certified/empirical = certified volume fraction / empirical ROA fraction (0 when not validated).\n")
-print("| configuration | validated | certified / empirical (almost) | strict | Monte-Carlo success | eval return | solved | env steps | wall s |")
+print("| configuration | validated | certified / empirical (almost) | strict (validated) | Monte-Carlo success | eval return | solved | env steps | wall s |")
 print("|---|---|---|---|---|---|---|---|---|")
 for name, ss in by.items():
     ratio = [ (s["certified_volume_fraction"] or 0) / s["empirical_roa_fraction"] if s.get("empirical_roa_fraction") else 0 for s in ss]
     val = sum(1 for s in ss if s.get("verdict") == "validated")
+    strict = [ (s.get("strict_certified_volume_fraction") or 0) / s["empirical_roa_fraction"] if s.get("empirical_roa_fraction") else 0 for s in ss]
+    sval = sum(1 for s in ss if s.get("strict_verdict") == "validated")
     mc = [s.get("mc_success_fraction") for s in ss if s.get("verdict") == "validated"]
-    print(f"| {name} | {val}/{len(ss)} | {med(ratio):.4f} | n/a | {med(mc) if mc else float('nan'):.3f} | {med([s['eval_mean_return'] for s in ss]):.1f} | {sum(s['solved'] for s in ss)}/{len(ss)} | {med([s['env_steps'] for s in ss]):.0f} | {med([s['wall_s'] for s in ss]):.1f} |")
+    print(f"| {name} | {val}/{len(ss)} | {med(ratio):.4f} | {med(strict):.4f} ({sval}/{len(ss)}) | {med(mc) if mc else float('nan'):.3f} | {med([s['eval_mean_return'] for s in ss]):.1f} | {sum(s['solved'] for s in ss)}/{len(ss)} | {med([s['env_steps'] for s in ss]):.0f} | {med([s['wall_s'] for s in ss]):.1f} |")
 PY

@@ -104,6 +104,10 @@ struct Summary {
     empirical_roa_fraction: Option<f64>,
     mc_success_fraction: Option<f64>,
     certificate_elapsed_s: Option<f64>,
+    /// The same checkpoint certified in strict mode (no violation in B, Lipschitz
+    /// margin per cell), reported beside the almost-Lyapunov figure.
+    strict_verdict: Option<String>,
+    strict_certified_volume_fraction: Option<f64>,
 }
 
 /// What the after-update hook has seen.
@@ -350,6 +354,20 @@ pub async fn run(a: UpArgs) -> Result<()> {
     };
     let solved = eval_mean >= solved_return;
     let solved_at = progress.lock().unwrap().solved_at;
+    // The strict-mode figure for the same checkpoint (about a second).
+    let strict = match (&learner_summary.last_checkpoint, &final_cert) {
+        (Some(p), Some(_)) => {
+            let ckpt = learner::checkpoint::load(p)?;
+            let mut cfg = a.cert.config();
+            cfg.mode = certifier::Mode::Strict;
+            tokio::task::spawn_blocking(move || {
+                certifier::service::certify_checkpoint(&ckpt, &cfg)
+            })
+            .await?
+            .ok()
+        }
+        _ => None,
+    };
     let summary = Summary {
         run: run.clone(),
         env: a.env.clone(),
@@ -375,6 +393,8 @@ pub async fn run(a: UpArgs) -> Result<()> {
         empirical_roa_fraction: final_cert.as_ref().map(|c| c.empirical_roa_fraction),
         mc_success_fraction: final_cert.as_ref().map(|c| c.mc_success_fraction),
         certificate_elapsed_s: final_cert.as_ref().map(|c| c.elapsed_s),
+        strict_verdict: strict.as_ref().map(|c| c.verdict.clone()),
+        strict_certified_volume_fraction: strict.as_ref().map(|c| c.certified_volume_fraction),
     };
     let json = serde_json::to_string_pretty(&summary)?;
     learner::checkpoint::write_atomic(&run_dir.join("summary.json"), json.as_bytes())?;
