@@ -18,7 +18,9 @@ if [ -n "${POLYC_BIN:-}" ]; then
 else
   echo "== cargo build --release -p polyc"
   (cd "$repo" && cargo build --release --locked -p polyc)
-  bin="$repo/target/release/polyc"
+  target="${CARGO_TARGET_DIR:-target}"
+  case "$target" in /*) ;; *) target="$repo/$target" ;; esac
+  bin="$target/release/polyc"
 fi
 command -v docker >/dev/null || { echo "build-images: docker is not installed" >&2; exit 1; }
 command -v ldd >/dev/null || { echo "build-images: ldd is not installed (Debian: libc-bin)" >&2; exit 1; }
