@@ -16,7 +16,15 @@ fn help_lists_every_subcommand() {
     let out = polyc(&["--help"]);
     assert!(out.status.success(), "{out:?}");
     let text = String::from_utf8_lossy(&out.stdout);
-    for cmd in ["up", "actor", "learner", "certifier", "eval", "certify"] {
+    for cmd in [
+        "up",
+        "actor",
+        "learner",
+        "certifier",
+        "eval",
+        "certify",
+        "router",
+    ] {
         assert!(
             text.lines()
                 .any(|l| l.trim_start().starts_with(&format!("{cmd} "))),
