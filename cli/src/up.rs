@@ -360,11 +360,9 @@ pub async fn run(a: UpArgs) -> Result<()> {
             let ckpt = learner::checkpoint::load(p)?;
             let mut cfg = a.cert.config();
             cfg.mode = certifier::Mode::Strict;
-            tokio::task::spawn_blocking(move || {
-                certifier::service::certify_checkpoint(&ckpt, &cfg)
-            })
-            .await?
-            .ok()
+            tokio::task::spawn_blocking(move || certifier::service::certify_checkpoint(&ckpt, &cfg))
+                .await?
+                .ok()
         }
         _ => None,
     };
