@@ -266,7 +266,7 @@ impl Grid {
     }
     /// Whether axis `k` has a boundary the certified set must keep off.
     fn has_faces(spec: &envs::EnvSpec, cfg: &CertifyConfig, k: usize) -> bool {
-        !spec.periodic[k] && !(cfg.use_invariant_faces && spec.invariant[k])
+        !(spec.periodic[k] || cfg.use_invariant_faces && spec.invariant[k])
     }
     fn new(domain: &[(f64, f64)], n: &[usize]) -> Self {
         let d = n.len();

@@ -53,7 +53,8 @@ pub fn certify_sampled(
     let violating: Vec<bool> = (0..n)
         .map(|i| {
             let lie = (next_values[i] - values[i]) / sp.dt;
-            !(lie < -cfg.rate_a * values[i])
+            // NaN counts as a violation.
+            lie.is_nan() || values[i].is_nan() || lie >= -cfg.rate_a * values[i]
         })
         .collect();
 
@@ -68,7 +69,7 @@ pub fn certify_sampled(
         let s = &xs[i * d..(i + 1) * d];
         let near_edge = (0..d).any(|k| {
             let (lo, hi) = sp.domain[k];
-            let faces = !sp.periodic[k] && !(cfg.use_invariant_faces && sp.invariant[k]);
+            let faces = !(sp.periodic[k] || cfg.use_invariant_faces && sp.invariant[k]);
             faces && (s[k] - lo < layer * (hi - lo) || hi - s[k] < layer * (hi - lo))
         });
         if near_edge {

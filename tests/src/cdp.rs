@@ -313,7 +313,7 @@ impl WebSocket {
                     .for_each(|(i, b)| *b ^= m[i % 4]);
             }
             match opcode {
-                0x0 | 0x1 | 0x2 => message.extend_from_slice(&payload),
+                0x0..=0x2 => message.extend_from_slice(&payload),
                 0x8 => bail!("DevTools closed the WebSocket"),
                 0x9 => {
                     self.frame(0xA, &payload)?;
