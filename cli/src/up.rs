@@ -52,6 +52,16 @@ pub struct UpArgs {
     /// Seconds to wait for the final certificate.
     #[arg(long, default_value_t = 600)]
     certify_timeout_s: u64,
+    /// Fraction of actor episodes started uniformly over the certification domain.
+    #[arg(long, default_value_t = 1.0, value_parser = fraction)]
+    uniform_starts: f64,
+    /// Truncate uniform-start episodes after this many steps (0 = the env's limit).
+    #[arg(long, default_value_t = 50)]
+    uniform_start_steps: u32,
+    /// Once solved (or out of budget), train only the Lyapunov critic for this many more
+    /// updates on the frozen final policy before the final certificate.
+    #[arg(long, default_value_t = 20)]
+    critic_polish_updates: u64,
     /// Keep training to the step budget even once solved.
     #[arg(long)]
     no_early_stop: bool,
@@ -94,6 +104,10 @@ struct Summary {
     empirical_roa_fraction: Option<f64>,
     mc_success_fraction: Option<f64>,
     certificate_elapsed_s: Option<f64>,
+    /// The same checkpoint certified in strict mode (no violation in B, Lipschitz
+    /// margin per cell), reported beside the almost-Lyapunov figure.
+    strict_verdict: Option<String>,
+    strict_certified_volume_fraction: Option<f64>,
 }
 
 /// What the after-update hook has seen.
@@ -233,6 +247,7 @@ pub async fn run(a: UpArgs) -> Result<()> {
         max_env_steps: Some(a.max_env_steps),
         run_dir: run_dir.clone(),
         resume: false,
+        critic_polish_updates: a.critic_polish_updates,
         algo,
     };
     let mut learner_task = tokio::spawn(learner::run(
@@ -267,6 +282,8 @@ pub async fn run(a: UpArgs) -> Result<()> {
             max_wait_ms: 3000,
             max_segments: None,
             mean_transitions: true,
+            uniform_start_fraction: a.uniform_starts,
+            uniform_start_steps: a.uniform_start_steps,
         };
         actor_tasks.push(tokio::spawn(actor::run(
             acfg,
@@ -337,6 +354,18 @@ pub async fn run(a: UpArgs) -> Result<()> {
     };
     let solved = eval_mean >= solved_return;
     let solved_at = progress.lock().unwrap().solved_at;
+    // The strict-mode figure for the same checkpoint (about a second).
+    let strict = match (&learner_summary.last_checkpoint, &final_cert) {
+        (Some(p), Some(_)) => {
+            let ckpt = learner::checkpoint::load(p)?;
+            let mut cfg = a.cert.config();
+            cfg.mode = certifier::Mode::Strict;
+            tokio::task::spawn_blocking(move || certifier::service::certify_checkpoint(&ckpt, &cfg))
+                .await?
+                .ok()
+        }
+        _ => None,
+    };
     let summary = Summary {
         run: run.clone(),
         env: a.env.clone(),
@@ -362,6 +391,8 @@ pub async fn run(a: UpArgs) -> Result<()> {
         empirical_roa_fraction: final_cert.as_ref().map(|c| c.empirical_roa_fraction),
         mc_success_fraction: final_cert.as_ref().map(|c| c.mc_success_fraction),
         certificate_elapsed_s: final_cert.as_ref().map(|c| c.elapsed_s),
+        strict_verdict: strict.as_ref().map(|c| c.verdict.clone()),
+        strict_certified_volume_fraction: strict.as_ref().map(|c| c.certified_volume_fraction),
     };
     let json = serde_json::to_string_pretty(&summary)?;
     learner::checkpoint::write_atomic(&run_dir.join("summary.json"), json.as_bytes())?;
