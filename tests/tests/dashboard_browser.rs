@@ -1,9 +1,12 @@
 //! `deploy/dashboard/` in headless Chromium against `polyc router` (REST plugin) with a
 //! real learner, actor and certifier connected to it. The page is opened before any
 //! certificate exists, so what it shows arrived by Server-Sent Events: the learning
-//! curve grows, and the certificate panel shows the verdict and volumes the certifier
-//! published. A screenshot is kept in the test directory, and written to
-//! `$POLYC_DASHBOARD_SCREENSHOT` when set (that is how `docs/dashboard.png` is made).
+//! curve grows, the certificate panel shows the verdict and volumes the certifier
+//! published, and the landscape PNG (base64 in the event) is displayed.
+//!
+//! A screenshot is kept in the test directory; with `$POLYC_DASHBOARD_SCREENSHOT` set,
+//! the test also waits for a validated certificate and writes a second screenshot there
+//! (that is how `docs/dashboard.png` is made).
 //!
 //! Chromium: `$POLYC_CHROMIUM`, else `chromium`. Missing, the test skips with a message,
 //! except under `CI=true`, where it fails (`.ci/run` installs Debian's package).
@@ -21,6 +24,7 @@ const STATE_JS: &str = r#"(() => {
   if (!document.getElementById("certificate")) return null;  // still loading
   const t = (id) => document.getElementById(id).textContent;
   const cert = document.getElementById("certificate").dataset;
+  const img = document.getElementById("landscape");
   return {
     status: document.getElementById("status").dataset.state,
     status_text: t("status"),
@@ -33,6 +37,8 @@ const STATE_JS: &str = r#"(() => {
     certified: t("certified"),
     empirical: t("empirical"),
     mc: t("mc"),
+    picture_key: img.hidden ? null : (img.dataset.key || null),
+    picture_width: img.complete ? img.naturalWidth : 0,
   };
 })()"#;
 
@@ -106,7 +112,7 @@ async fn browser_dashboard_shows_the_learning_curve_and_the_certificate() {
         .canonicalize()
         .expect("deploy/dashboard/index.html exists");
     let url = format!("file://{}?router=http://{rest}&run={run}", page.display());
-    let mut browser = Browser::launch(&dir.path().join("chromium"), 1280, 860).unwrap();
+    let mut browser = Browser::launch(&dir.path().join("chromium"), 1280, 1000).unwrap();
     browser.navigate(&url).unwrap();
 
     let mut actor = Proc::spawn(
@@ -137,12 +143,13 @@ async fn browser_dashboard_shows_the_learning_curve_and_the_certificate() {
             p.check_alive().unwrap();
         }
         let s = browser.eval(STATE_JS).unwrap();
-        if s["version"].is_u64() && s["points"].as_u64().unwrap_or(0) >= 5 {
+        let picture = s["picture_width"].as_u64().unwrap_or(0) > 0;
+        if s["version"].is_u64() && s["points"].as_u64().unwrap_or(0) >= 5 && picture {
             break s;
         }
         assert!(
             Instant::now() < deadline,
-            "the page shows no certificate and curve after 150 s: {s:#}\n{}",
+            "the page shows no certificate, curve and picture after 150 s: {s:#}\n{}",
             reports(&[&router, &learner, &actor, &certifier])
         );
         tokio::time::sleep(Duration::from_millis(500)).await;
@@ -161,6 +168,12 @@ async fn browser_dashboard_shows_the_learning_curve_and_the_certificate() {
         .and_then(|v| v.parse().ok())
         .unwrap_or_else(|| panic!("policy version shown: {state:#}"));
     assert!(policy_version >= 1, "{state:#}");
+    // The certifier's PNG, decoded from the event's base64 by the browser.
+    assert_eq!(
+        state["picture_key"],
+        format!("polyc/{run}/pictures/landscape").as_str(),
+        "{state:#}"
+    );
 
     // The certificate the page shows is the one the certifier published.
     let version = state["version"].as_u64().unwrap();

@@ -59,9 +59,11 @@ async fn learner_and_actor_metrics_validate_against_the_documented_schema() {
         ],
     );
 
-    // Until both roles have published, and the learner with a mean return (not null).
+    // Until both roles have published, the learner three updates, the last with a mean
+    // return (not null).
     let (mut learner_ok, mut actor_ok) = (false, false);
     let mut checked = 0;
+    let mut learner_updates = 0;
     let deadline = std::time::Instant::now() + Duration::from_secs(90);
     while !(learner_ok && actor_ok) {
         assert!(
@@ -82,7 +84,8 @@ async fn learner_and_actor_metrics_validate_against_the_documented_schema() {
             .unwrap_or_else(|e| panic!("{key} is not JSON: {e}"));
         let (def, other) =
             if key == format!("polyc/{run}/metrics/learner/learner-{}", learner.pid()) {
-                learner_ok |= !v["mean_return"].is_null();
+                learner_updates += 1;
+                learner_ok = learner_updates >= 3 && !v["mean_return"].is_null();
                 ("learner", "actor")
             } else if key == format!("polyc/{run}/metrics/actor/w0") {
                 actor_ok = true;
