@@ -141,7 +141,11 @@ function draw() {
   svg.replaceChildren();
   svg.dataset.points = all.length;
   if (!all.length) {
-    svg.append(el("text", { x: W / 2, y: H / 2, "text-anchor": "middle", class: "tick" }, "waiting for learner metrics…"));
+    // mean_return is null until an episode from the reset distribution ends, and always
+    // when every episode starts uniformly over the domain (polyc up's default).
+    const why = curves.size ? "learner metrics arrive without a mean return (no episode from the reset distribution yet)"
+                            : "waiting for learner metrics…";
+    svg.append(el("text", { x: W / 2, y: H / 2, "text-anchor": "middle", class: "tick" }, why));
     return;
   }
   const x0 = 0, x1 = Math.max(...all.map((p) => p[0]));
