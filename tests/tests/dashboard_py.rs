@@ -24,7 +24,12 @@ fn python_with_zenoh() -> Option<String> {
         Ok(o) if o.status.success() => return Some(python),
         Ok(o) => format!(
             "`{python} -c 'import zenoh'` failed: {}",
-            String::from_utf8_lossy(&o.stderr).trim()
+            // The traceback's last line: "ModuleNotFoundError: No module named 'zenoh'".
+            String::from_utf8_lossy(&o.stderr)
+                .trim()
+                .lines()
+                .last()
+                .unwrap_or("")
         ),
         Err(e) => format!("cannot run {python:?}: {e}"),
     };
