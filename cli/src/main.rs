@@ -143,11 +143,11 @@ pub struct CertArgs {
     mc_trials: Option<usize>,
     /// `almost` (the paper's conditions, violation components ≤ ε tolerated) or
     /// `strict` (no violation in B, with a Lipschitz margin per cell).
-    #[arg(long, default_value = "almost")]
+    #[arg(id = "cert_mode", long = "cert-mode", default_value = "almost")]
     mode: certifier::Mode,
     /// `grid` (ε-net of cells) or `sampling` (uniform samples with a statistical bound,
     /// for domains a grid cannot cover).
-    #[arg(long, default_value = "grid")]
+    #[arg(id = "cert_method", long = "cert-method", default_value = "grid")]
     method: certifier::Method,
     /// Uniform samples for `--method sampling`.
     #[arg(long, value_parser = positive_usize)]

@@ -58,7 +58,7 @@ pub struct UpArgs {
     /// Truncate uniform-start episodes after this many steps (0 = the env's limit).
     #[arg(long, default_value_t = 50)]
     uniform_start_steps: u32,
-    /// Once solved (or out of budget), train only the Lyapunov critic for this many more
+    /// Once solved, train only the Lyapunov critic for this many more
     /// updates on the frozen final policy before the final certificate.
     #[arg(long, default_value_t = 20)]
     critic_polish_updates: u64,

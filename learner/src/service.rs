@@ -37,8 +37,8 @@ pub struct LearnerConfig {
     pub run_dir: PathBuf,
     /// Continue from the newest checkpoint in `run_dir`.
     pub resume: bool,
-    /// When training ends (the after-update hook asks to stop, or the step budget is
-    /// spent), this many more updates train only the Lyapunov critic on transitions of
+    /// When training ends (the after-update hook asks to stop, or — without a hook —
+    /// the step budget is spent), this many more updates train only the Lyapunov critic on transitions of
     /// the final, frozen policy, so the critic the certifier checks has caught up with
     /// the controller it certifies (0 = stop at once).
     #[serde(default)]
@@ -375,11 +375,13 @@ pub async fn run(
             break;
         }
         if updating.is_none() {
+            // The budget is a hard stop under a supervisor's hook (`polyc up` polishes
+            // only once solved); a standalone learner polishes when its budget is spent.
             if polish_left.is_none()
                 && l.cfg
                     .max_env_steps
                     .is_some_and(|m| l.counters.env_steps >= m)
-                && !polish(&mut l, &mut polish_left)
+                && (after_update.is_some() || !polish(&mut l, &mut polish_left))
             {
                 break;
             }
