@@ -926,19 +926,7 @@ pub fn certify(
         mode: cfg.mode.name().into(),
         method: "grid".into(),
         candidate: candidate.name().to_string(),
-        domain: sp
-            .domain
-            .iter()
-            .zip(&sp.state_names)
-            .enumerate()
-            .map(|(k, (r, name))| Interval {
-                name: name.to_string(),
-                low: r.0,
-                high: r.1,
-                periodic: sp.periodic[k],
-                invariant: cfg.use_invariant_faces && sp.invariant[k],
-            })
-            .collect(),
+        domain: domain_intervals(&sp, cfg),
         grid: cfg.grid.iter().map(|&k| k as u64).collect(),
         rate_a: cfg.rate_a,
         epsilon,
@@ -1092,6 +1080,23 @@ fn lipschitz_report(
         safety_factor: cfg.lipschitz_safety,
         global_bound_grid,
     }
+}
+
+/// The certificate's description of D: one interval per state coordinate, with the
+/// periodic and invariant flags the check used.
+pub(crate) fn domain_intervals(sp: &envs::EnvSpec, cfg: &CertifyConfig) -> Vec<Interval> {
+    sp.domain
+        .iter()
+        .zip(&sp.state_names)
+        .enumerate()
+        .map(|(k, (r, name))| Interval {
+            name: name.to_string(),
+            low: r.0,
+            high: r.1,
+            periodic: sp.periodic[k],
+            invariant: cfg.use_invariant_faces && sp.invariant[k],
+        })
+        .collect()
 }
 
 /// Whether canonicalised `x` lies in the equilibrium's neighbourhood N: every coordinate

@@ -6,12 +6,13 @@
 //! ln(1/β)/N of the domain, with confidence 1 − β.
 
 use crate::grid::{
-    closed_loop_step, empirical_roa, in_target, rfc3339_now, Candidate, CertifyConfig, Mode,
+    closed_loop_step, domain_intervals, empirical_roa, in_target, rfc3339_now, Candidate,
+    CertifyConfig, Mode,
 };
 use anyhow::{bail, Result};
 use envs::Env;
 use nn::Policy;
-use proto::status::{Certificate, Interval, SamplingReport, CERTIFICATE_SCHEMA_VERSION};
+use proto::status::{Certificate, SamplingReport, CERTIFICATE_SCHEMA_VERSION};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use std::sync::Arc;
@@ -145,19 +146,7 @@ pub fn certify_sampled(
         mode: cfg.mode.name().into(),
         method: "sampling".into(),
         candidate: candidate.name().to_string(),
-        domain: sp
-            .domain
-            .iter()
-            .zip(&sp.state_names)
-            .enumerate()
-            .map(|(k, (r, name))| Interval {
-                name: name.to_string(),
-                low: r.0,
-                high: r.1,
-                periodic: sp.periodic[k],
-                invariant: cfg.use_invariant_faces && sp.invariant[k],
-            })
-            .collect(),
+        domain: domain_intervals(&sp, cfg),
         grid: Vec::new(),
         rate_a: cfg.rate_a,
         epsilon: bound * domain_volume,
