@@ -3,6 +3,7 @@
 
 mod args;
 mod bench;
+mod fit;
 mod plot;
 mod router;
 mod up;
@@ -38,6 +39,8 @@ enum Cmd {
     Eval(EvalArgs),
     /// Certify one checkpoint and print the certificate JSON.
     Certify(CertifyArgs),
+    /// Fit a fresh Lyapunov critic to a checkpoint's frozen policy (then `certify` it).
+    FitCritic(fit::FitCriticArgs),
     /// Certify a checkpoint and draw it: landscape and phase plane, PNG and SVG.
     Plot(plot::PlotArgs),
     /// Benchmarks that need real processes (criterion covers the rest).
@@ -119,6 +122,9 @@ struct LearnerArgs {
     /// updates on the frozen final policy.
     #[arg(long, default_value_t = 0)]
     critic_polish_updates: u64,
+    /// Anneal the critic's learning rate linearly to 0 over the polish updates.
+    #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
+    critic_polish_anneal: bool,
     #[command(flatten)]
     algo: AlgoArgs,
     #[command(flatten)]
@@ -306,6 +312,7 @@ async fn dispatch(cmd: Cmd) -> Result<()> {
         Cmd::Bench(a) => bench::run(a).await,
         Cmd::Router(a) => router::run(a, stop_on_signal()).await,
         Cmd::Plot(a) => plot::run(a).await,
+        Cmd::FitCritic(a) => fit::run(a).await,
         Cmd::Actor(a) => {
             let session = a.net.endpoints().open().await?;
             let worker = a.worker.unwrap_or_else(default_worker_id);
@@ -341,6 +348,7 @@ async fn dispatch(cmd: Cmd) -> Result<()> {
                 max_env_steps: a.max_env_steps,
                 resume: a.resume,
                 critic_polish_updates: a.critic_polish_updates,
+                critic_polish_anneal: a.critic_polish_anneal,
                 algo,
             };
             let s = learner::run(cfg, session, stop_on_signal(), None).await?;

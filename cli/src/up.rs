@@ -60,8 +60,11 @@ pub struct UpArgs {
     uniform_start_steps: u32,
     /// Once solved, train only the Lyapunov critic for this many more
     /// updates on the frozen final policy before the final certificate.
-    #[arg(long, default_value_t = 20)]
+    #[arg(long, default_value_t = 80)]
     critic_polish_updates: u64,
+    /// Anneal the critic's learning rate linearly to 0 over the polish updates.
+    #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
+    critic_polish_anneal: bool,
     /// Keep training to the step budget even once solved.
     #[arg(long)]
     no_early_stop: bool,
@@ -248,6 +251,7 @@ pub async fn run(a: UpArgs) -> Result<()> {
         run_dir: run_dir.clone(),
         resume: false,
         critic_polish_updates: a.critic_polish_updates,
+        critic_polish_anneal: a.critic_polish_anneal,
         algo,
     };
     let mut learner_task = tokio::spawn(learner::run(
@@ -428,11 +432,11 @@ pub async fn run(a: UpArgs) -> Result<()> {
     );
     match &final_cert {
         Some(c) => println!(
-            "certificate (version {}): {} — c1 {:?}, c2 {:?}, certified {:.2}% of the domain, empirical ROA {:.1}%, Monte-Carlo {:.1}% of {} ({:.1} s){}",
+            "certificate (version {}): {} — c1 {}, c2 {}, certified {:.2}% of the domain, empirical ROA {:.1}%, Monte-Carlo {:.1}% of {} ({:.1} s){}",
             c.checkpoint_version,
             c.verdict,
-            c.c1,
-            c.c2,
+            level(c.c1),
+            level(c.c2),
             100.0 * c.certified_volume_fraction,
             100.0 * c.empirical_roa_fraction,
             100.0 * c.mc_success_fraction,
@@ -445,6 +449,11 @@ pub async fn run(a: UpArgs) -> Result<()> {
     println!("summary: {}", run_dir.join("summary.json").display());
     session.close().await.map_err(proto::net::zerr)?;
     Ok(())
+}
+
+/// A sublevel-set level for people: four decimals, or "none".
+fn level(c: Option<f64>) -> String {
+    c.map_or_else(|| "none".into(), |c| format!("{c:.4}"))
 }
 
 fn stop_on_ctrl_c() -> watch::Receiver<bool> {

@@ -23,6 +23,7 @@ fn help_lists_every_subcommand() {
         "certifier",
         "eval",
         "certify",
+        "fit-critic",
         "router",
     ] {
         assert!(

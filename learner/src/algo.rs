@@ -280,6 +280,12 @@ impl Polyc {
         self.critic_opt.lr = self.cfg.critic_lr * frac;
     }
 
+    /// Sets the critic's learning rate to `fraction` of `critic_lr` (a separate critic
+    /// schedule, for the critic-only phases).
+    pub fn anneal_critic(&mut self, fraction: f32) {
+        self.critic_opt.lr = self.cfg.critic_lr * fraction.clamp(0.0, 1.0);
+    }
+
     /// One iteration of Algorithm 1 on the segments gathered for this policy version.
     pub fn update(&mut self, segments: &[Segment]) -> Result<UpdateStats> {
         let (od, ad) = (self.obs_dim, self.act_dim);

@@ -13,7 +13,9 @@
 
 pub mod algo;
 pub mod checkpoint;
+pub mod fit;
 pub mod service;
 
 pub use algo::{Polyc, PolycConfig, Segment, UpdateStats};
+pub use fit::{fit_critic, FitCriticConfig, FittedCritic};
 pub use service::{run, AfterUpdate, Counters, LearnerConfig, LearnerSummary};

@@ -43,6 +43,11 @@ pub struct LearnerConfig {
     /// the controller it certifies (0 = stop at once).
     #[serde(default)]
     pub critic_polish_updates: u64,
+    /// Anneal the critic's learning rate linearly to zero over the polish updates, so
+    /// the certified critic is a settled function rather than one snapshot of SGD noise
+    /// (the last polish update then takes the smallest step).
+    #[serde(default)]
+    pub critic_polish_anneal: bool,
     pub algo: PolycConfig,
 }
 
@@ -397,6 +402,9 @@ pub async fn run(
                 // The update works on a copy; `l.agent` keeps serving weights meanwhile.
                 let mut agent = l.agent.clone();
                 agent.anneal(l.counters.env_steps);
+                if let (Some(left), true) = (polish_left, l.cfg.critic_polish_anneal) {
+                    agent.anneal_critic(left as f32 / l.cfg.critic_polish_updates as f32);
+                }
                 updating = Some(tokio::task::spawn_blocking(move || {
                     let t = Instant::now();
                     let segs: Vec<Segment> = batches.iter().map(Segment::of).collect();

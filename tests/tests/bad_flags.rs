@@ -35,6 +35,22 @@ fn bad_flag_values_are_named() {
             &["--connect", "nonsense"],
         ),
         (&["up", "--beta", "1.5"], &["--beta", "1.5"]),
+        (
+            &[
+                "fit-critic",
+                "--checkpoint",
+                "c.bin",
+                "--out",
+                "o.bin",
+                "--updates",
+                "0",
+            ],
+            &["--updates", "'0'"],
+        ),
+        (
+            &["up", "--critic-polish-anneal", "maybe"],
+            &["--critic-polish-anneal", "maybe"],
+        ),
         (&["up", "--grid", "2x2"], &["--grid", "2x2"]),
         (
             &["certify", "--checkpoint", "c.bin", "--grid", "51xfoo"],
