@@ -13,7 +13,8 @@ pub struct NetArgs {
     /// Endpoint to connect to, e.g. tcp/10.0.0.5:7447 (repeatable).
     #[arg(long, value_parser = endpoint)]
     pub connect: Vec<String>,
-    /// Zenoh mode.
+    /// Zenoh mode (default: client when only --connect is given, so a worker behind a
+    /// router is heard; peer otherwise).
     #[arg(long, value_parser = ["peer", "client"])]
     pub mode: Option<String>,
     /// Enable multicast scouting (off by default so runs never meet by accident).

@@ -12,7 +12,8 @@ pub struct Endpoints {
     pub listen: Vec<String>,
     /// e.g. `tcp/10.0.0.5:7447`.
     pub connect: Vec<String>,
-    /// Zenoh mode: `peer` (default) or `client`.
+    /// Zenoh mode: `peer` or `client`. Unset: `client` for a process that only connects
+    /// (no `listen`, no config file), `peer` otherwise — see [`Endpoints::effective_mode`].
     pub mode: Option<String>,
     /// Multicast scouting finds peers on the LAN; off by default so that two runs on
     /// one machine (or concurrent tests) never meet by accident.
@@ -23,6 +24,27 @@ pub struct Endpoints {
 }
 
 impl Endpoints {
+    /// The mode to put in the config, if any. A process that listens nowhere and only
+    /// connects cannot be reached by other peers, so it is a client in all but name;
+    /// and as a *peer* behind a router it may not be heard at all: a peer learner and a
+    /// peer actor connected only to `polyc router` never exchanged weights in 45 s,
+    /// while as clients they trained at once (Zenoh's default `peer_to_peer` routing
+    /// expects peers to link up directly, eclipse-zenoh/zenoh#372). So such a process
+    /// defaults to `client`, which works both through a router and straight to a
+    /// listening peer (`polyc up`, a learner with `--listen`).
+    pub fn effective_mode(&self) -> Option<&str> {
+        match &self.mode {
+            Some(m) => Some(m),
+            None if self.config_file.is_none()
+                && self.listen.is_empty()
+                && !self.connect.is_empty() =>
+            {
+                Some("client")
+            }
+            None => None,
+        }
+    }
+
     /// Builds the Zenoh config these endpoints describe.
     pub fn config(&self) -> Result<zenoh::Config> {
         let mut c = match &self.config_file {
@@ -36,8 +58,14 @@ impl Endpoints {
                 .map_err(|e| anyhow::anyhow!("{e}"))
                 .with_context(|| format!("setting Zenoh config {k} = {v}"))
         };
-        if let Some(m) = &self.mode {
+        if let Some(m) = self.effective_mode() {
             set(&mut c, "mode", serde_json::to_string(m)?)?;
+            if self.mode.is_none() {
+                // Keep what a connect-only peer did: wait for the other side to come up
+                // and reconnect after it restarts, instead of a client's exit at once.
+                set(&mut c, "connect/timeout_ms", "-1".into())?;
+                set(&mut c, "connect/exit_on_failure", "false".into())?;
+            }
         }
         if self.config_file.is_none() || !self.listen.is_empty() {
             set(
@@ -116,4 +144,38 @@ pub async fn put_json<T: Serialize>(session: &zenoh::Session, key: &str, value: 
 /// Turns a zenoh error (a boxed trait object) into anyhow with context.
 pub fn zerr(e: zenoh::Error) -> anyhow::Error {
     anyhow::anyhow!("{e}")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Endpoints;
+
+    fn ep(listen: &[&str], connect: &[&str], mode: Option<&str>) -> Endpoints {
+        Endpoints {
+            listen: listen.iter().map(|s| s.to_string()).collect(),
+            connect: connect.iter().map(|s| s.to_string()).collect(),
+            mode: mode.map(str::to_string),
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn a_process_that_only_connects_is_a_client() {
+        let r = "tcp/127.0.0.1:7447";
+        assert_eq!(ep(&[], &[r], None).effective_mode(), Some("client"));
+        assert_eq!(
+            ep(&[r], &[], None).effective_mode(),
+            None,
+            "listeners stay peers"
+        );
+        assert_eq!(ep(&[r], &[r], None).effective_mode(), None);
+        assert_eq!(ep(&[], &[], None).effective_mode(), None);
+        assert_eq!(ep(&[], &[r], Some("peer")).effective_mode(), Some("peer"));
+        let mut from_file = ep(&[], &[r], None);
+        from_file.config_file = Some("zenoh.json5".into());
+        assert_eq!(from_file.effective_mode(), None, "the file decides");
+        let c = ep(&[], &[r], None).config().unwrap();
+        assert_eq!(c.get_json("mode").unwrap(), "\"client\"");
+        assert_eq!(c.get_json("connect/exit_on_failure").unwrap(), "false");
+    }
 }

@@ -1,5 +1,6 @@
-//! `polyc router`: a learner, a certifier and an actor connect to it as Zenoh clients
-//! (no other links between them), and a plain HTTP client reads the run through the
+//! `polyc router`: a learner, a certifier and an actor connect to it with nothing but
+//! `--connect`, as the README shows (no other links between them; they become Zenoh
+//! clients), and a plain HTTP client reads the run through the
 //! router's REST plugin the way a browser dashboard does: a `GET` of the certificates
 //! and a Server-Sent Event stream of the metrics.
 
@@ -33,7 +34,10 @@ async fn roles_through_the_router_and_its_rest_plugin() {
     // Subscribe before anything publishes, so the first update's metrics are seen.
     let sse = Sse::open(&rest, &format!("/polyc/{run}/metrics/**")).unwrap();
 
-    let client = ["--mode", "client", "--connect", &ep];
+    // What the README's router commands give each role: `--connect` and nothing else.
+    // (As Zenoh peers that listen nowhere, a learner and an actor behind a router never
+    // heard each other; a process that only connects defaults to client mode.)
+    let client = ["--connect", &ep];
     let mut learner = Proc::spawn(
         "learner",
         dir.path(),
@@ -60,9 +64,8 @@ async fn roles_through_the_router_and_its_rest_plugin() {
         &[
             &["actor", "--run", &run, "--worker", "w0", "--seed", "1"][..],
             &["--n-envs", "2", "--n-steps", "256", "--max-wait-ms", "500"],
-            // What the README promises a new worker needs: nothing but --connect
-            // (a peer that does not listen, so its only link is the router).
-            &["--connect", &ep],
+            // What the README promises a new worker needs: nothing but --connect.
+            &client,
         ]
         .concat(),
     );
@@ -148,14 +151,14 @@ async fn roles_through_the_router_and_its_rest_plugin() {
     assert_eq!(c.grid, [51, 51]);
 
     // The router's admin space (through REST, as zenohd's) lists the three roles'
-    // sessions: learner and certifier as clients, the actor as a peer.
+    // sessions, all three as clients.
     let local = http::get_json(&rest, "/@/local/router", Duration::from_secs(5)).unwrap();
     let sessions = local[0]["value"]["sessions"]
         .as_array()
         .unwrap_or_else(|| panic!("admin space without sessions: {local}"));
     let count = |w: &str| sessions.iter().filter(|s| s["whatami"] == w).count();
     assert!(
-        count("client") == 2 && count("peer") == 1,
+        count("client") == 3 && count("peer") == 0,
         "router sessions: {local}"
     );
 
