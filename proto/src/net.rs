@@ -94,8 +94,28 @@ impl Endpoints {
     /// Opens a session, naming the endpoints in the error if it fails.
     pub async fn open(&self) -> Result<zenoh::Session> {
         let c = self.config()?;
-        zenoh::open(c)
-            .await
+        // Zenoh waits for `connect` endpoints without a word (forever, by our default);
+        // say so now and then, so a mistyped or down host is not a silent hang. A plain
+        // thread: a tokio timer did not fire while the open was retrying.
+        let (opened, watch) = std::sync::mpsc::channel::<()>();
+        if !self.connect.is_empty() {
+            let connect = self.connect.clone();
+            std::thread::spawn(move || {
+                let started = std::time::Instant::now();
+                let mut wait = std::time::Duration::from_secs(5);
+                while let Err(std::sync::mpsc::RecvTimeoutError::Timeout) = watch.recv_timeout(wait)
+                {
+                    tracing::warn!(
+                        "still waiting to connect to {connect:?} after {} s; is it up and reachable?",
+                        started.elapsed().as_secs()
+                    );
+                    wait = std::time::Duration::from_secs(30);
+                }
+            });
+        }
+        let session = zenoh::open(c).await;
+        drop(opened);
+        session
             .map_err(|e| anyhow::anyhow!("{e}"))
             .with_context(|| {
                 format!(
