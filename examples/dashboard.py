@@ -43,7 +43,7 @@ def main():
     p.add_argument("--timeout", type=float, metavar="S",
                    help="give up after S seconds (exit 1 with a message)")
     p.add_argument("--every", type=float, default=1.0, metavar="S",
-                   help="at most one learner row per run every S seconds (default 1)")
+                   help="at most one learner row and one eval row per run every S seconds (default 1)")
     args = p.parse_args()
 
     conf = zenoh.Config()
@@ -66,7 +66,7 @@ def main():
             samples.put(reply.ok)
 
     actors = {}        # run -> set of worker ids
-    last_row = {}      # run -> time of its last learner row
+    last_row = {}      # run, or (run, "eval") -> time of its last learner / eval row
     deadline = None if args.timeout is None else time.monotonic() + args.timeout
     print(f"dashboard: watching {prefix}/{{metrics,certificates}}/** via {args.connect}", flush=True)
     print(HEADER, flush=True)
@@ -96,6 +96,13 @@ def main():
                 print(COLUMNS.format(
                     now, run, "learner", msg["policy_version"], msg["env_steps"],
                     num(msg["mean_return"]), len(actors.get(run, ())), "", "", ""), flush=True)
+            elif topic == "metrics" and key[3] == "eval":
+                if time.monotonic() - last_row.get((run, "eval"), -1e9) < args.every:
+                    continue
+                last_row[(run, "eval")] = time.monotonic()
+                print(COLUMNS.format(
+                    now, run, "eval", msg["policy_version"], msg["env_steps"],
+                    num(msg["mean_return"]), "", "", "", ""), flush=True)
             elif topic == "certificates":
                 print(COLUMNS.format(
                     now, run, "certificate", msg["checkpoint_version"], "", "", "",

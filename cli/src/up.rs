@@ -7,7 +7,7 @@ use crate::args::*;
 use crate::CertArgs;
 use anyhow::{Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
-use proto::status::{Certificate, LearnerMetrics};
+use proto::status::{Certificate, EvalMetrics, LearnerMetrics};
 use serde::Serialize;
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
@@ -179,8 +179,22 @@ pub async fn run(a: UpArgs) -> Result<()> {
 
     // After every update, before the next: evaluate the new policy deterministically and
     // stop at exactly these weights once solved (SB3's EvalCallback does the same).
+    // Evaluations go out on `metrics/eval/up` from a task of their own: the hook runs
+    // inside the learner's loop and must not wait on the network.
+    let (eval_tx, mut eval_rx) = tokio::sync::mpsc::unbounded_channel::<EvalMetrics>();
+    let eval_publisher = {
+        let (session, key) = (session.clone(), proto::keys::metrics(&run, "eval", "up"));
+        tokio::spawn(async move {
+            while let Some(m) = eval_rx.recv().await {
+                if let Err(e) = proto::net::put_json(&session, &key, &m).await {
+                    tracing::warn!("{e:#}");
+                }
+            }
+        })
+    };
     let hook: learner::AfterUpdate = {
         let (env, bar, progress, crx) = (env.clone(), bar.clone(), progress.clone(), crx.clone());
+        let run = run.clone();
         let (episodes, no_early_stop, no_progress, max_steps) = (
             a.eval_episodes,
             a.no_early_stop,
@@ -195,6 +209,14 @@ pub async fn run(a: UpArgs) -> Result<()> {
             let eval_msg = match eval {
                 Ok(r) => {
                     pr.last_eval = Some((r.mean_return, r.std_return));
+                    let _ = eval_tx.send(EvalMetrics {
+                        run: run.clone(),
+                        policy_version: m.policy_version,
+                        env_steps: m.env_steps,
+                        mean_return: r.mean_return,
+                        std_return: r.std_return,
+                        episodes: r.episodes as u64,
+                    });
                     if r.mean_return >= solved_return && pr.solved_at.is_none() {
                         pr.solved_at = Some((m.env_steps, started.elapsed().as_secs_f64()));
                         stop = !no_early_stop;
@@ -447,6 +469,8 @@ pub async fn run(a: UpArgs) -> Result<()> {
         None => println!("no certificate for the final checkpoint"),
     }
     println!("summary: {}", run_dir.join("summary.json").display());
+    // The learner has dropped the hook, so the publisher has sent the last evaluation.
+    eval_publisher.await.ok();
     session.close().await.map_err(proto::net::zerr)?;
     Ok(())
 }

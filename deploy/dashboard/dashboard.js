@@ -17,7 +17,8 @@ const fmt = (x, digits = 1) => (x === null || x === undefined ? "–" : x.toFixe
 const pct = (x) => (x === null || x === undefined ? "–" : `${(100 * x).toFixed(2)}%`);
 const steps = (n) => n.toLocaleString("en-US");
 
-const curves = new Map();   // run -> [[env_steps, mean_return], ...]
+const curves = new Map();   // run -> [[env_steps, mean_return], ...] (training episodes)
+const evals = new Map();    // run -> [[env_steps, mean_return], ...] (polyc up's evaluations)
 let shownCert = null;
 let events = 0;
 
@@ -32,6 +33,13 @@ function onLearner(m) {
   $("mean-return").textContent = fmt(m.mean_return);
   $("workers").textContent = m.workers_seen.length ? m.workers_seen.join(", ") : "–";
   $("steps-per-s").textContent = steps(Math.round(m.steps_per_s));
+  scheduleDraw();
+}
+
+function onEval(m) {
+  if (!evals.has(m.run)) evals.set(m.run, []);
+  evals.get(m.run).push([m.env_steps, m.mean_return]);
+  $("eval-return").textContent = fmt(m.mean_return);
   scheduleDraw();
 }
 
@@ -71,6 +79,7 @@ function onPicture(sample) {
 function route(sample) {
   const [, , topic, role] = sample.key.split("/");   // polyc/<run>/<topic>/...
   if (topic === "metrics" && role === "learner") onLearner(sample.value);
+  else if (topic === "metrics" && role === "eval") onEval(sample.value);
   else if (topic === "certificates") onCertificate(sample.value);
   else if (topic === "pictures") onPicture(sample);
 }
@@ -137,14 +146,20 @@ function draw() {
   drawPending = false;
   const svg = $("curve");
   const W = 640, H = 320, L = 60, R = 16, T = 12, B = 40;
-  const all = [...curves.values()].flat();
+  // Training-return curves solid, evaluation curves dashed, one colour per run.
+  const runs = [...new Set([...curves.keys(), ...evals.keys()])];
+  const series = runs.flatMap((run, i) => [
+    { run, i, pts: curves.get(run) || [], eval: false },
+    { run, i, pts: evals.get(run) || [], eval: true },
+  ]);
+  const all = series.flatMap((s) => s.pts);
   svg.replaceChildren();
   svg.dataset.points = all.length;
   if (!all.length) {
     // mean_return is null until an episode from the reset distribution ends, and always
     // when every episode starts uniformly over the domain (polyc up's default).
     const why = curves.size ? "learner metrics arrive without a mean return (no episode from the reset distribution yet)"
-                            : "waiting for learner metrics…";
+                            : "waiting for learner or evaluation metrics…";
     svg.append(el("text", { x: W / 2, y: H / 2, "text-anchor": "middle", class: "tick" }, why));
     return;
   }
@@ -168,14 +183,14 @@ function draw() {
   svg.append(el("text", { x: (L + W - R) / 2, y: H - 6, "text-anchor": "middle", class: "label" }, "env steps"));
   svg.append(el("text", { x: 14, y: (T + H - B) / 2, "text-anchor": "middle", class: "label",
                           transform: `rotate(-90 14 ${(T + H - B) / 2})` }, "mean return"));
-  [...curves.entries()].forEach(([run, pts], i) => {
-    if (!pts.length) return;
+  for (const { run, i, pts, eval: isEval } of series) {
+    if (!pts.length) continue;
     const sorted = [...pts].sort((a, b) => a[0] - b[0]);
     const d = sorted.map(([x, y], j) => `${j ? "L" : "M"}${sx(x).toFixed(1)},${sy(y).toFixed(1)}`).join("");
-    const path = el("path", { d, class: "series", stroke: COLORS[i % COLORS.length] });
-    path.append(el("title", {}, run));
+    const path = el("path", { d, class: isEval ? "series eval" : "series", stroke: COLORS[i % COLORS.length] });
+    path.append(el("title", {}, isEval ? `${run}: evaluation return` : `${run}: training return`));
     svg.append(path);
-  });
+  }
 }
 
 // ---- start ----------------------------------------------------------------------------
@@ -183,6 +198,7 @@ function draw() {
 $("run").textContent = RUN === "*" ? "(every run)" : RUN;
 draw();
 subscribe(`${PREFIX}/metrics/learner/**`);
+subscribe(`${PREFIX}/metrics/eval/**`);
 subscribe(`${PREFIX}/certificates/**`);
 subscribe(`${PREFIX}/pictures/**`);
 latest(`${PREFIX}/certificates/**`);

@@ -126,6 +126,22 @@ impl Certificate {
     }
 }
 
+/// A supervisor's deterministic evaluation of a policy version, published by `polyc up`
+/// after every update on `metrics/eval/<id>`: the learning curve when training episodes
+/// report no return (every episode started uniformly over the domain).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct EvalMetrics {
+    pub run: String,
+    pub policy_version: u64,
+    /// The learner's env-step count at that version.
+    pub env_steps: u64,
+    /// Mean and standard deviation of the policy mean's return over `episodes` episodes
+    /// from the environment's reset distribution (fixed seeds).
+    pub mean_return: f64,
+    pub std_return: f64,
+    pub episodes: u64,
+}
+
 /// The learner's metrics, published after every update on `metrics/learner/<id>`.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct LearnerMetrics {

@@ -106,3 +106,98 @@ async fn learner_and_actor_metrics_validate_against_the_documented_schema() {
     }
     eprintln!("{checked} metrics messages validated");
 }
+
+/// `polyc up` publishes its deterministic evaluation after every update on
+/// `metrics/eval/up` (the learning curve when every training episode starts uniformly
+/// over the domain, as by default); each message validates as `$defs/eval` only, and
+/// the last one is the evaluation of the final policy version.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn up_evaluations_validate_against_the_documented_schema() {
+    let schema: Value = serde_json::from_str(SCHEMA).expect("the schema is valid JSON");
+    let dir = TestDir::new("eval-schema");
+    let run = unique_run("evalschema");
+    let port = free_port();
+    let ep = endpoint(port);
+    let runs = dir.path().join("runs");
+    let mut up = Proc::spawn(
+        "up",
+        dir.path(),
+        &[
+            "up",
+            "--run",
+            &run,
+            "--runs-dir",
+            runs.to_str().unwrap(),
+            "--listen",
+            &ep,
+            "--no-progress",
+            "--max-env-steps",
+            "16384",
+            "--eval-episodes",
+            "10",
+            "--grid",
+            "51x51",
+            "--mc-trials",
+            "100",
+        ],
+    );
+    wait_listening(port, Duration::from_secs(20), &mut [&mut up])
+        .await
+        .unwrap();
+    let session = client_session(port).await.unwrap();
+    let sub = subscribe(&session, &format!("polyc/{run}/metrics/eval/**"))
+        .await
+        .unwrap();
+    let mut seen: Vec<Value> = Vec::new();
+    let deadline = std::time::Instant::now() + Duration::from_secs(120);
+    while up.exited().is_none() {
+        assert!(std::time::Instant::now() < deadline, "{}", up.report());
+        let Ok(Ok(sample)) =
+            tokio::time::timeout(Duration::from_millis(200), sub.recv_async()).await
+        else {
+            continue;
+        };
+        let key = sample.key_expr().as_str().to_string();
+        assert_eq!(key, format!("polyc/{run}/metrics/eval/up"));
+        assert_eq!(sample.encoding().to_string(), "application/json", "{key}");
+        let v: Value = serde_json::from_slice(&sample.payload().to_bytes()).unwrap();
+        let errors = validate_def(&schema, "eval", &v);
+        assert!(errors.is_empty(), "{key}: {errors:#?}\n{v:#}");
+        assert!(validate(&schema, &v).is_empty(), "{v:#}");
+        for other in ["learner", "actor"] {
+            assert!(
+                !validate_def(&schema, other, &v).is_empty(),
+                "passes as {other}"
+            );
+        }
+        assert_eq!(v["run"], run.as_str());
+        assert_eq!(v["episodes"], 10);
+        seen.push(v);
+    }
+    assert!(up.exited().is_some_and(|s| s.success()), "{}", up.report());
+    // Some of the early messages may have gone out before we subscribed; the rest are
+    // one per update, in order, ending with the final version.
+    assert!(
+        seen.len() >= 2,
+        "{} evaluations seen:\n{}",
+        seen.len(),
+        up.report()
+    );
+    let versions: Vec<u64> = seen
+        .iter()
+        .map(|v| v["policy_version"].as_u64().unwrap())
+        .collect();
+    assert!(
+        versions.windows(2).all(|w| w[1] == w[0] + 1),
+        "{versions:?}"
+    );
+    let summary: Value = serde_json::from_str(
+        &std::fs::read_to_string(runs.join(&run).join("summary.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(
+        versions.last().copied(),
+        summary["policy_version"].as_u64(),
+        "{summary}"
+    );
+}
