@@ -328,6 +328,31 @@ pub async fn wait_listening(port: u16, timeout: Duration, procs: &mut [&mut Proc
     }
 }
 
+/// `polyc learner --run <run> --listen tcp/127.0.0.1:<port> --runs-dir <runs> <extra…>`
+/// in `dir`, returned once it listens (panics if it dies or does not within 20 s).
+pub async fn start_learner(dir: &Path, run: &str, port: u16, runs: &Path, extra: &[&str]) -> Proc {
+    let ep = endpoint(port);
+    let runs = runs.to_str().expect("runs dir is UTF-8");
+    let mut args = vec!["learner", "--run", run, "--listen", &ep, "--runs-dir", runs];
+    args.extend_from_slice(extra);
+    let mut learner = Proc::spawn("learner", dir, &args);
+    wait_listening(port, Duration::from_secs(20), &mut [&mut learner])
+        .await
+        .unwrap_or_else(|e| panic!("{e:#}\n{}", learner.report()));
+    learner
+}
+
+/// Small, quick segments for an actor in a test: 2 envs × 1024 steps, and at most
+/// 500 ms of waiting for new weights.
+pub const QUICK_ACTOR: [&str; 6] = ["--n-envs", "2", "--n-steps", "1024", "--max-wait-ms", "500"];
+
+/// `polyc actor --run <run> --worker <worker> --connect <ep> <extra…>` in `dir`.
+pub fn start_actor(dir: &Path, run: &str, worker: &str, ep: &str, extra: &[&str]) -> Proc {
+    let mut args = vec!["actor", "--run", run, "--worker", worker, "--connect", ep];
+    args.extend_from_slice(extra);
+    Proc::spawn("actor", dir, &args)
+}
+
 /// A Zenoh client session connected to `tcp/127.0.0.1:<port>`, not listening, with
 /// multicast scouting off (so concurrent tests never meet).
 pub async fn client_session(port: u16) -> Result<Session> {

@@ -82,45 +82,15 @@ async fn python_dashboard_shows_training_and_the_published_certificate() {
     let runs = dir.path().join("runs");
     let runs = runs.to_str().unwrap();
 
-    let mut learner = Proc::spawn(
-        "learner",
+    let mut learner = start_learner(
         dir.path(),
-        &[
-            "learner",
-            "--run",
-            &run,
-            "--listen",
-            &ep,
-            "--runs-dir",
-            runs,
-            "--batch-size",
-            "2048",
-            "--checkpoint-every",
-            "2",
-        ],
-    );
-    wait_listening(port, Duration::from_secs(20), &mut [&mut learner])
-        .await
-        .unwrap();
-    let mut actor = Proc::spawn(
-        "actor",
-        dir.path(),
-        &[
-            "actor",
-            "--run",
-            &run,
-            "--worker",
-            "w0",
-            "--connect",
-            &ep,
-            "--n-envs",
-            "2",
-            "--n-steps",
-            "1024",
-            "--max-wait-ms",
-            "500",
-        ],
-    );
+        &run,
+        port,
+        std::path::Path::new(runs),
+        &["--batch-size", "2048", "--checkpoint-every", "2"],
+    )
+    .await;
+    let mut actor = start_actor(dir.path(), &run, "w0", &ep, &QUICK_ACTOR);
     let session = client_session(port).await.unwrap();
     let metrics = subscribe(&session, &format!("polyc/{run}/metrics/learner/*"))
         .await

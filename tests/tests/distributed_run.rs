@@ -16,24 +16,14 @@ async fn learner_certifier_and_two_actors() {
     let runs = dir.path().join("runs");
     let runs = runs.to_str().unwrap();
 
-    let mut learner = Proc::spawn(
-        "learner",
+    let mut learner = start_learner(
         dir.path(),
-        &[
-            "learner",
-            "--run",
-            &run,
-            "--listen",
-            &ep,
-            "--runs-dir",
-            runs,
-            "--checkpoint-every",
-            "2",
-        ],
-    );
-    wait_listening(port, Duration::from_secs(20), &mut [&mut learner])
-        .await
-        .unwrap();
+        &run,
+        port,
+        std::path::Path::new(runs),
+        &["--checkpoint-every", "2"],
+    )
+    .await;
     let session = client_session(port).await.unwrap();
     let metrics = subscribe(&session, &format!("polyc/{run}/metrics/learner/*"))
         .await

@@ -151,26 +151,8 @@ async fn hostile_transitions_are_dropped_and_counted() {
     let dir = TestDir::new("hostile");
     let run = unique_run("hostile");
     let port = free_port();
-    let ep = endpoint(port);
     let runs = dir.path().join("runs");
-    let mut learner = Proc::spawn(
-        "learner",
-        dir.path(),
-        &[
-            "learner",
-            "--run",
-            &run,
-            "--listen",
-            &ep,
-            "--runs-dir",
-            runs.to_str().unwrap(),
-            "--batch-size",
-            "2048",
-        ],
-    );
-    wait_listening(port, Duration::from_secs(20), &mut [&mut learner])
-        .await
-        .unwrap();
+    let mut learner = start_learner(dir.path(), &run, port, &runs, &["--batch-size", "2048"]).await;
     let session = client_session(port).await.unwrap();
     let metrics = subscribe(&session, &format!("polyc/{run}/metrics/learner/*"))
         .await

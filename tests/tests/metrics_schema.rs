@@ -17,47 +17,12 @@ async fn learner_and_actor_metrics_validate_against_the_documented_schema() {
     let port = free_port();
     let ep = endpoint(port);
     let runs = dir.path().join("runs");
-    let mut learner = Proc::spawn(
-        "learner",
-        dir.path(),
-        &[
-            "learner",
-            "--run",
-            &run,
-            "--listen",
-            &ep,
-            "--runs-dir",
-            runs.to_str().unwrap(),
-            "--batch-size",
-            "2048",
-        ],
-    );
-    wait_listening(port, Duration::from_secs(20), &mut [&mut learner])
-        .await
-        .unwrap();
+    let mut learner = start_learner(dir.path(), &run, port, &runs, &["--batch-size", "2048"]).await;
     let session = client_session(port).await.unwrap();
     let sub = subscribe(&session, &format!("polyc/{run}/metrics/**"))
         .await
         .unwrap();
-    let mut actor = Proc::spawn(
-        "actor",
-        dir.path(),
-        &[
-            "actor",
-            "--run",
-            &run,
-            "--worker",
-            "w0",
-            "--connect",
-            &ep,
-            "--n-envs",
-            "2",
-            "--n-steps",
-            "1024",
-            "--max-wait-ms",
-            "500",
-        ],
-    );
+    let mut actor = start_actor(dir.path(), &run, "w0", &ep, &QUICK_ACTOR);
 
     // Until both roles have published, the learner three updates, the last with a mean
     // return (not null).

@@ -39,26 +39,14 @@ async fn certifier_publishes_landscape_pictures_and_polyc_plot_draws_a_run() {
     let runs_s = runs.to_str().unwrap();
     let run_dir = runs.join(&run);
 
-    let mut learner = Proc::spawn(
-        "learner",
+    let mut learner = start_learner(
         dir.path(),
-        &[
-            "learner",
-            "--run",
-            &run,
-            "--listen",
-            &ep,
-            "--runs-dir",
-            runs_s,
-            "--batch-size",
-            "2048",
-            "--checkpoint-every",
-            "1",
-        ],
-    );
-    wait_listening(port, Duration::from_secs(20), &mut [&mut learner])
-        .await
-        .unwrap();
+        &run,
+        port,
+        &runs,
+        &["--batch-size", "2048", "--checkpoint-every", "1"],
+    )
+    .await;
     let session = client_session(port).await.unwrap();
     let key = format!("polyc/{run}/pictures/landscape");
     let pictures = subscribe(&session, &key).await.unwrap();
@@ -79,25 +67,7 @@ async fn certifier_publishes_landscape_pictures_and_polyc_plot_draws_a_run() {
             "100",
         ],
     );
-    let mut actor = Proc::spawn(
-        "actor",
-        dir.path(),
-        &[
-            "actor",
-            "--run",
-            &run,
-            "--worker",
-            "w0",
-            "--connect",
-            &ep,
-            "--n-envs",
-            "2",
-            "--n-steps",
-            "1024",
-            "--max-wait-ms",
-            "500",
-        ],
-    );
+    let mut actor = start_actor(dir.path(), &run, "w0", &ep, &QUICK_ACTOR);
 
     // A PNG arrives on the pictures key, with its encoding.
     let deadline = Instant::now() + Duration::from_secs(60);
