@@ -979,6 +979,13 @@ pub fn certify(
         },
         lipschitz: Some(lipschitz),
         sampling: None,
+        soundness: "heuristic".into(),
+        claim: String::new(),
+        fixed_points: Vec::new(),
+        counterexamples: Vec::new(),
+        sound: None,
+        mc_success_lower_bound: None,
+        mc_confidence: None,
         elapsed_s: started.elapsed().as_secs_f64(),
     };
     let landscape = Landscape {

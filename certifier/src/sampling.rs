@@ -182,6 +182,13 @@ pub fn certify_sampled(
             violating_fraction_bound: bound,
             samples_in_band: in_band as u64,
         }),
+        soundness: "heuristic".into(),
+        claim: String::new(),
+        fixed_points: Vec::new(),
+        counterexamples: Vec::new(),
+        sound: None,
+        mc_success_lower_bound: None,
+        mc_confidence: None,
         elapsed_s: started.elapsed().as_secs_f64(),
     })
 }

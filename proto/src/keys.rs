@@ -7,6 +7,7 @@
 //! | `checkpoints` | [`crate::Checkpoint`], binary; also answered on `get` |
 //! | `certificates/<version>` | certificate JSON; a `get` returns the latest |
 //! | `metrics/<role>/<id>` | metrics JSON |
+//! | `counterexamples/<version>` | [`crate::status::CounterexampleSet`] JSON: states where the certifier found the decrease condition false |
 //! | `pictures/landscape` | the latest certificate's landscape picture, PNG (`image/png`); a `get` returns it |
 //! | `alive/<role>/<id>` | liveliness token |
 
@@ -46,6 +47,12 @@ pub fn certificate(run: &str, version: u64) -> String {
 }
 pub fn certificates_all(run: &str) -> String {
     format!("{ROOT}/{run}/certificates/**")
+}
+pub fn counterexamples(run: &str, version: u64) -> String {
+    format!("{ROOT}/{run}/counterexamples/{version}")
+}
+pub fn counterexamples_all(run: &str) -> String {
+    format!("{ROOT}/{run}/counterexamples/**")
 }
 pub fn pictures_landscape(run: &str) -> String {
     format!("{ROOT}/{run}/pictures/landscape")

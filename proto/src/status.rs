@@ -5,7 +5,7 @@
 
 use serde::{Deserialize, Serialize};
 
-pub const CERTIFICATE_SCHEMA_VERSION: u32 = 2;
+pub const CERTIFICATE_SCHEMA_VERSION: u32 = 3;
 
 /// One axis of a box in state coordinates.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -117,7 +117,128 @@ pub struct Certificate {
     /// The sampling method's statistics (null for the grid method).
     #[serde(default)]
     pub sampling: Option<SamplingReport>,
+    /// `sound` (proved over the whole continuum of the set it names, by interval
+    /// bounds with outward rounding) or `heuristic` (checked at cell centres or samples,
+    /// or under an assumed constant).
+    #[serde(default = "heuristic")]
+    pub soundness: String,
+    /// What the certificate claims and on what it rests, in words.
+    #[serde(default)]
+    pub claim: String,
+    /// The closed loop's fixed points found in D (sound mode enumerates all of them).
+    #[serde(default)]
+    pub fixed_points: Vec<FixedPoint>,
+    /// States where the decrease condition was found false (sound mode: proven at the
+    /// point); published for the learner on `counterexamples/<version>`.
+    #[serde(default)]
+    pub counterexamples: Vec<Counterexample>,
+    /// Sound mode's branch-and-bound statistics and the local-stability proof.
+    #[serde(default)]
+    pub sound: Option<SoundReport>,
+    /// Clopper–Pearson lower bound (at `mc_confidence`) on the Monte-Carlo success
+    /// probability.
+    #[serde(default)]
+    pub mc_success_lower_bound: Option<f64>,
+    #[serde(default)]
+    pub mc_confidence: Option<f64>,
     pub elapsed_s: f64,
+}
+
+fn heuristic() -> String {
+    "heuristic".into()
+}
+
+/// A fixed point of the closed loop, x = F(x), isolated in a small box.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct FixedPoint {
+    /// Newton-refined estimate (state coordinates).
+    pub state: Vec<f64>,
+    /// A box that holds the fixed point (and, when `proven`, exactly one).
+    pub box_low: Vec<f64>,
+    pub box_high: Vec<f64>,
+    /// Bounds on V over that box.
+    pub v_low: f64,
+    pub v_high: f64,
+    /// `equilibrium` (the one the certificate is about), `stable`, `saddle`,
+    /// `unstable` (from the eigenvalues of the closed loop's Jacobian there) or
+    /// `unknown`.
+    pub kind: String,
+    /// Moduli of the Jacobian's eigenvalues at `state`.
+    pub eigenvalue_moduli: Vec<f64>,
+    /// Existence and uniqueness in the box proven (Krawczyk test); otherwise the box is
+    /// one the search could not exclude.
+    pub proven: bool,
+    /// Whether the box meets the certified set S (never, in a sound certificate, for any
+    /// but the equilibrium).
+    pub in_certified_set: bool,
+}
+
+/// A state where the decrease condition G(x) = V(F(x)) − (1 − aΔt)·V(x) < 0 fails.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Counterexample {
+    pub state: Vec<f64>,
+    pub v: f64,
+    /// A rigorous lower bound on the decrease function at `state` (≥ 0: violated).
+    pub g: f64,
+}
+
+/// What sound mode computed: the paving, the local-stability proof, the topology of
+/// the certified set and the float model.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SoundReport {
+    /// Boxes whose bounds were computed (every split evaluates two).
+    pub boxes_evaluated: u64,
+    pub splits: u64,
+    /// Leaves of the final paving.
+    pub leaves: u64,
+    /// Leaves proven inside S (V ≤ c2 on the whole box): the certified volume.
+    pub leaves_certified: u64,
+    /// Smallest box width allowed per axis.
+    pub min_width: Vec<f64>,
+    /// V is shifted by this constant (a lower bound of V on E) in the rate condition:
+    /// W = V − v_offset ≥ 0 and W(F(x)) < (1 − aΔt)·W(x) on S outside E.
+    pub v_offset: f64,
+    /// The local-stability ellipsoid E = {x : ‖R(x − centre)‖₂ ≤ radius}.
+    pub local_centre: Vec<f64>,
+    /// R, row-major.
+    pub local_r: Vec<f64>,
+    pub local_radius: f64,
+    /// Proven bound on ‖R·J·R⁻¹‖₂ over E (J the closed loop's Jacobian): F contracts E.
+    pub local_contraction: f64,
+    /// The deployed closed loop is driven into this R-norm ball around `local_centre`.
+    pub local_ultimate_radius: f64,
+    /// Bounding box of E.
+    pub local_box_low: Vec<f64>,
+    pub local_box_high: Vec<f64>,
+    /// Topology of the union of certified boxes (2-D domains; null otherwise).
+    pub components: Option<u64>,
+    pub holes: Option<u64>,
+    pub euler_characteristic: Option<i64>,
+    /// Whether the set wraps around a periodic axis.
+    pub wraps_around: Option<bool>,
+    /// Bound on |deployed f32 policy action − exact policy action|, per action.
+    pub action_error_bound: Vec<f64>,
+    /// Absolute widening of each next-state coordinate for the simulator's f64 rounding.
+    pub simulator_rounding: f64,
+    /// What limited c2, in words.
+    pub limited_by: String,
+    /// Seconds in the level search and in the fixed-point search.
+    pub search_s: f64,
+    pub fixed_point_s: f64,
+}
+
+/// Counterexample states for one checkpoint, published by the certifier on
+/// `counterexamples/<version>` (JSON) for the learner's Lyapunov risk.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct CounterexampleSet {
+    pub run: String,
+    pub env: String,
+    pub checkpoint_version: u64,
+    /// State coordinates, one vector per counterexample.
+    pub states: Vec<Vec<f64>>,
+    /// Fixed points other than the equilibrium (also states the critic must rank high).
+    #[serde(default)]
+    pub fixed_points: Vec<Vec<f64>>,
 }
 
 impl Certificate {
