@@ -6,6 +6,7 @@
 #![allow(clippy::needless_range_loop)]
 
 use anyhow::{bail, Result};
+use envs::interval::Tv;
 use envs::Env;
 use nn::{Critic, Mat, Policy};
 use proto::status::{Certificate, Interval, LipschitzReport, CERTIFICATE_SCHEMA_VERSION};
@@ -25,6 +26,12 @@ pub trait Candidate: Sync {
     /// A proven upper bound on V's Lipschitz constant over the domain (Euclidean norm in
     /// state coordinates), if the candidate has one.
     fn lipschitz_bound(&self, _env: &dyn Env) -> Option<f64> {
+        None
+    }
+    /// Interval extension for sound mode: encloses V, with slopes, over each of `n`
+    /// boxes (`x` holds `state_dim` coordinates per box, each with `nd` slopes). None
+    /// when the candidate has no interval extension.
+    fn enclose(&self, _env: &dyn Env, _x: &[Tv], _n: usize, _nd: usize) -> Option<Vec<Tv>> {
         None
     }
 }
@@ -66,15 +73,20 @@ impl Candidate for CriticCandidate {
         };
         Some(self.0.net.lipschitz_bound() as f64 * scale * env.spec().observation_lipschitz)
     }
+    fn enclose(&self, env: &dyn Env, x: &[Tv], n: usize, nd: usize) -> Option<Vec<Tv>> {
+        Some(crate::sound::bounds::CriticBound::new(&self.0).enclose(env, x, n, nd))
+    }
 }
 
 /// Which conditions a certificate checks.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Mode {
-    /// The paper's Almost Lyapunov conditions: violation components in B of volume ≤ ε
-    /// are tolerated; conditions are checked at cell centres.
+    /// A proof over the whole continuum: interval branch-and-bound (see [`crate::sound`]).
     #[default]
+    Sound,
+    /// Heuristic: the paper's Almost Lyapunov conditions: violation components in B of volume ≤ ε
+    /// are tolerated; conditions are checked at cell centres.
     Almost,
     /// No violation anywhere in B, with a Lipschitz margin so that the check at a cell
     /// centre covers the whole cell.
@@ -84,6 +96,7 @@ pub enum Mode {
 impl Mode {
     pub fn name(self) -> &'static str {
         match self {
+            Mode::Sound => "sound",
             Mode::Almost => "almost",
             Mode::Strict => "strict",
         }
@@ -94,9 +107,12 @@ impl std::str::FromStr for Mode {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {
         match s {
+            "sound" => Ok(Mode::Sound),
             "almost" => Ok(Mode::Almost),
             "strict" => Ok(Mode::Strict),
-            other => Err(format!("unknown mode {other:?}; known: almost, strict")),
+            other => Err(format!(
+                "unknown certification mode {other:?}; known: sound, almost, strict"
+            )),
         }
     }
 }
@@ -145,6 +161,20 @@ pub struct CertifyConfig {
     /// width) that {V < c2} must keep off.
     pub boundary_layer_fraction: f64,
     pub seed: u64,
+    /// Sound mode: boxes per axis of the initial paving (a power of two).
+    pub sound_initial: usize,
+    /// Sound mode: how many times a box may be halved along one axis beyond the
+    /// initial paving (the minimum width is the domain width / (initial · 2^depth)).
+    pub sound_max_depth: u32,
+    /// Sound mode: budget of box evaluations for the level search (and again for the
+    /// fixed-point search); past it undecided boxes count as unprovable.
+    pub sound_max_boxes: u64,
+    /// Sound mode: wall-time budget of the level search, seconds.
+    pub sound_time_limit_s: f64,
+    /// Sound mode: at most this many counterexample states in the certificate.
+    pub sound_max_counterexamples: usize,
+    /// Confidence of the Monte-Carlo success fraction's Clopper–Pearson lower bound.
+    pub mc_confidence: f64,
 }
 
 /// How the domain is covered.
@@ -199,6 +229,25 @@ impl CertifyConfig {
                 self.lipschitz_safety
             );
         }
+        if !(self.sound_initial.is_power_of_two() && (2..=1024).contains(&self.sound_initial)) {
+            bail!(
+                "sound initial paving {} must be a power of two between 2 and 1024 boxes per axis",
+                self.sound_initial
+            );
+        }
+        if self.sound_initial.trailing_zeros() + self.sound_max_depth > 16 {
+            bail!(
+                "sound depth {} with an initial paving of {} gives more than 2^16 boxes per axis",
+                self.sound_max_depth,
+                self.sound_initial
+            );
+        }
+        if !(self.mc_confidence > 0.0 && self.mc_confidence < 1.0) {
+            bail!(
+                "Monte-Carlo confidence {} must be in (0, 1)",
+                self.mc_confidence
+            );
+        }
         if !(0.0..=1.0).contains(&self.mc_required) {
             bail!(
                 "required Monte-Carlo success {} must be in [0, 1]",
@@ -229,6 +278,12 @@ impl Default for CertifyConfig {
             sampling_beta: 1e-3,
             boundary_layer_fraction: 0.01,
             seed: 0,
+            sound_initial: 32,
+            sound_max_depth: 9,
+            sound_max_boxes: 3_000_000,
+            sound_time_limit_s: 600.0,
+            sound_max_counterexamples: 256,
+            mc_confidence: 0.95,
         }
     }
 }
@@ -529,6 +584,9 @@ pub fn certify(
     run: &str,
     version: u64,
 ) -> Result<(Certificate, Landscape)> {
+    if cfg.mode == Mode::Sound {
+        return crate::sound::certify_sound(env, policy, candidate, cfg, run, version);
+    }
     if cfg.method == Method::Sampling {
         let cert = crate::sampling::certify_sampled(env, policy, candidate, cfg, run, version)?;
         // No cells, so no landscape: pictures need the grid method.
@@ -555,7 +613,7 @@ pub fn certify(
     // Strict mode tolerates no violation component at all.
     let epsilon = match cfg.mode {
         Mode::Almost => cfg.epsilon_fraction * domain_volume,
-        Mode::Strict => 0.0,
+        Mode::Strict | Mode::Sound => 0.0,
     };
     let cell_vol = grid.cell_volume();
 
@@ -569,7 +627,7 @@ pub fn certify(
     let decrease: Vec<f64> = (0..n).map(|i| lie[i] + cfg.rate_a * values[i]).collect();
     let radius = grid.cell_radius();
     let (margin, v_margin) = match cfg.mode {
-        Mode::Almost => (vec![0.0; n], vec![0.0; n]),
+        Mode::Almost | Mode::Sound => (vec![0.0; n], vec![0.0; n]),
         Mode::Strict => {
             let k = cfg.lipschitz_safety * radius;
             let m = grid
@@ -951,7 +1009,7 @@ pub fn certify(
         assumptions: {
             let mut a = Vec::new();
             match cfg.mode {
-                Mode::Almost => a.push(format!(
+                Mode::Almost | Mode::Sound => a.push(format!(
                     "conditions are checked at the {n} cell centres of a {:?} grid only; the space between centres is covered by continuity, not by a Lipschitz margin",
                     cfg.grid
                 )),
@@ -1091,7 +1149,7 @@ fn lipschitz_report(
 
 /// The certificate's description of D: one interval per state coordinate, with the
 /// periodic and invariant flags the check used.
-pub(crate) fn domain_intervals(sp: &envs::EnvSpec, cfg: &CertifyConfig) -> Vec<Interval> {
+pub fn domain_intervals(sp: &envs::EnvSpec, cfg: &CertifyConfig) -> Vec<Interval> {
     sp.domain
         .iter()
         .zip(&sp.state_names)

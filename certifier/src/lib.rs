@@ -14,10 +14,12 @@
 //! cell centres, and the certificate lists the assumptions it rests on.
 
 pub mod candidates;
+pub mod certificate;
 pub mod grid;
 pub mod plot;
 pub mod sampling;
 pub mod service;
+pub mod sound;
 
 pub use grid::{certify, Candidate, CertifyConfig, CriticCandidate, Landscape, Method, Mode};
 pub use service::{run, CertifierConfig};

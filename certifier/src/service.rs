@@ -174,49 +174,73 @@ pub async fn run(
         if ckpt.run != cfg.run || last_version == Some(ckpt.version) {
             continue;
         }
-        let c = cfg.certify.clone();
         let version = ckpt.version;
-        let cert = tokio::task::spawn_blocking(move || {
-            let (cert, land) = certify_checkpoint_landscape(&ckpt, &c)?;
-            // A picture that fails to render must not cost the certificate.
-            let pictures = crate::plot::landscape_pictures(&land, &cert)
-                .map_err(|e| {
-                    tracing::warn!("no landscape picture for version {}: {e:#}", ckpt.version)
-                })
-                .ok();
-            anyhow::Ok((cert, pictures))
-        })
-        .await
-        .context("certification task panicked")?;
-        let (cert, pictures) = match cert {
-            Ok(c) => c,
-            Err(e) => {
-                tracing::warn!("could not certify checkpoint {version}: {e:#}");
-                continue;
-            }
-        };
-        last_version = Some(version);
-        let json = serde_json::to_string(&cert)?;
-        writeln!(log, "{json}").context("appending certificates.jsonl")?;
-        let key = keys::certificate(&cfg.run, version);
-        *latest.lock().unwrap() = Some((key.clone(), ZBytes::from(json.clone().into_bytes())));
-        session
-            .put(&key, json)
-            .encoding(Encoding::APPLICATION_JSON)
-            .await
-            .map_err(proto::net::zerr)?;
-        tracing::info!(
-            version,
-            verdict = %cert.verdict,
-            certified = cert.certified_volume_fraction,
-            "certificate published on {key}"
-        );
-        if let Some((png, svg)) = pictures {
-            publish_landscape(&session, &cfg, version, png, svg, &latest_picture).await?;
+        // Sound certificates take seconds: publish the quick heuristic one first
+        // (labelled so), then the proof unless a newer checkpoint has arrived meanwhile.
+        let mut passes = vec![cfg.certify.clone()];
+        if cfg.certify.mode == crate::Mode::Sound {
+            let mut quick = cfg.certify.clone();
+            quick.mode = crate::Mode::Almost;
+            passes.insert(0, quick);
         }
-        certified += 1;
-        if let Some(tx) = &live {
-            let _ = tx.send(Some(cert));
+        let ckpt = Arc::new(ckpt);
+        for (pass, c) in passes.into_iter().enumerate() {
+            if pass > 0 {
+                if let Ok(Some(s)) = sub.try_recv() {
+                    match proto::decode::<Checkpoint>(&s.payload().to_bytes()) {
+                        Ok(newer) if newer.run == cfg.run && newer.version != version => {
+                            pending = Some(newer);
+                            break;
+                        }
+                        Ok(_) => {}
+                        Err(e) => tracing::warn!("dropped a checkpoint message: {e}"),
+                    }
+                }
+            }
+            let ck = ckpt.clone();
+            let cert = tokio::task::spawn_blocking(move || {
+                let (cert, land) = certify_checkpoint_landscape(&ck, &c)?;
+                // A picture that fails to render must not cost the certificate.
+                let pictures = crate::plot::landscape_pictures(&land, &cert)
+                    .map_err(|e| {
+                        tracing::warn!("no landscape picture for version {}: {e:#}", ck.version)
+                    })
+                    .ok();
+                anyhow::Ok((cert, pictures))
+            })
+            .await
+            .context("certification task panicked")?;
+            let (cert, pictures) = match cert {
+                Ok(c) => c,
+                Err(e) => {
+                    tracing::warn!("could not certify checkpoint {version}: {e:#}");
+                    continue;
+                }
+            };
+            last_version = Some(version);
+            let json = serde_json::to_string(&cert)?;
+            writeln!(log, "{json}").context("appending certificates.jsonl")?;
+            let key = keys::certificate(&cfg.run, version);
+            *latest.lock().unwrap() = Some((key.clone(), ZBytes::from(json.clone().into_bytes())));
+            session
+                .put(&key, json)
+                .encoding(Encoding::APPLICATION_JSON)
+                .await
+                .map_err(proto::net::zerr)?;
+            tracing::info!(
+                version,
+                verdict = %cert.verdict,
+                soundness = %cert.soundness,
+                certified = cert.certified_volume_fraction,
+                "certificate published on {key}"
+            );
+            if let Some((png, svg)) = pictures {
+                publish_landscape(&session, &cfg, version, png, svg, &latest_picture).await?;
+            }
+            certified += 1;
+            if let Some(tx) = &live {
+                let _ = tx.send(Some(cert));
+            }
         }
         if *stop.borrow() {
             break;

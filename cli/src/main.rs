@@ -147,9 +147,11 @@ pub struct CertArgs {
     /// Monte-Carlo trajectories per certificate.
     #[arg(long, value_parser = positive_usize)]
     mc_trials: Option<usize>,
-    /// `almost` (the paper's conditions, violation components ≤ ε tolerated) or
-    /// `strict` (no violation in B, with a Lipschitz margin per cell).
-    #[arg(id = "cert_mode", long = "cert-mode", default_value = "almost")]
+    /// `sound` (a proof over the whole continuum by interval branch-and-bound: the
+    /// default), or the paper's heuristic validation: `almost` (conditions at cell
+    /// centres, violation components ≤ ε tolerated) or `strict` (no violating centre in
+    /// B, with an assumed local-slope margin per cell).
+    #[arg(id = "cert_mode", long = "cert-mode", default_value = "sound")]
     mode: certifier::Mode,
     /// `grid` (ε-net of cells) or `sampling` (uniform samples with a statistical bound,
     /// for domains a grid cannot cover).

@@ -15,12 +15,14 @@
 //! only the transitions actors send; nothing here is imported by the learner except
 //! the [`EnvSpec`] dimensions.
 
+pub mod interval;
 mod pendulum;
 mod vec_env;
 
 pub use pendulum::Pendulum;
 pub use vec_env::{VecEnv, VecStep};
 
+use interval::Tv;
 use rand::RngCore;
 use std::sync::Arc;
 
@@ -74,6 +76,26 @@ pub trait Env: Send + Sync {
     }
     /// Maps a state to its canonical representative (e.g. wraps angles), in place.
     fn canonicalize(&self, _state: &mut [f64]) {}
+
+    /// Interval extension of [`Env::observe`] (the exact real-valued map, before any
+    /// f32 rounding): encloses the observation of every state of the box `state`, with
+    /// slopes. Returns false when the environment has none (sound certification is then
+    /// unavailable for it).
+    fn observe_enclosure(&self, _state: &[Tv], _obs: &mut [Tv]) -> bool {
+        false
+    }
+    /// Interval extension of [`Env::step`]: encloses, with slopes, the exact real-valued
+    /// next state of every state of the box `state` under every action of the box
+    /// `action` (clips included), in place. Returns false when the environment has none.
+    fn step_enclosure(&self, _state: &mut [Tv], _action: &[Tv]) -> bool {
+        false
+    }
+    /// A bound on how far [`Env::step`]'s f64 result can lie from the exact real-valued
+    /// step, per next-state coordinate, for canonical states of the domain (the
+    /// certifier widens its enclosures by it).
+    fn step_rounding(&self) -> f64 {
+        f64::INFINITY
+    }
 }
 
 /// The environment ids `make` knows.

@@ -1,5 +1,6 @@
 //! Gymnasium `Pendulum-v1`, exactly.
 
+use crate::interval::Tv;
 use crate::{Env, EnvSpec};
 use rand::{Rng, RngCore};
 use std::f64::consts::PI;
@@ -87,6 +88,75 @@ impl Env for Pendulum {
 
     fn canonicalize(&self, state: &mut [f64]) {
         state[0] = angle_normalize(state[0]);
+    }
+
+    fn observe_enclosure(&self, state: &[Tv], obs: &mut [Tv]) -> bool {
+        obs[0] = state[0].cos();
+        obs[1] = state[0].sin();
+        obs[2] = state[1];
+        true
+    }
+
+    /// The same formula as [`Pendulum::step`], in interval arithmetic with slopes.
+    fn step_enclosure(&self, state: &mut [Tv], action: &[Tv]) -> bool {
+        let (th, thdot) = (state[0], state[1]);
+        let u = action[0].clamp(-self.max_torque, self.max_torque);
+        let dt = self.spec.dt;
+        let gravity = th.sin().scale(3.0 * self.g / (2.0 * self.l));
+        let torque = u.scale(3.0 / (self.m * self.l * self.l));
+        let new_thdot = thdot
+            .add(gravity.add(torque).scale(dt))
+            .clamp(-self.max_speed, self.max_speed);
+        state[0] = th.add(new_thdot.scale(dt));
+        state[1] = new_thdot;
+        true
+    }
+
+    /// Each coordinate of `step` is a handful of f64 operations on numbers below 25 in
+    /// magnitude (|θ| ≤ 2π for canonical states): seven roundings of at most 2⁻⁵³·25
+    /// each plus libm's sin (below 1 ulp), far below 1e-13.
+    fn step_rounding(&self) -> f64 {
+        1e-13
+    }
+}
+
+#[cfg(test)]
+mod enclosure_tests {
+    use super::*;
+    use crate::interval::Iv;
+    use rand::{Rng, SeedableRng};
+
+    /// Dense samples of boxes (clips active or not) always lie inside the step's
+    /// enclosure and its mean-value form.
+    #[test]
+    fn step_enclosure_holds_every_sampled_state() {
+        let p = Pendulum::default();
+        let mut rng = rand::rngs::StdRng::seed_from_u64(7);
+        for _ in 0..500 {
+            let th0 = rng.gen_range(-4.0..4.0);
+            let w0 = rng.gen_range(-9.0..9.0);
+            let (wt, ww) = (rng.gen_range(0.0..0.5), rng.gen_range(0.0..2.0));
+            let (lo, hi) = ([th0, w0], [th0 + wt, w0 + ww]);
+            let a0 = rng.gen_range(-3.0..3.0);
+            let u = Tv::constant(Iv::new(a0, a0 + 0.3), 2);
+            let mut x = Tv::box_coordinates(&lo, &hi);
+            assert!(p.step_enclosure(&mut x, &[u]));
+            for _ in 0..200 {
+                let s = [rng.gen_range(lo[0]..=hi[0]), rng.gen_range(lo[1]..=hi[1])];
+                let a = rng.gen_range(a0..=a0 + 0.3) as f32;
+                if !(a0..=a0 + 0.3).contains(&(a as f64)) {
+                    continue;
+                }
+                let mut n = s;
+                p.step(&mut n, &[a]);
+                for k in 0..2 {
+                    assert!(
+                        x[k].v.widen(p.step_rounding()).contains(n[k]),
+                        "{k}: {n:?} {x:?}"
+                    );
+                }
+            }
+        }
     }
 }
 

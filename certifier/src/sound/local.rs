@@ -1,0 +1,321 @@
+//! Local exponential stability of the equilibrium: a contraction ellipsoid.
+//!
+//! Near the closed loop's fixed point the decrease condition on V cannot be proven by
+//! boxes (G(x*) = aΔt·(V(x*) − offset) and V's minimum need not sit exactly at x*), so
+//! the last step of the proof is a different one. With x̂ a Newton estimate of the fixed
+//! point, J* the closed loop's Jacobian there and P the solution of the discrete
+//! Lyapunov equation J*ᵀ P J* − P = −I (P = RᵀR), the ellipsoid
+//! E = {x : ‖R(x − x̂)‖ ≤ ρ} is proven to satisfy, for every Jacobian J the interval
+//! enclosure admits over E, ‖R J R⁻¹‖₂ ≤ q < 1, and q·ρ + δ ≤ ρ with δ ≥ ‖R(F(x̂) − x̂)‖
+//! over every deployed action. By the mean-value theorem along segments (E is convex),
+//! F maps E into itself; the exact-arithmetic loop has a unique fixed point x* in E
+//! and converges to it at rate q per step (Banach), and the deployed loop is driven
+//! into the R-ball of radius δ/(1 − q) around x̂.
+
+use super::bounds::{ActionError, ClosedLoopBound};
+use crate::grid::Candidate;
+use envs::interval::{Iv, Tv};
+use envs::Env;
+use nalgebra::DMatrix;
+
+pub struct Ellipsoid {
+    pub centre: Vec<f64>,
+    pub r: DMatrix<f64>,
+    pub radius: f64,
+    pub contraction: f64,
+    pub ultimate_radius: f64,
+    pub box_lo: Vec<f64>,
+    pub box_hi: Vec<f64>,
+    /// Bounds of V over E's bounding box.
+    pub v: Iv,
+}
+
+impl Ellipsoid {
+    /// Whether the closed box lies inside E (every corner does; E is convex).
+    pub fn contains_box(&self, lo: &[f64], hi: &[f64]) -> bool {
+        let d = lo.len();
+        // Quick reject on the bounding box.
+        if (0..d).any(|k| lo[k] < self.box_lo[k] || hi[k] > self.box_hi[k]) {
+            return false;
+        }
+        let r2 = Iv::point(self.radius).sqr().lo;
+        (0..1usize << d).all(|corner| {
+            let x: Vec<Iv> = (0..d)
+                .map(|k| {
+                    let v = if corner >> k & 1 == 1 { hi[k] } else { lo[k] };
+                    Iv::point(v).sub(Iv::point(self.centre[k]))
+                })
+                .collect();
+            let mut n2 = Iv::ZERO;
+            for i in 0..d {
+                let mut row = Iv::ZERO;
+                for k in 0..d {
+                    row = row.add(x[k].scale(self.r[(i, k)]));
+                }
+                n2 = n2.add(row.sqr());
+            }
+            n2.hi <= r2
+        })
+    }
+}
+
+/// Value and Jacobian (slope midpoints) of the closed loop at a point.
+fn at_point(cl: &ClosedLoopBound, x: &[f64], how: ActionError) -> (Vec<Iv>, DMatrix<f64>) {
+    let d = x.len();
+    let xs = Tv::box_coordinates(x, x);
+    let (_, f) = cl.step(&xs, 1, d, how);
+    let j = DMatrix::from_fn(d, d, |i, k| f[i].g[k].mid());
+    (f.iter().map(|t| t.v).collect(), j)
+}
+
+/// Newton's method on F(x) − x from `start`.
+pub fn newton_fixed_point(cl: &ClosedLoopBound, start: &[f64], iterations: usize) -> Vec<f64> {
+    let d = start.len();
+    let mut x = start.to_vec();
+    for _ in 0..iterations {
+        let (f, j) = at_point(cl, &x, ActionError::Exact);
+        let r = DMatrix::from_fn(d, 1, |i, _| f[i].mid() - x[i]);
+        let Some(inv) = (j - DMatrix::identity(d, d)).try_inverse() else {
+            break;
+        };
+        let step = inv * r;
+        for i in 0..d {
+            x[i] -= step[(i, 0)];
+        }
+        if step.norm() < 1e-15 {
+            break;
+        }
+    }
+    x
+}
+
+/// Upper bound on the spectral norm of every matrix in the interval matrix `m`
+/// (entries as intervals, row-major `d × d`): ‖M_c‖₂ + ‖M_r‖_F, with ‖M_c‖₂ bounded in
+/// interval arithmetic (closed form for d = 2, Gershgorin on M_cᵀM_c otherwise).
+pub fn spectral_norm_bound(m: &[Iv], d: usize) -> f64 {
+    let mc: Vec<f64> = m.iter().map(|x| x.mid()).collect();
+    let mut fro = Iv::ZERO;
+    for (x, c) in m.iter().zip(&mc) {
+        let r = (x.hi - c).max(c - x.lo).next_up();
+        fro = fro.add(Iv::point(r).sqr());
+    }
+    let rad = sqrt_up(fro.hi);
+    // A = McᵀMc.
+    let a = |i: usize, j: usize| {
+        let mut s = Iv::ZERO;
+        for k in 0..d {
+            s = s.add(Iv::point(mc[k * d + i]).mul(Iv::point(mc[k * d + j])));
+        }
+        s
+    };
+    let lam = if d == 2 {
+        let (p, q, r) = (a(0, 0), a(0, 1), a(1, 1));
+        let half = p.sub(r).scale(0.5);
+        let disc = half.sqr().add(q.sqr());
+        p.add(r).scale(0.5).hi + sqrt_up(disc.hi)
+    } else {
+        (0..d)
+            .map(|i| {
+                let mut s = 0.0f64;
+                for j in 0..d {
+                    s = (s + a(i, j).mag()).next_up();
+                }
+                s
+            })
+            .fold(0.0, f64::max)
+    };
+    (sqrt_up(lam.next_up()) + rad).next_up()
+}
+
+fn sqrt_up(x: f64) -> f64 {
+    x.max(0.0).sqrt().next_up()
+}
+
+/// Finds the largest proven contraction ellipsoid around the fixed point near the
+/// environment's equilibrium, or says why there is none.
+pub fn contraction_ellipsoid(
+    env: &dyn Env,
+    cl: &ClosedLoopBound,
+    candidate: &dyn Candidate,
+) -> Result<Ellipsoid, String> {
+    let sp = env.spec();
+    let d = sp.state_dim;
+    let centre = newton_fixed_point(cl, &sp.equilibrium, 30);
+    let (f, j) = at_point(cl, &centre, ActionError::Widen);
+    let residual: f64 = (0..d).map(|i| (f[i].mid() - centre[i]).abs()).sum();
+    if !residual.is_finite() || residual > 1e-6 {
+        return Err(format!(
+            "no fixed point of the closed loop was found near the equilibrium {:?} (Newton ended at {centre:?}, residual {residual:.2e})",
+            sp.equilibrium
+        ));
+    }
+    let moduli: Vec<f64> = j.complex_eigenvalues().iter().map(|z| z.norm()).collect();
+    if moduli.iter().any(|&m| m >= 1.0) {
+        return Err(format!(
+            "the closed loop's fixed point near the equilibrium, {centre:?}, is not locally stable: its Jacobian's eigenvalue moduli are {moduli:?}"
+        ));
+    }
+    // Discrete Lyapunov equation for J/γ, γ halfway between the spectral radius and 1:
+    // (J/γ)ᵀ P (J/γ) − P = −I, as (I − Jᵀ⊗Jᵀ/γ²) vec(P) = vec(I). Then ‖R J R⁻¹‖ < γ at
+    // the fixed point itself, leaving room 1 − γ for how J varies over E.
+    let spectral_radius = moduli.iter().copied().fold(0.0, f64::max);
+    let gamma = 0.5 * (1.0 + spectral_radius);
+    let jt = j.transpose() / gamma;
+    let kron = jt.kronecker(&jt);
+    let lhs = DMatrix::identity(d * d, d * d) - kron;
+    let rhs = DMatrix::from_fn(d * d, 1, |i, _| if i % (d + 1) == 0 { 1.0 } else { 0.0 });
+    let p = lhs
+        .lu()
+        .solve(&rhs)
+        .ok_or("the Lyapunov equation at the equilibrium is singular")?;
+    let p = DMatrix::from_fn(d, d, |i, k| 0.5 * (p[(i + k * d, 0)] + p[(k + i * d, 0)]));
+    let chol = p
+        .clone()
+        .cholesky()
+        .ok_or("the Lyapunov matrix at the equilibrium is not positive definite")?;
+    let r = chol.l().transpose();
+    let r_inv = r
+        .clone()
+        .try_inverse()
+        .ok_or("the Lyapunov factor is singular")?;
+    let p_inv = p.try_inverse().ok_or("the Lyapunov matrix is singular")?;
+    // δ ≥ ‖R(F(x̂) − x̂)‖ over every deployed action.
+    let delta = {
+        let diff: Vec<Iv> = (0..d).map(|i| f[i].sub(Iv::point(centre[i]))).collect();
+        let mut n2 = Iv::ZERO;
+        for i in 0..d {
+            let mut row = Iv::ZERO;
+            for k in 0..d {
+                row = row.add(diff[k].scale(r[(i, k)]));
+            }
+            n2 = n2.add(row.sqr());
+        }
+        sqrt_up(n2.hi)
+    };
+    // Try radii from a tenth of the domain down.
+    let max_half: f64 = (0..d)
+        .map(|k| 0.1 * (sp.domain[k].1 - sp.domain[k].0) / p_inv[(k, k)].sqrt())
+        .fold(f64::INFINITY, f64::min);
+    const SUB: usize = 6;
+    let mut last_q = f64::NAN;
+    let mut radius = max_half;
+    for _ in 0..200 {
+        let half: Vec<f64> = (0..d).map(|k| radius * p_inv[(k, k)].sqrt()).collect();
+        let box_lo: Vec<f64> = (0..d).map(|k| (centre[k] - half[k]).next_down()).collect();
+        let box_hi: Vec<f64> = (0..d).map(|k| (centre[k] + half[k]).next_up()).collect();
+        // Sub-boxes of the bounding box.
+        let count = SUB.pow(d as u32);
+        let mut xs = Vec::with_capacity(count * d);
+        for s in 0..count {
+            let mut rem = s;
+            let (mut lo, mut hi) = (vec![0.0; d], vec![0.0; d]);
+            for k in 0..d {
+                let i = rem % SUB;
+                rem /= SUB;
+                let w = (box_hi[k] - box_lo[k]) / SUB as f64;
+                lo[k] = box_lo[k] + w * i as f64;
+                hi[k] = if i + 1 == SUB {
+                    box_hi[k]
+                } else {
+                    box_lo[k] + w * (i + 1) as f64
+                };
+            }
+            xs.extend(Tv::box_coordinates(&lo, &hi));
+        }
+        let (_, fx) = cl.step(&xs, count, d, ActionError::Widen);
+        let mut q: f64 = 0.0;
+        for s in 0..count {
+            // M = R·J·R⁻¹ in interval arithmetic.
+            let jm: Vec<Iv> = (0..d * d).map(|e| fx[s * d + e / d].g[e % d]).collect();
+            let mut rj = vec![Iv::ZERO; d * d];
+            for i in 0..d {
+                for k in 0..d {
+                    let mut acc = Iv::ZERO;
+                    for l in 0..d {
+                        acc = acc.add(jm[l * d + k].scale(r[(i, l)]));
+                    }
+                    rj[i * d + k] = acc;
+                }
+            }
+            let mut m = vec![Iv::ZERO; d * d];
+            for i in 0..d {
+                for k in 0..d {
+                    let mut acc = Iv::ZERO;
+                    for l in 0..d {
+                        acc = acc.add(rj[i * d + l].scale(r_inv[(l, k)]));
+                    }
+                    m[i * d + k] = acc;
+                }
+            }
+            q = q.max(spectral_norm_bound(&m, d));
+        }
+        last_q = q;
+        if q < 1.0 && (q * radius + delta).next_up() <= radius {
+            let v = v_over_box(env, candidate, &box_lo, &box_hi, 16);
+            return Ok(Ellipsoid {
+                centre,
+                r,
+                radius,
+                contraction: q,
+                ultimate_radius: delta / (1.0 - q),
+                box_lo,
+                box_hi,
+                v,
+            });
+        }
+        radius *= 0.8;
+        if radius < 4.0 * delta / (1.0 - gamma) {
+            break;
+        }
+    }
+    Err(format!(
+        "no contraction ellipsoid around the fixed point {centre:?} could be proven (last bound on ‖RJR⁻¹‖ was {last_q:.4}, offset {delta:.2e})"
+    ))
+}
+
+/// V over a box, as the hull of mean-value enclosures over `sub`^d sub-boxes.
+pub fn v_over_box(
+    env: &dyn Env,
+    candidate: &dyn Candidate,
+    lo: &[f64],
+    hi: &[f64],
+    sub: usize,
+) -> Iv {
+    let d = lo.len();
+    let count = sub.pow(d as u32);
+    let mut xs = Vec::with_capacity(count * d);
+    let mut cs = Vec::with_capacity(count * d);
+    let mut boxes = Vec::with_capacity(count);
+    for s in 0..count {
+        let mut rem = s;
+        let (mut a, mut b) = (vec![0.0; d], vec![0.0; d]);
+        for k in 0..d {
+            let i = rem % sub;
+            rem /= sub;
+            let w = (hi[k] - lo[k]) / sub as f64;
+            a[k] = lo[k] + w * i as f64;
+            b[k] = if i + 1 == sub {
+                hi[k]
+            } else {
+                lo[k] + w * (i + 1) as f64
+            };
+        }
+        xs.extend(Tv::box_coordinates(&a, &b));
+        let c: Vec<f64> = a.iter().zip(&b).map(|(p, q)| 0.5 * (p + q)).collect();
+        cs.extend(c.iter().map(|&v| Tv::constant(Iv::point(v), 0)));
+        boxes.push((a, b, c));
+    }
+    let (Some(vx), Some(vc)) = (
+        candidate.enclose(env, &xs, count, d),
+        candidate.enclose(env, &cs, count, 0),
+    ) else {
+        return Iv::ENTIRE;
+    };
+    let mut out = Iv::new(f64::INFINITY, f64::NEG_INFINITY);
+    for (i, (a, b, c)) in boxes.iter().enumerate() {
+        let xiv: Vec<Iv> = (0..d).map(|k| Iv::new(a[k], b[k])).collect();
+        let v = vx[i].mean_value(vc[i].v, &xiv, c);
+        out = Iv::new(out.lo.min(v.lo), out.hi.max(v.hi));
+    }
+    out
+}

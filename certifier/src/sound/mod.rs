@@ -1,0 +1,889 @@
+//! Sound certification: a proof, over the whole continuum, that a sublevel set of the
+//! candidate is a region of attraction of the closed loop as simulated.
+//!
+//! The stages, each its own module:
+//! 1. [`bounds`]: rigorous enclosures (f64 intervals with outward rounding, mean-value
+//!    form with interval slopes) of the policy, the environment's step with its clips,
+//!    and the candidate V, for batches of boxes.
+//! 2. [`local`]: a contraction ellipsoid E around the closed loop's fixed point near the
+//!    equilibrium (local exponential stability, proven on E's boxes).
+//! 3. The level search here: a dyadic branch-and-bound paving of D. For the level c2 it
+//!    settles on, every leaf of the equilibrium's component of {leaves with V_lo ≤ c2}
+//!    that is not inside E has W = V − v_offset ≥ 0 and W(F(x)) < (1 − aΔt)·W(x) on the
+//!    whole box, and F(box) meets no leaf of another component and does not leave D.
+//! 4. [`fixed`]: every fixed point of the closed loop in D, isolated in boxes.
+//! 5. [`topology`]: components, holes and Euler characteristic of the certified boxes.
+//!
+//! What follows from 2–3: every trajectory from S = {x in those leaves : V(x) ≤ c2}
+//! stays in S, W decays at rate a until the trajectory enters E, and inside E it
+//! converges exponentially. The certified volume is the volume of the leaves on which
+//! V ≤ c2 is proven, nothing else.
+
+pub mod bounds;
+pub mod fixed;
+pub mod local;
+pub mod paving;
+pub mod topology;
+
+use crate::grid::{empirical_roa, evaluate_cells, Candidate, CertifyConfig, Landscape};
+use anyhow::{bail, Result};
+use bounds::ClosedLoopBound;
+use envs::interval::{Iv, Tv, MAX_DIM};
+use envs::Env;
+use nn::Policy;
+use paving::{BoxBounds, Cells, Evaluator, Geometry, Index};
+use proto::status::{Certificate, Counterexample, FixedPoint, SoundReport};
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+use std::sync::Arc;
+use std::time::Instant;
+
+/// What the level search found.
+struct LevelSearch {
+    leaves: Vec<Cells>,
+    bounds: Vec<BoxBounds>,
+    exempt: Vec<bool>,
+    join: Vec<f64>,
+    c2: f64,
+    evaluated: u64,
+    splits: u64,
+    limited_by: String,
+}
+
+/// The grid flood of the fast (deployed, f32) landscape: the level at which the first
+/// cell whose centre violates the decrease condition joins the equilibrium's component.
+/// Only a starting point for the search, which can only go down from it.
+fn heuristic_start_level(
+    sp: &envs::EnvSpec,
+    grid: &[usize],
+    values: &[f64],
+    decrease: &[f64],
+    skip: &dyn Fn(&[f64]) -> bool,
+) -> f64 {
+    use std::collections::BinaryHeap;
+    let d = sp.state_dim;
+    let total: usize = grid.iter().product();
+    let mut strides = vec![1usize; d];
+    for i in (0..d.saturating_sub(1)).rev() {
+        strides[i] = strides[i + 1] * grid[i + 1];
+    }
+    let centre = |idx: usize| -> Vec<f64> {
+        (0..d)
+            .map(|k| {
+                let i = idx / strides[k] % grid[k];
+                let (lo, hi) = sp.domain[k];
+                lo + (i as f64 + 0.5) * (hi - lo) / grid[k] as f64
+            })
+            .collect()
+    };
+    let cell_of = |x: &[f64]| -> usize {
+        (0..d)
+            .map(|k| {
+                let (lo, hi) = sp.domain[k];
+                let i = ((x[k] - lo) / (hi - lo) * grid[k] as f64).floor() as isize;
+                i.clamp(0, grid[k] as isize - 1) as usize * strides[k]
+            })
+            .sum()
+    };
+    let start = cell_of(&sp.equilibrium);
+    let mut done = vec![false; total];
+    let mut heap = BinaryHeap::new();
+    heap.push(HeapLevel(values[start], start));
+    while let Some(HeapLevel(l, i)) = heap.pop() {
+        if done[i] {
+            continue;
+        }
+        done[i] = true;
+        if !(decrease[i] < 0.0) && !skip(&centre(i)) {
+            return l;
+        }
+        // Neighbours (3^d − 1), periodic axes wrap.
+        for c in 0..3usize.pow(d as u32) {
+            let mut rem = c;
+            let mut j = 0isize;
+            let mut ok = true;
+            for k in 0..d {
+                let off = (rem % 3) as isize - 1;
+                rem /= 3;
+                let mut ik = (i / strides[k] % grid[k]) as isize + off;
+                if sp.periodic[k] {
+                    ik = ik.rem_euclid(grid[k] as isize);
+                } else if ik < 0 || ik >= grid[k] as isize {
+                    ok = false;
+                    break;
+                }
+                j += ik * strides[k] as isize;
+            }
+            let j = j as usize;
+            if ok && !done[j] {
+                heap.push(HeapLevel(l.max(values[j]), j));
+            }
+        }
+    }
+    f64::INFINITY
+}
+
+#[derive(PartialEq)]
+struct HeapLevel(f64, usize);
+impl Eq for HeapLevel {}
+impl PartialOrd for HeapLevel {
+    fn partial_cmp(&self, o: &Self) -> Option<std::cmp::Ordering> {
+        Some(self.cmp(o))
+    }
+}
+impl Ord for HeapLevel {
+    fn cmp(&self, o: &Self) -> std::cmp::Ordering {
+        o.0.total_cmp(&self.0).then(o.1.cmp(&self.1))
+    }
+}
+
+fn vlo(b: &BoxBounds) -> f64 {
+    if b.v.lo.is_nan() {
+        f64::NEG_INFINITY
+    } else {
+        b.v.lo
+    }
+}
+
+/// The branch-and-bound level search (stage 3).
+#[allow(clippy::too_many_arguments)]
+fn level_search(
+    geo: &Geometry,
+    ev: &Evaluator,
+    cfg: &CertifyConfig,
+    ellipsoid: &local::Ellipsoid,
+    v_offset: f64,
+    start_level: f64,
+    faces: &[bool],
+    deadline: Instant,
+) -> LevelSearch {
+    let d = geo.d;
+    let n0 = cfg.sound_initial as u32;
+    let step = geo.n / n0;
+    let mut leaves = Vec::new();
+    for idx in 0..(n0 as usize).pow(d as u32) {
+        let mut c = Cells {
+            lo: [0; MAX_DIM],
+            hi: [0; MAX_DIM],
+        };
+        let mut rem = idx;
+        for k in (0..d).rev() {
+            let i = (rem % n0 as usize) as u32;
+            rem /= n0 as usize;
+            c.lo[k] = i * step;
+            c.hi[k] = (i + 1) * step;
+        }
+        leaves.push(c);
+    }
+    let boxes: Vec<_> = leaves.iter().map(|c| geo.real(c)).collect();
+    let mut bounds = ev.evaluate(&boxes);
+    let mut evaluated = leaves.len() as u64;
+    let mut splits = 0u64;
+    let mut c2 = start_level;
+    let mut limited_by = format!(
+        "the first grid cell whose centre violates the decrease condition joins the equilibrium's component at V = {start_level:.6}"
+    );
+    let domain = &ev.domain;
+    let is_exempt = |c: &Cells| {
+        let (lo, hi) = geo.real(c);
+        ellipsoid.contains_box(&lo, &hi)
+    };
+    let good = |b: &BoxBounds, exempt: bool| -> bool {
+        exempt
+            || b.g_hi - ev_a_offset(ev, v_offset) < 0.0
+                && b.v.lo >= v_offset
+                && (0..d)
+                    .all(|k| !faces[k] || (b.f[k].lo >= domain[k].0 && b.f[k].hi <= domain[k].1))
+    };
+    let splittable = |c: &Cells| (0..d).any(|k| c.hi[k] - c.lo[k] > 1);
+    let start_leaves = |leaves: &[Cells]| -> Vec<usize> {
+        leaves
+            .iter()
+            .enumerate()
+            .filter(|(_, c)| {
+                let (lo, hi) = geo.real(c);
+                (0..d).all(|k| lo[k] <= ellipsoid.centre[k] && ellipsoid.centre[k] <= hi[k])
+            })
+            .map(|(i, _)| i)
+            .collect()
+    };
+    let mut exempt: Vec<bool> = leaves.iter().map(is_exempt).collect();
+    loop {
+        let levels: Vec<f64> = bounds.iter().map(vlo).collect();
+        let join = paving::join_levels(geo, &leaves, &levels, &start_leaves(&leaves));
+        let out_of_budget = evaluated >= cfg.sound_max_boxes || Instant::now() > deadline;
+        // Leaves of the component at c2 that are not proven yet.
+        let undecided: Vec<usize> = (0..leaves.len())
+            .filter(|&i| join[i] <= c2 && !good(&bounds[i], exempt[i]))
+            .collect();
+        let to_split: Vec<usize> = if out_of_budget {
+            Vec::new()
+        } else {
+            undecided
+                .iter()
+                .copied()
+                .filter(|&i| splittable(&leaves[i]))
+                .collect()
+        };
+        if !to_split.is_empty() {
+            split_leaves(
+                geo,
+                ev,
+                &to_split,
+                &mut leaves,
+                &mut bounds,
+                &mut exempt,
+                &is_exempt,
+            );
+            evaluated += 2 * to_split.len() as u64;
+            splits += to_split.len() as u64;
+            continue;
+        }
+        if let Some(&worst) = undecided
+            .iter()
+            .min_by(|&&a, &&b| join[a].total_cmp(&join[b]))
+        {
+            // Lower c2 below the first unprovable leaf.
+            let (lo, hi) = geo.real(&leaves[worst]);
+            let b = &bounds[worst];
+            let why = if b.g_centre_lo - ev_a_offset(ev, v_offset) >= 0.0 {
+                "the decrease condition is violated at its centre (a counterexample)"
+            } else if out_of_budget && splittable(&leaves[worst]) {
+                "the box budget or time limit was reached before it was decided"
+            } else if b.v.lo < v_offset {
+                "V may fall below the offset there"
+            } else {
+                "the condition could not be decided at the minimum box width"
+            };
+            limited_by = format!(
+                "c2 stops below the box [{}] (joins the equilibrium's component at V = {:.6}; there V ∈ [{:.6}, {:.6}], the decrease function of W is at most {:.3e} over the box and at least {:.3e} at its centre): {why}",
+                fmt_box(&lo, &hi),
+                join[worst],
+                b.v.lo,
+                b.v.hi,
+                b.g_hi - ev_a_offset(ev, v_offset),
+                b.g_centre_lo - ev_a_offset(ev, v_offset),
+            );
+            c2 = join[worst].next_down();
+            if !(c2 > ellipsoid.v.hi) {
+                return LevelSearch {
+                    leaves,
+                    bounds,
+                    exempt,
+                    join,
+                    c2,
+                    evaluated,
+                    splits,
+                    limited_by,
+                };
+            }
+            continue;
+        }
+        // Jumps: F(box) must meet no leaf with V_lo ≤ c2 outside the component.
+        let index = Index::build(geo, &leaves);
+        let foreign = |j: usize| levels[j] <= c2 && join[j] > c2;
+        let mut jumping: Vec<usize> = Vec::new();
+        for i in 0..leaves.len() {
+            if join[i] > c2 || exempt[i] {
+                continue;
+            }
+            let ranges: Vec<(i64, i64)> =
+                (0..d).map(|k| geo.cell_range(k, bounds[i].f[k])).collect();
+            let mut hit = false;
+            index.visit(geo, &ranges, |j| hit |= foreign(j as usize));
+            if hit {
+                jumping.push(i);
+            }
+        }
+        if jumping.is_empty() {
+            return LevelSearch {
+                leaves,
+                bounds,
+                exempt,
+                join,
+                c2,
+                evaluated,
+                splits,
+                limited_by,
+            };
+        }
+        let splittable_jumps: Vec<usize> = if out_of_budget {
+            Vec::new()
+        } else {
+            jumping
+                .iter()
+                .copied()
+                .filter(|&i| splittable(&leaves[i]))
+                .collect()
+        };
+        if !splittable_jumps.is_empty() {
+            // Splitting the foreign leaves too sharpens which of them V really puts low.
+            let mut all = splittable_jumps.clone();
+            for &i in &splittable_jumps {
+                let ranges: Vec<(i64, i64)> =
+                    (0..d).map(|k| geo.cell_range(k, bounds[i].f[k])).collect();
+                index.visit(geo, &ranges, |j| {
+                    let j = j as usize;
+                    if foreign(j) && splittable(&leaves[j]) {
+                        all.push(j);
+                    }
+                });
+            }
+            all.sort_unstable();
+            all.dedup();
+            split_leaves(
+                geo,
+                ev,
+                &all,
+                &mut leaves,
+                &mut bounds,
+                &mut exempt,
+                &is_exempt,
+            );
+            evaluated += 2 * all.len() as u64;
+            splits += all.len() as u64;
+            continue;
+        }
+        let worst = *jumping
+            .iter()
+            .min_by(|&&a, &&b| join[a].total_cmp(&join[b]))
+            .expect("non-empty");
+        let (lo, hi) = geo.real(&leaves[worst]);
+        limited_by = format!(
+            "c2 stops below the box [{}] (V = {:.6}): one step from it may land in another component of the sublevel set",
+            fmt_box(&lo, &hi),
+            join[worst]
+        );
+        c2 = join[worst].next_down();
+        if !(c2 > ellipsoid.v.hi) {
+            return LevelSearch {
+                leaves,
+                bounds,
+                exempt,
+                join,
+                c2,
+                evaluated,
+                splits,
+                limited_by,
+            };
+        }
+    }
+}
+
+/// aΔt·v_offset: the decrease function of W = V − v_offset is G − aΔt·v_offset.
+fn ev_a_offset(ev: &Evaluator, v_offset: f64) -> f64 {
+    (1.0 - ev.contraction) * v_offset
+}
+
+fn fmt_box(lo: &[f64], hi: &[f64]) -> String {
+    lo.iter()
+        .zip(hi)
+        .map(|(a, b)| format!("{a:.4}, {b:.4}"))
+        .collect::<Vec<_>>()
+        .join(" × ")
+}
+
+/// Replaces each listed leaf by its two halves along its split axis and evaluates them.
+fn split_leaves(
+    geo: &Geometry,
+    ev: &Evaluator,
+    which: &[usize],
+    leaves: &mut Vec<Cells>,
+    bounds: &mut Vec<BoxBounds>,
+    exempt: &mut Vec<bool>,
+    is_exempt: &dyn Fn(&Cells) -> bool,
+) {
+    let d = geo.d;
+    let mut children = Vec::with_capacity(2 * which.len());
+    for &i in which {
+        let c = leaves[i];
+        let preferred = bounds[i].split;
+        // The preferred axis if it can still be halved, else the widest that can.
+        let k = if c.hi[preferred] - c.lo[preferred] > 1 {
+            preferred
+        } else {
+            (0..d)
+                .max_by_key(|&k| c.hi[k] - c.lo[k])
+                .expect("at least one axis")
+        };
+        let mid = (c.lo[k] + c.hi[k]) / 2;
+        let (mut a, mut b) = (c, c);
+        a.hi[k] = mid;
+        b.lo[k] = mid;
+        children.push((i, a, b));
+    }
+    let boxes: Vec<_> = children
+        .iter()
+        .flat_map(|(_, a, b)| [geo.real(a), geo.real(b)])
+        .collect();
+    let evs = ev.evaluate(&boxes);
+    for (n, (i, a, b)) in children.into_iter().enumerate() {
+        leaves[i] = a;
+        bounds[i] = evs[2 * n];
+        exempt[i] = is_exempt(&a);
+        leaves.push(b);
+        bounds.push(evs[2 * n + 1]);
+        exempt.push(is_exempt(&b));
+    }
+}
+
+/// Clopper–Pearson lower bound on a success probability from `k` of `n`, one-sided at
+/// confidence `conf`.
+pub fn clopper_pearson_lower(k: u64, n: u64, conf: f64) -> f64 {
+    if n == 0 || k == 0 {
+        return 0.0;
+    }
+    let alpha = 1.0 - conf;
+    if k == n {
+        return alpha.powf(1.0 / n as f64);
+    }
+    // P(X ≥ k | p) is increasing in p; find p with P = α by bisection.
+    let tail = |p: f64| -> f64 {
+        let (lp, lq) = (p.ln(), (1.0 - p).ln());
+        let mut lc = ln_choose(n, k);
+        let mut s = 0.0;
+        for j in k..=n {
+            s += (lc + j as f64 * lp + (n - j) as f64 * lq).exp();
+            lc += ((n - j) as f64).ln() - ((j + 1) as f64).ln();
+        }
+        s
+    };
+    let (mut lo, mut hi) = (0.0f64, k as f64 / n as f64);
+    for _ in 0..100 {
+        let m = 0.5 * (lo + hi);
+        if tail(m) < alpha {
+            lo = m;
+        } else {
+            hi = m;
+        }
+    }
+    lo
+}
+
+fn ln_choose(n: u64, k: u64) -> f64 {
+    let lg = |x: u64| (1..=x).map(|i| (i as f64).ln()).sum::<f64>();
+    lg(n) - lg(k) - lg(n - k)
+}
+
+/// Sound certification of `candidate` for the closed loop of `policy` on `env`.
+pub fn certify_sound(
+    env: &Arc<dyn Env>,
+    policy: &Policy,
+    candidate: &dyn Candidate,
+    cfg: &CertifyConfig,
+    run: &str,
+    version: u64,
+) -> Result<(Certificate, Landscape)> {
+    let started = Instant::now();
+    let sp = env.spec().clone();
+    let d = sp.state_dim;
+    cfg.validate(&sp)?;
+    if d > MAX_DIM {
+        bail!(
+            "sound mode handles at most {MAX_DIM} state dimensions, {} has {d}",
+            sp.id
+        );
+    }
+    let cl = ClosedLoopBound::new(env.as_ref(), policy)?;
+    {
+        let probe = Tv::box_coordinates(&sp.equilibrium, &sp.equilibrium);
+        if candidate.enclose(env.as_ref(), &probe, 1, d).is_none() {
+            bail!(
+                "candidate {} has no interval extension, so it cannot be certified in sound mode (use --cert-mode almost or strict)",
+                candidate.name()
+            );
+        }
+    }
+    let dt = sp.dt;
+    let contraction = 1.0 - cfg.rate_a * dt;
+    let faces: Vec<bool> = (0..d)
+        .map(|k| !(sp.periodic[k] || sp.invariant[k]))
+        .collect();
+    let domain_volume: f64 = sp.domain.iter().map(|r| r.1 - r.0).product();
+    let levels = cfg.sound_initial.trailing_zeros() + cfg.sound_max_depth;
+    let geo = Geometry::new(&sp.domain, &sp.periodic, levels);
+    let ev = Evaluator {
+        env: env.as_ref(),
+        closed_loop: ClosedLoopBound::new(env.as_ref(), policy)?,
+        candidate,
+        contraction,
+        invariant: sp.invariant.clone(),
+        domain: sp.domain.clone(),
+    };
+    let mut reasons = Vec::new();
+
+    // The fast landscape (deployed f32 arithmetic, cell centres): pictures, and where
+    // the level search starts.
+    let (values, lie) = evaluate_cells(env.as_ref(), policy, candidate, &cfg.grid);
+    let decrease: Vec<f64> = values
+        .iter()
+        .zip(&lie)
+        .map(|(v, l)| l * dt + (1.0 - contraction) * v)
+        .collect();
+
+    // Stage 2: local stability.
+    let search_started = Instant::now();
+    let ellipsoid = local::contraction_ellipsoid(env.as_ref(), &cl, candidate);
+    let deadline = started + std::time::Duration::from_secs_f64(cfg.sound_time_limit_s);
+    let (search, v_offset) = match &ellipsoid {
+        Ok(e) => {
+            let v_offset = e.v.lo;
+            let skip = |x: &[f64]| e.contains_box(x, x);
+            let start = heuristic_start_level(&sp, &cfg.grid, &values, &decrease, &skip);
+            (
+                Some(level_search(
+                    &geo, &ev, cfg, e, v_offset, start, &faces, deadline,
+                )),
+                v_offset,
+            )
+        }
+        Err(why) => {
+            reasons.push(format!("local stability not proven: {why}"));
+            (None, f64::NAN)
+        }
+    };
+    let search_s = search_started.elapsed().as_secs_f64();
+
+    // What the search proved.
+    let mut certified_leaves: Vec<Cells> = Vec::new();
+    let mut certified_volume = 0.0;
+    let mut c2 = None;
+    let mut counterexamples: Vec<Counterexample> = Vec::new();
+    let mut c1 = None;
+    if let (Some(s), Ok(e)) = (&search, &ellipsoid) {
+        if s.c2 > e.v.hi {
+            c2 = Some(s.c2);
+            for i in 0..s.leaves.len() {
+                if s.join[i] <= s.c2 && s.bounds[i].v.hi <= s.c2 {
+                    certified_leaves.push(s.leaves[i]);
+                    certified_volume += geo.volume(&s.leaves[i]);
+                }
+            }
+            // T = {V ≤ c1} ∩ S lies in E: c1 below V_lo of every non-exempt leaf of S.
+            let t = (0..s.leaves.len())
+                .filter(|&i| s.join[i] <= s.c2 && !s.exempt[i])
+                .map(|i| s.bounds[i].v.lo)
+                .fold(f64::INFINITY, f64::min);
+            c1 = Some(t.min(s.c2).next_down());
+        } else {
+            reasons.push(format!(
+                "no level c2 above V's maximum on the local-stability ellipsoid E ({:.6}) could be proven: {}",
+                e.v.hi, s.limited_by
+            ));
+        }
+        // Counterexamples: proven violations at box centres, lowest V first.
+        let off = (1.0 - contraction) * v_offset;
+        let mut cx: Vec<(f64, usize)> = (0..s.leaves.len())
+            .filter(|&i| !s.exempt[i] && s.bounds[i].g_centre_lo - off >= 0.0)
+            .map(|i| (s.bounds[i].v_centre, i))
+            .collect();
+        cx.sort_by(|a, b| a.0.total_cmp(&b.0));
+        for &(v, i) in cx.iter().take(cfg.sound_max_counterexamples) {
+            let (lo, hi) = geo.real(&s.leaves[i]);
+            counterexamples.push(Counterexample {
+                state: lo.iter().zip(&hi).map(|(a, b)| 0.5 * (a + b)).collect(),
+                v,
+                g: s.bounds[i].g_centre_lo - off,
+            });
+        }
+    }
+
+    // Stage 4: fixed points.
+    let fp_started = Instant::now();
+    let (fps, fp_evaluated, fp_complete) =
+        fixed::find_fixed_points(&cl, &geo, cfg.sound_initial as u32, cfg.sound_max_boxes);
+    let fixed_point_s = fp_started.elapsed().as_secs_f64();
+    if !fp_complete {
+        reasons.push(
+            "the fixed-point search ran out of its box budget: the list may be incomplete".into(),
+        );
+    }
+    let index = search.as_ref().map(|s| Index::build(&geo, &s.leaves));
+    let fixed_points: Vec<FixedPoint> = fps
+        .iter()
+        .map(|f| {
+            let v = candidate
+                .enclose(env.as_ref(), &Tv::box_coordinates(&f.lo, &f.hi), 1, d)
+                .map(|v| v[0].v)
+                .unwrap_or(Iv::ENTIRE);
+            let is_eq = ellipsoid
+                .as_ref()
+                .is_ok_and(|e| (0..d).all(|k| f.lo[k] <= e.box_hi[k] && e.box_lo[k] <= f.hi[k]));
+            let in_set = match (&search, &index, c2) {
+                (Some(s), Some(index), Some(c2)) => {
+                    let ranges: Vec<(i64, i64)> = (0..d)
+                        .map(|k| geo.cell_range(k, Iv::new(f.lo[k], f.hi[k])))
+                        .collect();
+                    let mut hit = false;
+                    index.visit(&geo, &ranges, |j| {
+                        let j = j as usize;
+                        hit |= s.join[j] <= c2 && s.bounds[j].v.lo <= c2;
+                    });
+                    hit
+                }
+                _ => false,
+            };
+            let m = &f.eigenvalue_moduli;
+            let kind = if is_eq {
+                "equilibrium"
+            } else if m.iter().all(|&x| x < 1.0) {
+                "stable"
+            } else if m.iter().all(|&x| x > 1.0) {
+                "unstable"
+            } else if m.iter().any(|&x| x < 1.0) && m.iter().any(|&x| x > 1.0) {
+                "saddle"
+            } else {
+                "unknown"
+            };
+            FixedPoint {
+                state: f.estimate.clone(),
+                box_low: f.lo.clone(),
+                box_high: f.hi.clone(),
+                v_low: v.lo,
+                v_high: v.hi,
+                kind: kind.into(),
+                eigenvalue_moduli: m.clone(),
+                proven: f.proven,
+                in_certified_set: in_set,
+            }
+        })
+        .collect();
+    // The proof excludes other fixed points from S; if one shows up, something is wrong.
+    for f in &fixed_points {
+        if f.in_certified_set && f.kind != "equilibrium" && c2.is_some() {
+            reasons.push(format!(
+                "inconsistent: the {} fixed point at {:?} meets the certified set, which the decrease condition excludes; the certificate is withheld",
+                f.kind, f.state
+            ));
+        }
+    }
+
+    // Stage 5: topology.
+    let topo = search.as_ref().filter(|_| c2.is_some()).map(|s| {
+        let flags: Vec<bool> = (0..s.leaves.len())
+            .map(|i| s.join[i] <= s.c2 && s.bounds[i].v.hi <= s.c2)
+            .collect();
+        topology::topology(&geo, &s.leaves, &flags)
+    });
+
+    // Monte-Carlo inside S (deployed arithmetic): a consistency check of the proof.
+    let mut rng = StdRng::seed_from_u64(cfg.seed);
+    let (mut mc_success, mut mc_trials, mut mc_lower) = (0.0, 0u64, None);
+    if let (Some(c2v), Ok(e)) = (c2, &ellipsoid) {
+        if !certified_leaves.is_empty() && cfg.mc_trials > 0 {
+            let vols: Vec<f64> = certified_leaves.iter().map(|c| geo.volume(c)).collect();
+            let total: f64 = vols.iter().sum();
+            let mut states = Vec::with_capacity(cfg.mc_trials * d);
+            for _ in 0..cfg.mc_trials {
+                let mut r = rng.gen::<f64>() * total;
+                let mut pick = vols.len() - 1;
+                for (i, v) in vols.iter().enumerate() {
+                    if r < *v {
+                        pick = i;
+                        break;
+                    }
+                    r -= v;
+                }
+                let (lo, hi) = geo.real(&certified_leaves[pick]);
+                for k in 0..d {
+                    states.push(lo[k] + rng.gen::<f64>() * (hi[k] - lo[k]));
+                }
+            }
+            let n = cfg.mc_trials;
+            let tol = 1e-4 * (1.0 + c2v.abs());
+            let mut ok = vec![true; n];
+            for _ in 0..cfg.mc_horizon {
+                let v = candidate.values(env.as_ref(), &states);
+                for t in 0..n {
+                    if !(v[t] <= c2v + tol) {
+                        ok[t] = false;
+                    }
+                }
+                crate::grid::closed_loop_step(env.as_ref(), policy, &mut states);
+            }
+            let mut success = 0u64;
+            for t in 0..n {
+                let mut x = states[t * d..(t + 1) * d].to_vec();
+                env.canonicalize(&mut x);
+                let inside = e.contains_box(&x, &x)
+                    || (0..d).all(|k| (x[k] - e.centre[k]).abs() <= e.box_hi[k] - e.centre[k]);
+                if ok[t] && inside {
+                    success += 1;
+                }
+            }
+            mc_trials = n as u64;
+            mc_success = success as f64 / n as f64;
+            mc_lower = Some(clopper_pearson_lower(success, n as u64, cfg.mc_confidence));
+            if success < n as u64 {
+                reasons.push(format!(
+                    "Monte-Carlo contradicts the proof: {} of {n} trajectories from S left {{V ≤ c2}} or did not reach E in {} steps; the certificate is withheld",
+                    n as u64 - success,
+                    cfg.mc_horizon
+                ));
+            }
+        }
+    }
+    let roa = empirical_roa(env.as_ref(), policy, cfg, &mut rng);
+
+    let validated = c2.is_some() && reasons.is_empty() && certified_volume > 0.0;
+    if !validated {
+        certified_leaves.clear();
+        certified_volume = 0.0;
+    }
+    let certified_fraction = certified_volume / domain_volume;
+    let (leaves_total, evaluated, splits, limited_by) = search
+        .as_ref()
+        .map(|s| {
+            (
+                s.leaves.len() as u64,
+                s.evaluated,
+                s.splits,
+                s.limited_by.clone(),
+            )
+        })
+        .unwrap_or((0, 0, 0, String::new()));
+    let min_width: Vec<f64> = sp
+        .domain
+        .iter()
+        .map(|r| (r.1 - r.0) / geo.n as f64)
+        .collect();
+    let claim = match (&ellipsoid, c2) {
+        (Ok(e), Some(c2v)) if validated => format!(
+            "Every trajectory of the closed loop as simulated — the policy mean of checkpoint {version} with actions clipped to [{:?}, {:?}], the deployed f32 inference included (its actions lie within {:.2e} of the exact network's), and the environment's f64 step — that starts in S = {{x in D : V(x) ≤ {c2v:.6}}} ∩ (the equilibrium's component, as paved) stays in S and converges to the fixed point x* ≈ {:?}: outside the ellipsoid E = {{‖R(x − x*)‖ ≤ {:.4e}}}, W = V − {v_offset:.6} is non-negative and W(F(x)) < (1 − {}·{dt})·W(x), and F(x) stays in S; inside E the closed loop contracts at rate {:.4} per step (the deployed one into a ball of radius {:.2e}). Proven over the whole continuum of every box by interval arithmetic with outward rounding (mean-value form, {} boxes evaluated); the certified volume, {:.4} of D, counts only boxes on which V ≤ c2 is proven. No fixed point other than x* lies in S.",
+            sp.action_low,
+            sp.action_high,
+            cl.policy.action_error.iter().fold(0.0f64, |a, &b| a.max(b)),
+            e.centre,
+            e.radius,
+            cfg.rate_a,
+            e.contraction,
+            e.ultimate_radius,
+            evaluated,
+            certified_fraction
+        ),
+        _ => "Nothing is certified: the proof did not go through (see reasons).".into(),
+    };
+
+    // The landscape for pictures: the fast centre values, with the proven set.
+    let landscape = {
+        let total: usize = cfg.grid.iter().product();
+        let index = Index::build(&geo, &certified_leaves);
+        let mut certified = vec![false; total];
+        let mut x = vec![0.0; d];
+        for (i, cert) in certified.iter_mut().enumerate() {
+            // Row-major cell centres, last axis fastest (as the grid method's).
+            let mut rem = i;
+            for k in (0..d).rev() {
+                let j = rem % cfg.grid[k];
+                rem /= cfg.grid[k];
+                let (lo, hi) = sp.domain[k];
+                x[k] = lo + (j as f64 + 0.5) * (hi - lo) / cfg.grid[k] as f64;
+            }
+            let ranges: Vec<(i64, i64)> = (0..d)
+                .map(|k| {
+                    let (a, b) = geo.cell_range(k, Iv::point(x[k]));
+                    (a + 1, b - 1)
+                })
+                .collect();
+            let mut hit = false;
+            index.visit(&geo, &ranges, |j| {
+                let (lo, hi) = geo.real(&certified_leaves[j as usize]);
+                hit |= (0..d).all(|k| lo[k] <= x[k] && x[k] <= hi[k]);
+            });
+            *cert = hit;
+        }
+        Landscape {
+            grid: cfg.grid.clone(),
+            domain: sp.domain.clone(),
+            violating: decrease.iter().map(|g| !(*g < 0.0)).collect(),
+            values,
+            lie,
+            certified,
+            c1,
+            c2,
+        }
+    };
+    let cells_violating = landscape.violating.iter().filter(|&&b| b).count() as u64;
+    let report = SoundReport {
+        boxes_evaluated: evaluated + fp_evaluated,
+        splits,
+        leaves: leaves_total,
+        leaves_certified: certified_leaves.len() as u64,
+        min_width,
+        v_offset,
+        local_centre: ellipsoid
+            .as_ref()
+            .map(|e| e.centre.clone())
+            .unwrap_or_default(),
+        local_r: ellipsoid
+            .as_ref()
+            .map(|e| e.r.transpose().iter().copied().collect())
+            .unwrap_or_default(),
+        local_radius: ellipsoid.as_ref().map(|e| e.radius).unwrap_or(0.0),
+        local_contraction: ellipsoid
+            .as_ref()
+            .map(|e| e.contraction)
+            .unwrap_or(f64::NAN),
+        local_ultimate_radius: ellipsoid
+            .as_ref()
+            .map(|e| e.ultimate_radius)
+            .unwrap_or(f64::NAN),
+        local_box_low: ellipsoid
+            .as_ref()
+            .map(|e| e.box_lo.clone())
+            .unwrap_or_default(),
+        local_box_high: ellipsoid
+            .as_ref()
+            .map(|e| e.box_hi.clone())
+            .unwrap_or_default(),
+        components: topo.as_ref().map(|t| t.components),
+        holes: topo.as_ref().map(|t| t.holes),
+        euler_characteristic: topo.as_ref().and_then(|t| t.euler_characteristic),
+        wraps_around: topo.as_ref().map(|t| t.wraps_around),
+        action_error_bound: cl.policy.action_error.clone(),
+        simulator_rounding: cl.rounding,
+        limited_by,
+        search_s,
+        fixed_point_s,
+    };
+    let cert = crate::certificate::CertificateParts {
+        run,
+        version,
+        sp: &sp,
+        cfg,
+        mode: "sound",
+        method: "branch-and-bound",
+        candidate: candidate.name(),
+        grid: vec![cfg.sound_initial as u64; d],
+        epsilon: 0.0,
+        c1,
+        c2,
+        cells_total: leaves_total,
+        cells_violating,
+        cells_certified: certified_leaves.len() as u64,
+        violations_in_band: 0,
+        largest_violation_component_volume: 0.0,
+        certified_volume_fraction: certified_fraction,
+        empirical_roa_fraction: roa,
+        mc_trials,
+        mc_success_fraction: mc_success,
+        validated,
+        reasons,
+        assumptions: vec![
+            format!("the closed loop is the policy mean with actions clipped to the action bounds, as the actors and the certifier's simulator run it; the deployed f32 forward pass differs from the exact-arithmetic network by at most {:?} per action (a forward error analysis with f32's unit roundoff and nn's fast tanh error bound of {:.0e}, which nn tests on a dense sweep), and every bound above holds for any action within that distance", cl.policy.action_error, bounds::FAST_TANH_ERROR),
+            format!("V is the critic's exact real-valued function of its f32 weights (tanh from libm, widened by {:.0e} relative); the f64 simulator's step lies within {:.0e} of the exact step for canonical states", envs::interval::LIBM_SLACK, cl.rounding),
+            "periodic axes are covered a hair past one f64 period, since the f64 value of 2π is below the true one".into(),
+        ],
+        soundness: "sound",
+        claim,
+        started,
+    }
+    .build();
+    let mut cert = cert;
+    cert.fixed_points = fixed_points;
+    cert.counterexamples = counterexamples;
+    cert.sound = Some(report);
+    cert.mc_success_lower_bound = mc_lower;
+    cert.mc_confidence = mc_lower.map(|_| cfg.mc_confidence);
+    Ok((cert, landscape))
+}
