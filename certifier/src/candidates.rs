@@ -1,10 +1,62 @@
-//! Lyapunov candidates other than the learned critic, for comparison (Fig. 1 of the
-//! paper): a quadratic xᵀPx from LQR on the linearised system.
+//! Lyapunov candidates: the [`Candidate`] trait the certifier checks, the learned critic
+//! V_θ ([`CriticCandidate`]), and for comparison (Fig. 1 of the paper) a quadratic xᵀPx
+//! from LQR on the linearised system ([`lqr`]).
 
-use crate::grid::Candidate;
 use anyhow::{bail, Result};
 use envs::Env;
 use nalgebra::DMatrix;
+use nn::{Critic, Mat};
+
+/// A Lyapunov candidate: any function of the state.
+pub trait Candidate: Sync {
+    fn name(&self) -> &str;
+    /// V at `n` states (`state_dim` numbers each, consecutive).
+    fn values(&self, env: &dyn Env, states: &[f64]) -> Vec<f64>;
+    /// A proven upper bound on V's Lipschitz constant over the domain (Euclidean norm in
+    /// state coordinates), if the candidate has one.
+    fn lipschitz_bound(&self, _env: &dyn Env) -> Option<f64> {
+        None
+    }
+}
+
+/// The learned critic V_θ, evaluated on the observation of each state.
+pub struct CriticCandidate(pub Critic);
+
+impl Candidate for CriticCandidate {
+    fn name(&self) -> &str {
+        "critic"
+    }
+    fn values(&self, env: &dyn Env, states: &[f64]) -> Vec<f64> {
+        let sp = env.spec();
+        let n = states.len() / sp.state_dim;
+        let mut obs = vec![0.0f32; n * sp.obs_dim];
+        for i in 0..n {
+            env.observe(
+                &states[i * sp.state_dim..(i + 1) * sp.state_dim],
+                &mut obs[i * sp.obs_dim..(i + 1) * sp.obs_dim],
+            );
+        }
+        self.0
+            .values(&Mat::from_vec(sp.obs_dim, n, obs))
+            .into_iter()
+            .map(|v| v as f64)
+            .collect()
+    }
+    /// Product of the layers' spectral norms (tanh is 1-Lipschitz), times the largest
+    /// normaliser scale, times the observation map's Lipschitz constant.
+    fn lipschitz_bound(&self, env: &dyn Env) -> Option<f64> {
+        let norm = &self.0.norm;
+        let scale = if norm.enabled {
+            norm.var
+                .iter()
+                .map(|v| 1.0 / (v + 1e-8).sqrt())
+                .fold(0.0, f64::max)
+        } else {
+            1.0
+        };
+        Some(self.0.net.lipschitz_bound() as f64 * scale * env.spec().observation_lipschitz)
+    }
+}
 
 /// V(x) = (x − x*)ᵀ P (x − x*) on the canonical state (angles wrapped).
 pub struct Quadratic {

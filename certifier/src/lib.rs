@@ -9,15 +9,37 @@
 //! Key design decision: the certifier never trusts the learner. It rebuilds the policy
 //! mean and the critic from the checkpoint, steps the *environment* itself from every
 //! grid cell, and derives levels only from what it evaluated; the candidate function is
-//! a trait ([`grid::Candidate`]) so other Lyapunov candidates can be checked the same
-//! way. What it deliberately is not (yet): a formal verifier — the grid check covers the
+//! a trait ([`Candidate`]) so other Lyapunov candidates can be checked the same way.
+//! What it deliberately is not (yet): a formal verifier — the grid check covers the
 //! cell centres, and the certificate lists the assumptions it rests on.
+//!
+//! Modules, each depending only on those above it:
+//! - [`config`] (how to certify), [`domain`] (facts about D), [`candidates`],
+//!   [`closed_loop`] (the policy mean stepped through the simulator), [`cells`] (grid
+//!   cells and V, L V at their centres), [`landscape`], [`certificate`] (assembling a
+//!   certificate, shared by every method);
+//! - [`sampling`] (the sampling method), [`grid`] (the grid method and [`certify`], the
+//!   entry point of every method);
+//! - [`checkpoint`] (certify a checkpoint), [`plot`] (pictures), [`service`] (the
+//!   certifier process).
 
 pub mod candidates;
+pub mod cells;
+pub mod certificate;
+pub mod checkpoint;
+pub mod closed_loop;
+pub mod config;
+pub mod domain;
 pub mod grid;
+pub mod landscape;
 pub mod plot;
 pub mod sampling;
 pub mod service;
 
-pub use grid::{certify, Candidate, CertifyConfig, CriticCandidate, Landscape, Method, Mode};
+pub use candidates::{Candidate, CriticCandidate};
+pub use certificate::rfc3339_now;
+pub use closed_loop::{closed_loop_step, empirical_roa};
+pub use config::{CertifyConfig, Method, Mode};
+pub use grid::certify;
+pub use landscape::Landscape;
 pub use service::{run, CertifierConfig};

@@ -13,7 +13,8 @@
 //! an embedded DejaVu Sans (no system fonts: the release image has none), and every
 //! picture is a pure function of its inputs, so tests can decode and inspect it.
 
-use crate::grid::{closed_loop_step, Landscape};
+use crate::closed_loop::closed_loop_step;
+use crate::landscape::Landscape;
 use anyhow::{anyhow, bail, Context, Result};
 use envs::{Env, EnvSpec};
 use nn::Policy;
@@ -1198,16 +1199,27 @@ impl Pictures {
 /// Certifies `ckpt` with `candidate` (`critic` or `lqr`) and renders its pictures.
 pub fn checkpoint_pictures(
     ckpt: &proto::Checkpoint,
-    cfg: &crate::CertifyConfig,
+    cfg: &crate::config::CertifyConfig,
     candidate: &str,
     opts: &PlotOptions,
 ) -> Result<(Certificate, Landscape, Pictures)> {
     let env = envs::make(&ckpt.env)?;
     opts.validate(env.spec())?;
-    let (cert, land) = crate::service::certify_checkpoint_with(ckpt, cfg, candidate)?;
-    let policy = Policy::from_checkpoint(ckpt)?;
-    let pics = Pictures::render(env.as_ref(), &policy, &land, &Caption::of(&cert), opts)?;
+    let (cert, land) = crate::checkpoint::certify_checkpoint_with(ckpt, cfg, candidate)?;
+    let pics = checkpoint_pictures_of(ckpt, &cert, &land, opts)?;
     Ok((cert, land, pics))
+}
+
+/// The pictures of a certificate of `ckpt` already made, with its landscape.
+pub fn checkpoint_pictures_of(
+    ckpt: &proto::Checkpoint,
+    cert: &Certificate,
+    land: &Landscape,
+    opts: &PlotOptions,
+) -> Result<Pictures> {
+    let env = envs::make(&ckpt.env)?;
+    let policy = Policy::from_checkpoint(ckpt)?;
+    Pictures::render(env.as_ref(), &policy, land, &Caption::of(cert), opts)
 }
 
 /// Writes `bytes` to `path` through a temp file in the same directory and a rename, so

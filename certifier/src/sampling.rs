@@ -5,20 +5,23 @@
 //! uniform samples of the domain, the violating part of the band has measure at most
 //! ln(1/β)/N of the domain, with confidence 1 − β.
 
-use crate::grid::{
-    closed_loop_step, domain_intervals, empirical_roa, in_target, rfc3339_now, Candidate,
-    CertifyConfig, Mode,
-};
-use anyhow::{bail, Result};
+use crate::candidates::Candidate;
+use crate::certificate::{Findings, Subject};
+use crate::closed_loop::{closed_loop_step, empirical_roa};
+use crate::config::CertifyConfig;
+use crate::domain::{has_faces, in_target};
+use crate::landscape::Landscape;
+use anyhow::Result;
 use envs::Env;
 use nn::Policy;
-use proto::status::{Certificate, SamplingReport, CERTIFICATE_SCHEMA_VERSION};
+use proto::status::{Certificate, SamplingReport};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use std::sync::Arc;
 use std::time::Instant;
 
-/// Certifies with `cfg.samples` uniform samples of the domain instead of a grid.
+/// Certifies with `cfg.samples` uniform samples of the domain instead of a grid. There
+/// are no cells, so the landscape is empty.
 pub fn certify_sampled(
     env: &Arc<dyn Env>,
     policy: &Policy,
@@ -26,19 +29,11 @@ pub fn certify_sampled(
     cfg: &CertifyConfig,
     run: &str,
     version: u64,
-) -> Result<Certificate> {
+) -> Result<(Certificate, Landscape)> {
     let started = Instant::now();
     let sp = env.spec().clone();
     let d = sp.state_dim;
-    if cfg.samples == 0 {
-        bail!("sampling needs at least one sample");
-    }
-    if cfg.mode == Mode::Strict {
-        bail!("strict mode needs a grid (its margin comes from neighbouring cells); use --method grid");
-    }
-    if !(cfg.sampling_beta > 0.0 && cfg.sampling_beta < 1.0) {
-        bail!("sampling β = {} must be in (0, 1)", cfg.sampling_beta);
-    }
+    cfg.validate(&sp)?;
     let n = cfg.samples;
     let mut rng = StdRng::seed_from_u64(cfg.seed ^ 0x5a4d);
     let mut xs = Vec::with_capacity(n * d);
@@ -70,8 +65,8 @@ pub fn certify_sampled(
         let s = &xs[i * d..(i + 1) * d];
         let near_edge = (0..d).any(|k| {
             let (lo, hi) = sp.domain[k];
-            let faces = !(sp.periodic[k] || cfg.use_invariant_faces && sp.invariant[k]);
-            faces && (s[k] - lo < layer * (hi - lo) || hi - s[k] < layer * (hi - lo))
+            has_faces(&sp, cfg, k)
+                && (s[k] - lo < layer * (hi - lo) || hi - s[k] < layer * (hi - lo))
         });
         if near_edge {
             boundary_level = boundary_level.min(values[i]);
@@ -135,33 +130,20 @@ pub fn certify_sampled(
         }
     }
     let roa = empirical_roa(env.as_ref(), policy, cfg, &mut rng);
-    let validated = reasons.is_empty();
     let domain_volume: f64 = sp.domain.iter().map(|r| r.1 - r.0).product();
-    Ok(Certificate {
-        schema_version: CERTIFICATE_SCHEMA_VERSION,
-        run: run.to_string(),
-        env: sp.id.to_string(),
-        checkpoint_version: version,
-        created: rfc3339_now(),
-        mode: cfg.mode.name().into(),
-        method: "sampling".into(),
-        candidate: candidate.name().to_string(),
-        domain: domain_intervals(&sp, cfg),
+    let findings = Findings {
+        method: "sampling",
         grid: Vec::new(),
-        rate_a: cfg.rate_a,
         epsilon: bound * domain_volume,
-        c1: ok_levels.then_some(c1),
-        c2: ok_levels.then_some(c2),
+        levels: ok_levels.then_some((c1, c2)),
         cells_total: n as u64,
         cells_violating: violating.iter().filter(|&&v| v).count() as u64,
-        cells_certified: if validated { certified as u64 } else { 0 },
+        cells_in_set: certified as u64,
         violations_in_band: 0,
         largest_violation_component_volume: 0.0,
-        certified_volume_fraction: if validated { certified as f64 / n as f64 } else { 0.0 },
         empirical_roa_fraction: roa,
         mc_trials,
         mc_success_fraction: mc_success,
-        verdict: if validated { "validated" } else { "not_validated" }.into(),
         reasons,
         assumptions: vec![
             format!(
@@ -182,13 +164,25 @@ pub fn certify_sampled(
             violating_fraction_bound: bound,
             samples_in_band: in_band as u64,
         }),
-        soundness: "heuristic".into(),
-        claim: String::new(),
-        fixed_points: Vec::new(),
-        counterexamples: Vec::new(),
-        sound: None,
-        mc_success_lower_bound: None,
-        mc_confidence: None,
-        elapsed_s: started.elapsed().as_secs_f64(),
-    })
+    };
+    let cert = Subject {
+        spec: &sp,
+        cfg,
+        candidate: candidate.name(),
+        run,
+        version,
+        started,
+    }
+    .certificate(findings);
+    let landscape = Landscape {
+        grid: Vec::new(),
+        domain: sp.domain.clone(),
+        values: Vec::new(),
+        lie: Vec::new(),
+        violating: Vec::new(),
+        certified: Vec::new(),
+        c1: cert.c1,
+        c2: cert.c2,
+    };
+    Ok((cert, landscape))
 }

@@ -1,9 +1,11 @@
 //! The certifier process: follows checkpoints, certifies the newest, publishes
 //! certificates.
 
-use crate::grid::{certify, CertifyConfig, CriticCandidate, Landscape};
+pub use crate::checkpoint::{
+    certify_checkpoint, certify_checkpoint_landscape, certify_checkpoint_with,
+};
+use crate::config::CertifyConfig;
 use anyhow::{Context, Result};
-use nn::{Critic, Policy};
 use proto::status::Certificate;
 use proto::{keys, Checkpoint};
 use serde::{Deserialize, Serialize};
@@ -24,41 +26,6 @@ pub struct CertifierConfig {
     /// Where `certificates.jsonl` is appended.
     pub run_dir: PathBuf,
     pub certify: CertifyConfig,
-}
-
-/// Certifies one checkpoint with the learned critic.
-pub fn certify_checkpoint(ckpt: &Checkpoint, cfg: &CertifyConfig) -> Result<Certificate> {
-    Ok(certify_checkpoint_landscape(ckpt, cfg)?.0)
-}
-
-/// As [`certify_checkpoint`], also returning the per-cell landscape.
-pub fn certify_checkpoint_landscape(
-    ckpt: &Checkpoint,
-    cfg: &CertifyConfig,
-) -> Result<(Certificate, Landscape)> {
-    certify_checkpoint_with(ckpt, cfg, "critic")
-}
-
-/// Certifies the checkpoint's controller with a named candidate: `critic` (the learned
-/// V_θ) or `lqr` (xᵀPx from LQR on the linearised system, the classical baseline).
-pub fn certify_checkpoint_with(
-    ckpt: &Checkpoint,
-    cfg: &CertifyConfig,
-    candidate: &str,
-) -> Result<(Certificate, Landscape)> {
-    let env = envs::make(&ckpt.env)?;
-    let policy = Policy::from_checkpoint(ckpt)?;
-    match candidate {
-        "critic" => {
-            let critic = CriticCandidate(Critic::from_checkpoint(ckpt)?);
-            certify(&env, &policy, &critic, cfg, &ckpt.run, ckpt.version)
-        }
-        "lqr" => {
-            let q = crate::candidates::lqr(env.as_ref())?;
-            certify(&env, &policy, &q, cfg, &ckpt.run, ckpt.version)
-        }
-        other => anyhow::bail!("unknown candidate {other:?}; known: critic, lqr"),
-    }
 }
 
 /// Runs until `stop` turns true. Only the newest checkpoint is kept while one is being

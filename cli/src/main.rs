@@ -410,7 +410,7 @@ async fn dispatch(cmd: Cmd) -> Result<()> {
                 }
                 None => {
                     tokio::task::spawn_blocking(move || {
-                        certifier::service::certify_checkpoint_with(&ckpt, &cfg, &candidate)
+                        certifier::checkpoint::certify_checkpoint_with(&ckpt, &cfg, &candidate)
                     })
                     .await??
                 }

@@ -122,7 +122,7 @@ struct Progress {
 }
 
 fn default_run_id(env: &str, seed: u64) -> String {
-    let ts = certifier::grid::rfc3339_now().replace(['-', ':'], "");
+    let ts = certifier::rfc3339_now().replace(['-', ':'], "");
     format!(
         "{env}-s{seed}-{}",
         ts.trim_end_matches('Z').replace('T', "-")
@@ -386,9 +386,11 @@ pub async fn run(a: UpArgs) -> Result<()> {
             let ckpt = learner::checkpoint::load(p)?;
             let mut cfg = a.cert.config();
             cfg.mode = certifier::Mode::Strict;
-            tokio::task::spawn_blocking(move || certifier::service::certify_checkpoint(&ckpt, &cfg))
-                .await?
-                .ok()
+            tokio::task::spawn_blocking(move || {
+                certifier::checkpoint::certify_checkpoint(&ckpt, &cfg)
+            })
+            .await?
+            .ok()
         }
         _ => None,
     };

@@ -1,0 +1,133 @@
+//! Assembling a certificate: what every certificate states whatever the method (who,
+//! what, when, the domain, the verdict rule) around the numbers a method found.
+
+use crate::config::CertifyConfig;
+use crate::domain::domain_intervals;
+use envs::EnvSpec;
+use proto::status::{Certificate, LipschitzReport, SamplingReport, CERTIFICATE_SCHEMA_VERSION};
+use std::time::Instant;
+
+/// What a certificate is about: the run, checkpoint, environment, candidate and
+/// settings, and when the work on it started.
+pub struct Subject<'a> {
+    pub spec: &'a EnvSpec,
+    pub cfg: &'a CertifyConfig,
+    pub candidate: &'a str,
+    pub run: &'a str,
+    pub version: u64,
+    pub started: Instant,
+}
+
+/// A method's results, which [`Subject::certificate`] turns into a certificate.
+pub struct Findings {
+    /// `grid` or `sampling`.
+    pub method: &'static str,
+    /// Cells per axis the method checked (empty without a grid).
+    pub grid: Vec<u64>,
+    /// The tolerated violation-component volume (state units).
+    pub epsilon: f64,
+    /// (c1, c2) the method settled on or, if it does not validate, examined last.
+    pub levels: Option<(f64, f64)>,
+    /// Cells (or samples) evaluated, violating, and in the set {V ≤ c2}, the last counted
+    /// whether or not the certificate validates.
+    pub cells_total: u64,
+    pub cells_violating: u64,
+    pub cells_in_set: u64,
+    pub violations_in_band: u64,
+    pub largest_violation_component_volume: f64,
+    pub empirical_roa_fraction: f64,
+    pub mc_trials: u64,
+    pub mc_success_fraction: f64,
+    /// Why it does not validate; empty when it does.
+    pub reasons: Vec<String>,
+    pub assumptions: Vec<String>,
+    pub lipschitz: Option<LipschitzReport>,
+    pub sampling: Option<SamplingReport>,
+}
+
+impl Findings {
+    /// A certificate validates when it has levels and nothing speaks against them.
+    pub fn validated(&self) -> bool {
+        self.levels.is_some() && self.reasons.is_empty()
+    }
+}
+
+impl Subject<'_> {
+    /// The certificate stating `f`. Nothing is certified by a certificate that does not
+    /// validate: c1 and c2 then name the levels that were examined, but the certified
+    /// cell count and volume are zero.
+    pub fn certificate(&self, f: Findings) -> Certificate {
+        let validated = f.validated();
+        let cells_certified = if validated { f.cells_in_set } else { 0 };
+        Certificate {
+            schema_version: CERTIFICATE_SCHEMA_VERSION,
+            run: self.run.to_string(),
+            env: self.spec.id.to_string(),
+            checkpoint_version: self.version,
+            created: rfc3339_now(),
+            mode: self.cfg.mode.name().into(),
+            method: f.method.into(),
+            candidate: self.candidate.to_string(),
+            domain: domain_intervals(self.spec, self.cfg),
+            grid: f.grid,
+            rate_a: self.cfg.rate_a,
+            epsilon: f.epsilon,
+            c1: f.levels.map(|l| l.0),
+            c2: f.levels.map(|l| l.1),
+            cells_total: f.cells_total,
+            cells_violating: f.cells_violating,
+            cells_certified,
+            violations_in_band: f.violations_in_band,
+            largest_violation_component_volume: f.largest_violation_component_volume,
+            certified_volume_fraction: cells_certified as f64 / f.cells_total as f64,
+            empirical_roa_fraction: f.empirical_roa_fraction,
+            mc_trials: f.mc_trials,
+            mc_success_fraction: f.mc_success_fraction,
+            verdict: if validated {
+                "validated"
+            } else {
+                "not_validated"
+            }
+            .into(),
+            reasons: f.reasons,
+            assumptions: f.assumptions,
+            lipschitz: f.lipschitz,
+            sampling: f.sampling,
+            soundness: "heuristic".into(),
+            claim: String::new(),
+            fixed_points: Vec::new(),
+            counterexamples: Vec::new(),
+            sound: None,
+            mc_success_lower_bound: None,
+            mc_confidence: None,
+            elapsed_s: self.started.elapsed().as_secs_f64(),
+        }
+    }
+}
+
+/// Current UTC time as RFC 3339 (seconds), without a date-time dependency.
+pub fn rfc3339_now() -> String {
+    let secs = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_secs() as i64)
+        .unwrap_or(0);
+    let days = secs.div_euclid(86_400);
+    let rem = secs.rem_euclid(86_400);
+    // Civil-from-days (Howard Hinnant's algorithm).
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z.rem_euclid(146_097);
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let y = yoe + era * 400;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let dd = doy - (153 * mp + 2) / 5 + 1;
+    let m = if mp < 10 { mp + 3 } else { mp - 9 };
+    let y = if m <= 2 { y + 1 } else { y };
+    format!(
+        "{y:04}-{m:02}-{dd:02}T{:02}:{:02}:{:02}Z",
+        rem / 3600,
+        (rem % 3600) / 60,
+        rem % 60
+    )
+}
