@@ -18,7 +18,7 @@ pub use crate::certificate::rfc3339_now;
 pub use crate::closed_loop::{closed_loop_step, empirical_roa};
 pub use crate::config::{CertifyConfig, Method, Mode};
 pub use crate::domain::{domain_intervals, in_target};
-pub use crate::landscape::Landscape;
+pub use crate::landscape::{Landscape, LandscapeKind};
 
 use crate::cells::Grid;
 use crate::certificate::{Findings, Subject};
@@ -35,8 +35,9 @@ use std::sync::Arc;
 use std::time::Instant;
 
 /// Certifies `policy`'s closed loop on `env` with `candidate`, by `cfg.method`: the
-/// grid method here, or [`crate::sampling`]. Returns the certificate and, for the grid
-/// method, the landscape of its cells (the sampling method has none).
+/// grid method here, or [`crate::sampling`]. Returns the certificate and a landscape of
+/// V over the domain (for the sampling method one evaluated for display only, see
+/// [`LandscapeKind`]).
 pub fn certify(
     env: &Arc<dyn Env>,
     policy: &Policy,
@@ -694,6 +695,7 @@ fn assemble(
         certified,
         c1: cert.c1,
         c2: cert.c2,
+        kind: LandscapeKind::Certified,
     };
     (cert, landscape)
 }

@@ -15,6 +15,20 @@ pub struct Landscape {
     pub certified: Vec<bool>,
     pub c1: Option<f64>,
     pub c2: Option<f64>,
+    /// Whether these cells are what the certificate was computed from.
+    pub kind: LandscapeKind,
+}
+
+/// What a landscape's cells are.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum LandscapeKind {
+    /// The cells the grid method checked: the certificate rests on exactly these.
+    #[default]
+    Certified,
+    /// V and L V evaluated on a grid only to draw and export them; the certificate was
+    /// computed from `samples` uniform samples (the sampling method), and a cell's
+    /// `certified` flag only says V < c2 at its centre.
+    Display { samples: u64 },
 }
 
 impl Landscape {

@@ -41,5 +41,5 @@ pub use certificate::rfc3339_now;
 pub use closed_loop::{closed_loop_step, empirical_roa};
 pub use config::{CertifyConfig, Method, Mode};
 pub use grid::certify;
-pub use landscape::Landscape;
+pub use landscape::{Landscape, LandscapeKind};
 pub use service::{run, CertifierConfig};

@@ -14,7 +14,7 @@
 //! picture is a pure function of its inputs, so tests can decode and inspect it.
 
 use crate::closed_loop::closed_loop_step;
-use crate::landscape::Landscape;
+use crate::landscape::{Landscape, LandscapeKind};
 use anyhow::{anyhow, bail, Context, Result};
 use envs::{Env, EnvSpec};
 use nn::Policy;
@@ -729,6 +729,7 @@ struct Frame<'a> {
     c1: Option<f64>,
     c2: Option<f64>,
     caption: &'a Caption,
+    kind: LandscapeKind,
 }
 
 impl<'a> Frame<'a> {
@@ -756,6 +757,7 @@ impl<'a> Frame<'a> {
             c1: land.c1,
             c2: land.c2,
             caption,
+            kind: land.kind,
         })
     }
 
@@ -871,6 +873,17 @@ impl<'a> Frame<'a> {
         rows
     }
 
+    /// The legend's note on where the drawn cells come from.
+    fn cells_note(&self) -> String {
+        let [nx, ny] = self.slice.n;
+        match self.kind {
+            LandscapeKind::Certified => format!("grid {nx} × {ny} cells"),
+            LandscapeKind::Display { samples } => format!(
+                "display grid {nx} × {ny} cells, for\nthe picture only: certified\nfrom {samples} uniform samples"
+            ),
+        }
+    }
+
     fn title_lines(&self, what: &str) -> Vec<String> {
         let mut first = format!("{what} — {}", self.caption.title());
         if let Some(f) = self.slice.fixed_text(&self.names) {
@@ -968,7 +981,7 @@ impl Figure for LandscapeFigure<'_> {
             ));
         }
         rows.extend(f.set_legend());
-        rows.push((Swatch::None, format!("grid {} × {} cells", s.n[0], s.n[1])));
+        rows.push((Swatch::None, f.cells_note()));
         legend(&legend_area, &rows)
     }
 }
@@ -1050,6 +1063,9 @@ impl Figure for PhaseFigure<'_> {
         ];
         rows.extend(f.set_legend());
         rows.push((Swatch::None, "policy mean, actions clipped".to_string()));
+        if matches!(f.kind, LandscapeKind::Display { .. }) {
+            rows.push((Swatch::None, f.cells_note()));
+        }
         legend(&legend_area, &rows)
     }
 }

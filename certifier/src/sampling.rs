@@ -4,15 +4,20 @@
 //! ε-volume test for a statistical statement: with zero violating samples among N
 //! uniform samples of the domain, the violating part of the band has measure at most
 //! ln(1/β)/N of the domain, with confidence 1 − β.
+//!
+//! The sampling method has no cells, so the landscape it returns for pictures and CSV is
+//! V and L V evaluated on a separate display grid ([`display_grid`]), marked
+//! [`LandscapeKind::Display`]: nothing in the certificate comes from it.
 
 use crate::candidates::Candidate;
+use crate::cells::evaluate_cells;
 use crate::certificate::{Findings, Subject};
 use crate::closed_loop::{closed_loop_step, empirical_roa};
 use crate::config::CertifyConfig;
 use crate::domain::{has_faces, in_target};
-use crate::landscape::Landscape;
+use crate::landscape::{Landscape, LandscapeKind};
 use anyhow::Result;
-use envs::Env;
+use envs::{Env, EnvSpec};
 use nn::Policy;
 use proto::status::{Certificate, SamplingReport};
 use rand::rngs::StdRng;
@@ -20,8 +25,27 @@ use rand::{Rng, SeedableRng};
 use std::sync::Arc;
 use std::time::Instant;
 
-/// Certifies with `cfg.samples` uniform samples of the domain instead of a grid. There
-/// are no cells, so the landscape is empty.
+/// Cells a display grid has at most when `cfg.grid` does not fit the domain (301 × 301,
+/// spread evenly over the axes).
+const DISPLAY_CELLS: usize = 301 * 301;
+
+/// The grid the sampling method evaluates V and L V on for display: `cfg.grid` when it
+/// has one count per state axis, else the same count on every axis with at most
+/// [`DISPLAY_CELLS`] cells in all (at least 3 per axis).
+pub fn display_grid(sp: &EnvSpec, cfg: &CertifyConfig) -> Vec<usize> {
+    let d = sp.state_dim;
+    if cfg.grid.len() == d {
+        return cfg.grid.clone();
+    }
+    let mut k = (DISPLAY_CELLS as f64).powf(1.0 / d as f64).floor() as usize;
+    while k > 3 && k.checked_pow(d as u32).is_none_or(|t| t > DISPLAY_CELLS) {
+        k -= 1;
+    }
+    vec![k.max(3); d]
+}
+
+/// Certifies with `cfg.samples` uniform samples of the domain instead of a grid; the
+/// landscape is for display only (see the module documentation).
 pub fn certify_sampled(
     env: &Arc<dyn Env>,
     policy: &Policy,
@@ -165,6 +189,7 @@ pub fn certify_sampled(
             samples_in_band: in_band as u64,
         }),
     };
+    let validated = findings.validated();
     let cert = Subject {
         spec: &sp,
         cfg,
@@ -174,15 +199,45 @@ pub fn certify_sampled(
         started,
     }
     .certificate(findings);
-    let landscape = Landscape {
-        grid: Vec::new(),
+    let landscape = display_landscape(env.as_ref(), policy, candidate, cfg, &cert, validated);
+    Ok((cert, landscape))
+}
+
+/// V and L V on the [`display_grid`], flagged as the sampling method judges a sample:
+/// violating where L V ≥ −a·V (or either is NaN), certified where V < c2 in a validated
+/// certificate (every component of {V < c2}, as the certificate claims).
+fn display_landscape(
+    env: &dyn Env,
+    policy: &Policy,
+    candidate: &dyn Candidate,
+    cfg: &CertifyConfig,
+    cert: &Certificate,
+    validated: bool,
+) -> Landscape {
+    let sp = env.spec();
+    let grid = display_grid(sp, cfg);
+    let (values, lie) = evaluate_cells(env, policy, candidate, &grid);
+    let violating = values
+        .iter()
+        .zip(&lie)
+        .map(|(&v, &l)| l.is_nan() || v.is_nan() || l >= -cfg.rate_a * v)
+        .collect();
+    let c2 = cert.c2.filter(|_| validated);
+    let certified = values
+        .iter()
+        .map(|&v| c2.is_some_and(|c2| v < c2))
+        .collect();
+    Landscape {
+        grid,
         domain: sp.domain.clone(),
-        values: Vec::new(),
-        lie: Vec::new(),
-        violating: Vec::new(),
-        certified: Vec::new(),
+        values,
+        lie,
+        violating,
+        certified,
         c1: cert.c1,
         c2: cert.c2,
-    };
-    Ok((cert, landscape))
+        kind: LandscapeKind::Display {
+            samples: cfg.samples as u64,
+        },
+    }
 }

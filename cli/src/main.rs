@@ -133,7 +133,9 @@ struct LearnerArgs {
 
 #[derive(clap::Args, Clone)]
 pub struct CertArgs {
-    /// Cells per state axis, e.g. 301x301.
+    /// Cells per state axis, e.g. 301x301. With `--cert-method sampling` only the grid
+    /// the landscape is drawn and exported on (if it does not fit the domain, an even
+    /// grid of at most 301² cells).
     // The full path keeps clap from reading `Vec` as "repeatable flag": `grid` parses
     // one value into the whole vector.
     #[arg(long, value_parser = grid)]
@@ -222,7 +224,8 @@ struct CertifyArgs {
     /// Also print a coarse text picture of the landscape (2-D domains) to stderr.
     #[arg(long)]
     ascii: bool,
-    /// Write the per-cell landscape (V, L V, flags) as CSV here.
+    /// Write the per-cell landscape (V, L V, flags) as CSV here. With `--cert-method
+    /// sampling` the cells are a display grid (`--grid`), not the samples certified.
     #[arg(long)]
     landscape_csv: Option<PathBuf>,
     /// Lyapunov candidate: the learned critic, or LQR's xᵀPx on the linearised system.
@@ -394,37 +397,48 @@ async fn dispatch(cmd: Cmd) -> Result<()> {
             let ckpt = learner::checkpoint::load(&a.checkpoint)?;
             let cfg = a.cert.config();
             let candidate = a.candidate.clone();
-            let (cert, land) = match &a.pictures {
-                Some(dir) => {
-                    let opts = a.picture_opts.options();
-                    opts.validate(envs::make(&ckpt.env)?.spec())
-                        .context("picture settings")?;
-                    let (cert, land, pics) = tokio::task::spawn_blocking(move || {
-                        certifier::plot::checkpoint_pictures(&ckpt, &cfg, &candidate, &opts)
-                    })
-                    .await??;
-                    for p in pics.write_to(dir)? {
-                        eprintln!("wrote {}", p.display());
-                    }
-                    (cert, land)
+            let opts = a.picture_opts.options();
+            if a.pictures.is_some() {
+                opts.validate(envs::make(&ckpt.env)?.spec())
+                    .context("picture settings")?;
+            }
+            let (cert, land, ckpt) = tokio::task::spawn_blocking(move || {
+                certifier::checkpoint::certify_checkpoint_with(&ckpt, &cfg, &candidate)
+                    .map(|(cert, land)| (cert, land, ckpt))
+            })
+            .await??;
+            // The certificate first: an output that cannot be written does not cost it.
+            println!("{}", serde_json::to_string_pretty(&cert)?);
+            if let certifier::LandscapeKind::Display { samples } = land.kind {
+                if a.ascii || a.landscape_csv.is_some() || a.pictures.is_some() {
+                    eprintln!(
+                        "note: the {} method certified from {samples} samples; the landscape drawn and written is V and L V on a {} display grid",
+                        cert.method,
+                        land.grid.iter().map(|n| n.to_string()).collect::<Vec<_>>().join("x")
+                    );
                 }
-                None => {
-                    tokio::task::spawn_blocking(move || {
-                        certifier::checkpoint::certify_checkpoint_with(&ckpt, &cfg, &candidate)
-                    })
-                    .await??
-                }
-            };
+            }
             if a.ascii {
                 eprint!("{}", land.ascii(100, 40));
             }
             if let Some(p) = &a.landscape_csv {
                 let f = std::fs::File::create(p)
                     .with_context(|| format!("creating {}", p.display()))?;
-                land.write_csv(&mut std::io::BufWriter::new(f))
+                let mut w = std::io::BufWriter::new(f);
+                land.write_csv(&mut w)
+                    .and_then(|()| std::io::Write::flush(&mut w))
                     .with_context(|| format!("writing {}", p.display()))?;
+                eprintln!("wrote {}", p.display());
             }
-            println!("{}", serde_json::to_string_pretty(&cert)?);
+            if let Some(dir) = &a.pictures {
+                let pics = tokio::task::spawn_blocking(move || {
+                    certifier::plot::checkpoint_pictures_of(&ckpt, &cert, &land, &opts)
+                })
+                .await??;
+                for p in pics.write_to(dir)? {
+                    eprintln!("wrote {}", p.display());
+                }
+            }
             Ok(())
         }
     }
