@@ -195,6 +195,10 @@ impl CertArgs {
 struct CertifierArgs {
     #[arg(long, value_parser = run_id)]
     run: String,
+    /// Environment of the run (the learner's --env): the certification settings are
+    /// checked against its domain at start.
+    #[arg(long, default_value = "pendulum", value_parser = env_id)]
+    env: String,
     #[arg(long, default_value = "runs")]
     runs_dir: PathBuf,
     #[command(flatten)]
@@ -359,12 +363,18 @@ async fn dispatch(cmd: Cmd) -> Result<()> {
             Ok(())
         }
         Cmd::Certifier(a) => {
+            // Settings that cannot certify the run's domain are refused now, not with a
+            // warning on every checkpoint.
+            let certify = a.cert.config();
+            certify
+                .validate(envs::make(&a.env)?.spec())
+                .context("certifier settings")?;
             let session = a.net.endpoints().open().await?;
             let cfg = certifier::CertifierConfig {
                 run_dir: a.runs_dir.join(&a.run),
                 run: a.run,
                 id: format!("certifier-{}", std::process::id()),
-                certify: a.cert.config(),
+                certify,
             };
             let n = certifier::run(cfg, session, stop_on_signal(), None).await?;
             eprintln!("certifier stopped after {n} certificates");

@@ -83,6 +83,61 @@ fn bad_flag_values_are_named() {
 }
 
 #[test]
+fn certification_settings_are_checked_before_a_role_starts() {
+    let dir = TestDir::new("bad-cert-settings");
+    // Values clap accepts but the certifier cannot use: every role that certifies
+    // refuses them at start (exit 1), naming the value, instead of warning on every
+    // checkpoint. The standalone certifier checks them against its --env.
+    let cases: &[(&[&str], &[&str])] = &[
+        (
+            &["certifier", "--run", "r", "--grid", "10"],
+            &["grid 10", "2 state axes"],
+        ),
+        (
+            &["certifier", "--run", "r", "--grid", "10x10x10"],
+            &["grid 10x10x10"],
+        ),
+        (
+            &["certifier", "--run", "r", "--epsilon-fraction", "2"],
+            &["epsilon fraction 2"],
+        ),
+        (
+            &[
+                "certifier",
+                "--run",
+                "r",
+                "--cert-mode",
+                "strict",
+                "--cert-method",
+                "sampling",
+            ],
+            &["strict mode", "--cert-method grid"],
+        ),
+        (
+            &["certifier", "--run", "r", "--env", "cartpole"],
+            &["--env", "cartpole"],
+        ),
+        (&["up", "--grid", "10"], &["grid 10"]),
+        (&["up", "--epsilon-fraction", "2"], &["epsilon fraction 2"]),
+    ];
+    for (args, needles) in cases {
+        let (code, stderr) = fails(&dir, args);
+        let expected = if args.contains(&"--env") { 2 } else { 1 };
+        assert_eq!(code, expected, "polyc {args:?}: exit code {code}\n{stderr}");
+        for n in *needles {
+            assert!(
+                stderr.contains(n),
+                "polyc {args:?}: stderr does not name {n:?}:\n{stderr}"
+            );
+        }
+    }
+    assert!(
+        !dir.path().join("runs").exists(),
+        "a rejected invocation created runs/"
+    );
+}
+
+#[test]
 fn eval_of_a_missing_checkpoint_names_the_path() {
     let dir = TestDir::new("bad-eval");
     let (code, stderr) = fails(&dir, &["eval", "--checkpoint", "/nonexistent/file.bin"]);
