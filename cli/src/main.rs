@@ -151,13 +151,23 @@ pub struct CertArgs {
     mc_trials: Option<usize>,
     /// `almost` (the paper's conditions, violation components ≤ ε tolerated) or
     /// `strict` (no violation in B, with a Lipschitz margin per cell).
-    #[arg(id = "cert_mode", long = "cert-mode", default_value = "almost")]
+    #[arg(
+        id = "cert_mode",
+        long = "cert-mode",
+        value_name = "MODE",
+        default_value = "almost"
+    )]
     mode: certifier::Mode,
     /// `grid` (ε-net of cells) or `sampling` (uniform samples with a statistical bound,
     /// for domains a grid cannot cover).
-    #[arg(id = "cert_method", long = "cert-method", default_value = "grid")]
+    #[arg(
+        id = "cert_method",
+        long = "cert-method",
+        value_name = "METHOD",
+        default_value = "grid"
+    )]
     method: certifier::Method,
-    /// Uniform samples for `--method sampling`.
+    /// Uniform samples for `--cert-method sampling`.
     #[arg(long, value_parser = positive_usize)]
     samples: Option<usize>,
     /// Treat every non-periodic face of the domain as a boundary to keep off, even

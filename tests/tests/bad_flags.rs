@@ -63,6 +63,14 @@ fn bad_flag_values_are_named() {
             &["up", "--listen", "tcp/127.0.0.1"],
             &["--listen", "tcp/127.0.0.1"],
         ),
+        (
+            &["certify", "--checkpoint", "c.bin", "--cert-mode", "bogus"],
+            &["--cert-mode", "bogus", "almost, strict"],
+        ),
+        (
+            &["certifier", "--run", "r", "--cert-method", "bogus"],
+            &["--cert-method", "bogus", "grid, sampling"],
+        ),
     ];
     for (args, needles) in cases {
         let (code, stderr) = fails(&dir, args);
@@ -135,6 +143,34 @@ fn certification_settings_are_checked_before_a_role_starts() {
         !dir.path().join("runs").exists(),
         "a rejected invocation created runs/"
     );
+}
+
+#[test]
+fn help_names_the_certification_flags_as_they_are_spelled() {
+    // The certifier's flags are --cert-mode and --cert-method; --mode is Zenoh's.
+    let dir = TestDir::new("help-flags");
+    for cmd in ["certify", "certifier", "plot", "up"] {
+        let out = run_polyc(dir.path(), &[cmd, "--help"], Duration::from_secs(30));
+        assert!(out.status.success(), "polyc {cmd} --help failed");
+        let help = String::from_utf8_lossy(&out.stdout);
+        for flag in ["--cert-mode", "--cert-method", "--cert-method sampling"] {
+            assert!(
+                help.contains(flag),
+                "polyc {cmd} --help lacks {flag}:\n{help}"
+            );
+        }
+        for wrong in [
+            "--method",
+            "--mode almost",
+            "--mode strict",
+            "--mode sampling",
+        ] {
+            assert!(
+                !help.contains(wrong),
+                "polyc {cmd} --help says {wrong}:\n{help}"
+            );
+        }
+    }
 }
 
 #[test]
