@@ -13,7 +13,8 @@
 //! an embedded DejaVu Sans (no system fonts: the release image has none), and every
 //! picture is a pure function of its inputs, so tests can decode and inspect it.
 
-use crate::grid::{closed_loop_step, Landscape};
+use crate::closed_loop::closed_loop_step;
+use crate::landscape::{Landscape, LandscapeKind};
 use anyhow::{anyhow, bail, Context, Result};
 use envs::{Env, EnvSpec};
 use nn::Policy;
@@ -728,6 +729,7 @@ struct Frame<'a> {
     c1: Option<f64>,
     c2: Option<f64>,
     caption: &'a Caption,
+    kind: LandscapeKind,
 }
 
 impl<'a> Frame<'a> {
@@ -755,6 +757,7 @@ impl<'a> Frame<'a> {
             c1: land.c1,
             c2: land.c2,
             caption,
+            kind: land.kind,
         })
     }
 
@@ -870,6 +873,20 @@ impl<'a> Frame<'a> {
         rows
     }
 
+    /// The legend's note on where the drawn cells come from.
+    fn cells_note(&self) -> String {
+        let [nx, ny] = self.slice.n;
+        match self.kind {
+            LandscapeKind::Certified => format!("grid {nx} × {ny} cells"),
+            LandscapeKind::Display { samples } => format!(
+                "display grid {nx} × {ny} cells, for\nthe picture only: certified\nfrom {samples} uniform samples"
+            ),
+            LandscapeKind::Proof { boxes } => format!(
+                "display grid {nx} × {ny} cells;\nthe set is proven on {boxes} boxes\n(sound: the whole continuum)"
+            ),
+        }
+    }
+
     fn title_lines(&self, what: &str) -> Vec<String> {
         let mut first = format!("{what} — {}", self.caption.title());
         if let Some(f) = self.slice.fixed_text(&self.names) {
@@ -967,7 +984,7 @@ impl Figure for LandscapeFigure<'_> {
             ));
         }
         rows.extend(f.set_legend());
-        rows.push((Swatch::None, format!("grid {} × {} cells", s.n[0], s.n[1])));
+        rows.push((Swatch::None, f.cells_note()));
         legend(&legend_area, &rows)
     }
 }
@@ -1049,6 +1066,12 @@ impl Figure for PhaseFigure<'_> {
         ];
         rows.extend(f.set_legend());
         rows.push((Swatch::None, "policy mean, actions clipped".to_string()));
+        if matches!(
+            f.kind,
+            LandscapeKind::Display { .. } | LandscapeKind::Proof { .. }
+        ) {
+            rows.push((Swatch::None, f.cells_note()));
+        }
         legend(&legend_area, &rows)
     }
 }
@@ -1198,16 +1221,27 @@ impl Pictures {
 /// Certifies `ckpt` with `candidate` (`critic` or `lqr`) and renders its pictures.
 pub fn checkpoint_pictures(
     ckpt: &proto::Checkpoint,
-    cfg: &crate::CertifyConfig,
+    cfg: &crate::config::CertifyConfig,
     candidate: &str,
     opts: &PlotOptions,
 ) -> Result<(Certificate, Landscape, Pictures)> {
     let env = envs::make(&ckpt.env)?;
     opts.validate(env.spec())?;
-    let (cert, land) = crate::service::certify_checkpoint_with(ckpt, cfg, candidate)?;
-    let policy = Policy::from_checkpoint(ckpt)?;
-    let pics = Pictures::render(env.as_ref(), &policy, &land, &Caption::of(&cert), opts)?;
+    let (cert, land) = crate::checkpoint::certify_checkpoint_with(ckpt, cfg, candidate)?;
+    let pics = checkpoint_pictures_of(ckpt, &cert, &land, opts)?;
     Ok((cert, land, pics))
+}
+
+/// The pictures of a certificate of `ckpt` already made, with its landscape.
+pub fn checkpoint_pictures_of(
+    ckpt: &proto::Checkpoint,
+    cert: &Certificate,
+    land: &Landscape,
+    opts: &PlotOptions,
+) -> Result<Pictures> {
+    let env = envs::make(&ckpt.env)?;
+    let policy = Policy::from_checkpoint(ckpt)?;
+    Pictures::render(env.as_ref(), &policy, land, &Caption::of(cert), opts)
 }
 
 /// Writes `bytes` to `path` through a temp file in the same directory and a rename, so

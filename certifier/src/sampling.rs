@@ -4,21 +4,48 @@
 //! ε-volume test for a statistical statement: with zero violating samples among N
 //! uniform samples of the domain, the violating part of the band has measure at most
 //! ln(1/β)/N of the domain, with confidence 1 − β.
+//!
+//! The sampling method has no cells, so the landscape it returns for pictures and CSV is
+//! V and L V evaluated on a separate display grid ([`display_grid`]), marked
+//! [`LandscapeKind::Display`]: nothing in the certificate comes from it.
 
-use crate::grid::{
-    closed_loop_step, domain_intervals, empirical_roa, in_target, rfc3339_now, Candidate,
-    CertifyConfig, Mode,
-};
-use anyhow::{bail, Result};
-use envs::Env;
+use crate::candidates::Candidate;
+use crate::cells::evaluate_cells;
+use crate::certificate::{Findings, Subject};
+use crate::closed_loop::{closed_loop_step, empirical_roa};
+use crate::config::CertifyConfig;
+use crate::domain::{has_faces, in_target};
+use crate::landscape::{Landscape, LandscapeKind};
+use anyhow::Result;
+use envs::{Env, EnvSpec};
 use nn::Policy;
-use proto::status::{Certificate, SamplingReport, CERTIFICATE_SCHEMA_VERSION};
+use proto::status::{Certificate, SamplingReport};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use std::sync::Arc;
 use std::time::Instant;
 
-/// Certifies with `cfg.samples` uniform samples of the domain instead of a grid.
+/// Cells a display grid has at most when `cfg.grid` does not fit the domain (301 × 301,
+/// spread evenly over the axes).
+const DISPLAY_CELLS: usize = 301 * 301;
+
+/// The grid the sampling method evaluates V and L V on for display: `cfg.grid` when it
+/// has one count per state axis, else the same count on every axis with at most
+/// [`DISPLAY_CELLS`] cells in all (at least 3 per axis).
+pub fn display_grid(sp: &EnvSpec, cfg: &CertifyConfig) -> Vec<usize> {
+    let d = sp.state_dim;
+    if cfg.grid.len() == d {
+        return cfg.grid.clone();
+    }
+    let mut k = (DISPLAY_CELLS as f64).powf(1.0 / d as f64).floor() as usize;
+    while k > 3 && k.checked_pow(d as u32).is_none_or(|t| t > DISPLAY_CELLS) {
+        k -= 1;
+    }
+    vec![k.max(3); d]
+}
+
+/// Certifies with `cfg.samples` uniform samples of the domain instead of a grid; the
+/// landscape is for display only (see the module documentation).
 pub fn certify_sampled(
     env: &Arc<dyn Env>,
     policy: &Policy,
@@ -26,19 +53,11 @@ pub fn certify_sampled(
     cfg: &CertifyConfig,
     run: &str,
     version: u64,
-) -> Result<Certificate> {
+) -> Result<(Certificate, Landscape)> {
     let started = Instant::now();
     let sp = env.spec().clone();
     let d = sp.state_dim;
-    if cfg.samples == 0 {
-        bail!("sampling needs at least one sample");
-    }
-    if cfg.mode == Mode::Strict {
-        bail!("strict mode needs a grid (its margin comes from neighbouring cells); use --method grid");
-    }
-    if !(cfg.sampling_beta > 0.0 && cfg.sampling_beta < 1.0) {
-        bail!("sampling β = {} must be in (0, 1)", cfg.sampling_beta);
-    }
+    cfg.validate(&sp)?;
     let n = cfg.samples;
     let mut rng = StdRng::seed_from_u64(cfg.seed ^ 0x5a4d);
     let mut xs = Vec::with_capacity(n * d);
@@ -70,8 +89,8 @@ pub fn certify_sampled(
         let s = &xs[i * d..(i + 1) * d];
         let near_edge = (0..d).any(|k| {
             let (lo, hi) = sp.domain[k];
-            let faces = !(sp.periodic[k] || cfg.use_invariant_faces && sp.invariant[k]);
-            faces && (s[k] - lo < layer * (hi - lo) || hi - s[k] < layer * (hi - lo))
+            has_faces(&sp, cfg, k)
+                && (s[k] - lo < layer * (hi - lo) || hi - s[k] < layer * (hi - lo))
         });
         if near_edge {
             boundary_level = boundary_level.min(values[i]);
@@ -135,33 +154,20 @@ pub fn certify_sampled(
         }
     }
     let roa = empirical_roa(env.as_ref(), policy, cfg, &mut rng);
-    let validated = reasons.is_empty();
     let domain_volume: f64 = sp.domain.iter().map(|r| r.1 - r.0).product();
-    Ok(Certificate {
-        schema_version: CERTIFICATE_SCHEMA_VERSION,
-        run: run.to_string(),
-        env: sp.id.to_string(),
-        checkpoint_version: version,
-        created: rfc3339_now(),
-        mode: cfg.mode.name().into(),
-        method: "sampling".into(),
-        candidate: candidate.name().to_string(),
-        domain: domain_intervals(&sp, cfg),
+    let findings = Findings {
+        method: "sampling",
         grid: Vec::new(),
-        rate_a: cfg.rate_a,
         epsilon: bound * domain_volume,
-        c1: ok_levels.then_some(c1),
-        c2: ok_levels.then_some(c2),
+        levels: ok_levels.then_some((c1, c2)),
         cells_total: n as u64,
         cells_violating: violating.iter().filter(|&&v| v).count() as u64,
-        cells_certified: if validated { certified as u64 } else { 0 },
+        cells_in_set: certified as u64,
         violations_in_band: 0,
         largest_violation_component_volume: 0.0,
-        certified_volume_fraction: if validated { certified as f64 / n as f64 } else { 0.0 },
         empirical_roa_fraction: roa,
         mc_trials,
         mc_success_fraction: mc_success,
-        verdict: if validated { "validated" } else { "not_validated" }.into(),
         reasons,
         assumptions: vec![
             format!(
@@ -182,13 +188,56 @@ pub fn certify_sampled(
             violating_fraction_bound: bound,
             samples_in_band: in_band as u64,
         }),
-        soundness: "heuristic".into(),
-        claim: String::new(),
-        fixed_points: Vec::new(),
-        counterexamples: Vec::new(),
-        sound: None,
-        mc_success_lower_bound: None,
-        mc_confidence: None,
-        elapsed_s: started.elapsed().as_secs_f64(),
-    })
+    };
+    let validated = findings.validated();
+    let cert = Subject {
+        spec: &sp,
+        cfg,
+        candidate: candidate.name(),
+        run,
+        version,
+        started,
+    }
+    .certificate(findings);
+    let landscape = display_landscape(env.as_ref(), policy, candidate, cfg, &cert, validated);
+    Ok((cert, landscape))
+}
+
+/// V and L V on the [`display_grid`], flagged as the sampling method judges a sample:
+/// violating where L V ≥ −a·V (or either is NaN), certified where V < c2 in a validated
+/// certificate (every component of {V < c2}, as the certificate claims).
+fn display_landscape(
+    env: &dyn Env,
+    policy: &Policy,
+    candidate: &dyn Candidate,
+    cfg: &CertifyConfig,
+    cert: &Certificate,
+    validated: bool,
+) -> Landscape {
+    let sp = env.spec();
+    let grid = display_grid(sp, cfg);
+    let (values, lie) = evaluate_cells(env, policy, candidate, &grid);
+    let violating = values
+        .iter()
+        .zip(&lie)
+        .map(|(&v, &l)| l.is_nan() || v.is_nan() || l >= -cfg.rate_a * v)
+        .collect();
+    let c2 = cert.c2.filter(|_| validated);
+    let certified = values
+        .iter()
+        .map(|&v| c2.is_some_and(|c2| v < c2))
+        .collect();
+    Landscape {
+        grid,
+        domain: sp.domain.clone(),
+        values,
+        lie,
+        violating,
+        certified,
+        c1: cert.c1,
+        c2: cert.c2,
+        kind: LandscapeKind::Display {
+            samples: cfg.samples as u64,
+        },
+    }
 }

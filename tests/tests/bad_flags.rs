@@ -63,6 +63,14 @@ fn bad_flag_values_are_named() {
             &["up", "--listen", "tcp/127.0.0.1"],
             &["--listen", "tcp/127.0.0.1"],
         ),
+        (
+            &["certify", "--checkpoint", "c.bin", "--cert-mode", "bogus"],
+            &["--cert-mode", "bogus", "almost, strict"],
+        ),
+        (
+            &["certifier", "--run", "r", "--cert-method", "bogus"],
+            &["--cert-method", "bogus", "grid, sampling"],
+        ),
     ];
     for (args, needles) in cases {
         let (code, stderr) = fails(&dir, args);
@@ -80,6 +88,89 @@ fn bad_flag_values_are_named() {
         !dir.path().join("runs").exists(),
         "a rejected invocation created runs/"
     );
+}
+
+#[test]
+fn certification_settings_are_checked_before_a_role_starts() {
+    let dir = TestDir::new("bad-cert-settings");
+    // Values clap accepts but the certifier cannot use: every role that certifies
+    // refuses them at start (exit 1), naming the value, instead of warning on every
+    // checkpoint. The standalone certifier checks them against its --env.
+    let cases: &[(&[&str], &[&str])] = &[
+        (
+            &["certifier", "--run", "r", "--grid", "10"],
+            &["grid 10", "2 state axes"],
+        ),
+        (
+            &["certifier", "--run", "r", "--grid", "10x10x10"],
+            &["grid 10x10x10"],
+        ),
+        (
+            &["certifier", "--run", "r", "--epsilon-fraction", "2"],
+            &["epsilon fraction 2"],
+        ),
+        (
+            &[
+                "certifier",
+                "--run",
+                "r",
+                "--cert-mode",
+                "strict",
+                "--cert-method",
+                "sampling",
+            ],
+            &["strict mode", "--cert-method grid"],
+        ),
+        (
+            &["certifier", "--run", "r", "--env", "cartpole"],
+            &["--env", "cartpole"],
+        ),
+        (&["up", "--grid", "10"], &["grid 10"]),
+        (&["up", "--epsilon-fraction", "2"], &["epsilon fraction 2"]),
+    ];
+    for (args, needles) in cases {
+        let (code, stderr) = fails(&dir, args);
+        let expected = if args.contains(&"--env") { 2 } else { 1 };
+        assert_eq!(code, expected, "polyc {args:?}: exit code {code}\n{stderr}");
+        for n in *needles {
+            assert!(
+                stderr.contains(n),
+                "polyc {args:?}: stderr does not name {n:?}:\n{stderr}"
+            );
+        }
+    }
+    assert!(
+        !dir.path().join("runs").exists(),
+        "a rejected invocation created runs/"
+    );
+}
+
+#[test]
+fn help_names_the_certification_flags_as_they_are_spelled() {
+    // The certifier's flags are --cert-mode and --cert-method; --mode is Zenoh's.
+    let dir = TestDir::new("help-flags");
+    for cmd in ["certify", "certifier", "plot", "up"] {
+        let out = run_polyc(dir.path(), &[cmd, "--help"], Duration::from_secs(30));
+        assert!(out.status.success(), "polyc {cmd} --help failed");
+        let help = String::from_utf8_lossy(&out.stdout);
+        for flag in ["--cert-mode", "--cert-method", "--cert-method sampling"] {
+            assert!(
+                help.contains(flag),
+                "polyc {cmd} --help lacks {flag}:\n{help}"
+            );
+        }
+        for wrong in [
+            "--method",
+            "--mode almost",
+            "--mode strict",
+            "--mode sampling",
+        ] {
+            assert!(
+                !help.contains(wrong),
+                "polyc {cmd} --help says {wrong}:\n{help}"
+            );
+        }
+    }
 }
 
 #[test]

@@ -13,7 +13,7 @@
 //! into the R-ball of radius δ/(1 − q) around x̂.
 
 use super::bounds::{ActionError, ClosedLoopBound};
-use crate::grid::Candidate;
+use crate::candidates::Candidate;
 use envs::interval::{Iv, Tv};
 use envs::Env;
 use nalgebra::DMatrix;

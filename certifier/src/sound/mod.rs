@@ -25,7 +25,12 @@ pub mod local;
 pub mod paving;
 pub mod topology;
 
-use crate::grid::{empirical_roa, evaluate_cells, Candidate, CertifyConfig, Landscape};
+use crate::candidates::Candidate;
+use crate::cells::evaluate_cells;
+use crate::certificate::{Findings, Subject};
+use crate::closed_loop::{closed_loop_step, empirical_roa};
+use crate::config::CertifyConfig;
+use crate::landscape::{Landscape, LandscapeKind};
 use anyhow::{bail, Result};
 use bounds::ClosedLoopBound;
 use envs::interval::{Iv, Tv, MAX_DIM};
@@ -699,7 +704,7 @@ pub fn certify_sound(
                         ok[t] = false;
                     }
                 }
-                crate::grid::closed_loop_step(env.as_ref(), policy, &mut states);
+                closed_loop_step(env.as_ref(), policy, &mut states);
             }
             let mut success = 0u64;
             for t in 0..n {
@@ -725,7 +730,10 @@ pub fn certify_sound(
     }
     let roa = empirical_roa(env.as_ref(), policy, cfg, &mut rng);
 
-    let validated = c2.is_some() && reasons.is_empty() && certified_volume > 0.0;
+    if c2.is_some() && certified_volume == 0.0 {
+        reasons.push("no box is proven inside S".into());
+    }
+    let validated = c2.is_some() && reasons.is_empty();
     if !validated {
         certified_leaves.clear();
         certified_volume = 0.0;
@@ -801,6 +809,9 @@ pub fn certify_sound(
             certified,
             c1,
             c2,
+            kind: LandscapeKind::Proof {
+                boxes: leaves_total,
+            },
         }
     };
     let cells_violating = landscape.violating.iter().filter(|&&b| b).count() as u64;
@@ -846,40 +857,40 @@ pub fn certify_sound(
         search_s,
         fixed_point_s,
     };
-    let cert = crate::certificate::CertificateParts {
+    let subject = Subject {
+        spec: &sp,
+        cfg,
+        candidate: candidate.name(),
         run,
         version,
-        sp: &sp,
-        cfg,
-        mode: "sound",
+        started,
+    };
+    let mut cert = subject.certificate(Findings {
         method: "branch-and-bound",
-        candidate: candidate.name(),
         grid: vec![cfg.sound_initial as u64; d],
         epsilon: 0.0,
-        c1,
-        c2,
-        cells_total: leaves_total,
+        levels: c1.zip(c2),
+        cells_total: leaves_total.max(1),
         cells_violating,
-        cells_certified: certified_leaves.len() as u64,
+        cells_in_set: certified_leaves.len() as u64,
         violations_in_band: 0,
         largest_violation_component_volume: 0.0,
-        certified_volume_fraction: certified_fraction,
         empirical_roa_fraction: roa,
         mc_trials,
         mc_success_fraction: mc_success,
-        validated,
         reasons,
         assumptions: vec![
-            format!("the closed loop is the policy mean with actions clipped to the action bounds, as the actors and the certifier's simulator run it; the deployed f32 forward pass differs from the exact-arithmetic network by at most {:?} per action (a forward error analysis with f32's unit roundoff and nn's fast tanh error bound of {:.0e}, which nn tests on a dense sweep), and every bound above holds for any action within that distance", cl.policy.action_error, bounds::FAST_TANH_ERROR),
+            format!("the closed loop is the policy mean with actions clipped to the action bounds, as the actors and the certifier's simulator run it; the deployed f32 forward pass differs from the exact-arithmetic network by at most {:?} per action (a forward error analysis with f32's unit roundoff and nn's fast tanh error bound of {:.0e}, which nn tests on a dense sweep), and every bound holds for any action within that distance", cl.policy.action_error, bounds::FAST_TANH_ERROR),
             format!("V is the critic's exact real-valued function of its f32 weights (tanh from libm, widened by {:.0e} relative); the f64 simulator's step lies within {:.0e} of the exact step for canonical states", envs::interval::LIBM_SLACK, cl.rounding),
             "periodic axes are covered a hair past one f64 period, since the f64 value of 2π is below the true one".into(),
         ],
-        soundness: "sound",
-        claim,
-        started,
-    }
-    .build();
-    let mut cert = cert;
+        lipschitz: None,
+        sampling: None,
+    });
+    // The certified volume is the proven boxes' volume, not a cell count.
+    cert.certified_volume_fraction = certified_fraction;
+    cert.soundness = "sound".into();
+    cert.claim = claim;
     cert.fixed_points = fixed_points;
     cert.counterexamples = counterexamples;
     cert.sound = Some(report);

@@ -2,7 +2,7 @@
 //! batched evaluation of every bound the proof needs.
 
 use super::bounds::{ActionError, ClosedLoopBound};
-use crate::grid::Candidate;
+use crate::candidates::Candidate;
 use envs::interval::{Iv, Tv, MAX_DIM};
 use envs::Env;
 use std::collections::BinaryHeap;

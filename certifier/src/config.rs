@@ -1,0 +1,238 @@
+//! How to certify: the mode (which conditions), the method (how the domain is covered)
+//! and every number the certificate depends on, checked up front by
+//! [`CertifyConfig::validate`].
+
+use anyhow::{bail, Result};
+use serde::{Deserialize, Serialize};
+
+/// Which conditions a certificate checks.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Mode {
+    /// A proof over the whole continuum: interval branch-and-bound (see [`crate::sound`]).
+    #[default]
+    Sound,
+    /// Heuristic: the paper's Almost Lyapunov conditions: violation components in B of
+    /// volume ≤ ε are tolerated; conditions are checked at cell centres.
+    Almost,
+    /// Heuristic: no violating cell centre in B, with an assumed local-slope margin per
+    /// cell.
+    Strict,
+}
+
+impl Mode {
+    pub fn name(self) -> &'static str {
+        match self {
+            Mode::Sound => "sound",
+            Mode::Almost => "almost",
+            Mode::Strict => "strict",
+        }
+    }
+}
+
+impl std::str::FromStr for Mode {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "sound" => Ok(Mode::Sound),
+            "almost" => Ok(Mode::Almost),
+            "strict" => Ok(Mode::Strict),
+            other => Err(format!(
+                "unknown certification mode {other:?}; known: sound, almost, strict"
+            )),
+        }
+    }
+}
+
+/// How to certify.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct CertifyConfig {
+    /// `almost` (the paper's conditions) or `strict`.
+    pub mode: Mode,
+    /// Strict mode: the slope of the decrease function F = L V + a·V (and of V) inside
+    /// a cell is assumed to be at most this factor times the largest slope measured
+    /// between the cell's centre and its neighbours' centres.
+    pub lipschitz_safety: f64,
+    /// Let the certified set touch the faces of D that the dynamics cannot cross
+    /// (`EnvSpec::invariant`); when false every non-periodic face is a boundary to keep
+    /// off, as for a domain the system could leave.
+    pub use_invariant_faces: bool,
+    /// Cells per state axis. The sampling method certifies from samples and uses this
+    /// grid, when it has one count per state axis, only to draw and export V and L V.
+    pub grid: Vec<usize>,
+    /// Exponential rate a > 0: a cell violates when L V ≥ −a·V.
+    pub rate_a: f64,
+    /// Largest tolerated violation-component volume, as a fraction of the domain volume.
+    pub epsilon_fraction: f64,
+    /// Monte-Carlo trajectories from random states in {V < c2}.
+    pub mc_trials: usize,
+    /// Steps each Monte-Carlo trajectory is simulated.
+    pub mc_horizon: usize,
+    /// Uniform random starts over the domain for the empirical region of attraction.
+    pub roa_samples: usize,
+    /// Steps simulated from each of those starts.
+    pub roa_horizon: usize,
+    /// The equilibrium's neighbourhood N: every coordinate within this fraction of its
+    /// domain width of the equilibrium. A trajectory has converged when it stays in N;
+    /// the certificate's target set {V ≤ c1} must lie in N.
+    pub roa_tolerance_fraction: f64,
+    /// Minimum Monte-Carlo success fraction for a `validated` verdict.
+    pub mc_required: f64,
+    /// `grid` or `sampling` (for domains a grid cannot cover).
+    pub method: Method,
+    /// Sampling method: uniform samples of the domain.
+    pub samples: usize,
+    /// Sampling method: 1 − confidence of the violating-measure bound.
+    pub sampling_beta: f64,
+    /// Sampling method: the outer layer of each non-periodic axis (fraction of its
+    /// width) that {V < c2} must keep off.
+    pub boundary_layer_fraction: f64,
+    pub seed: u64,
+    /// Sound mode: boxes per axis of the initial paving (a power of two).
+    pub sound_initial: usize,
+    /// Sound mode: how many times a box may be halved along one axis beyond the
+    /// initial paving (the minimum width is the domain width / (initial · 2^depth)).
+    pub sound_max_depth: u32,
+    /// Sound mode: budget of box evaluations for the level search (and again for the
+    /// fixed-point search); past it undecided boxes count as unprovable.
+    pub sound_max_boxes: u64,
+    /// Sound mode: wall-time budget of the level search, seconds.
+    pub sound_time_limit_s: f64,
+    /// Sound mode: at most this many counterexample states in the certificate.
+    pub sound_max_counterexamples: usize,
+    /// Confidence of the Monte-Carlo success fraction's Clopper–Pearson lower bound.
+    pub mc_confidence: f64,
+}
+
+/// How the domain is covered.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Method {
+    /// An ε-net of cells with connected components.
+    #[default]
+    Grid,
+    /// Uniform samples with a statistical bound.
+    Sampling,
+}
+
+impl std::str::FromStr for Method {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "grid" => Ok(Method::Grid),
+            "sampling" => Ok(Method::Sampling),
+            other => Err(format!("unknown method {other:?}; known: grid, sampling")),
+        }
+    }
+}
+
+impl CertifyConfig {
+    /// Rejects settings that cannot certify `spec`'s domain, naming the value.
+    pub fn validate(&self, spec: &envs::EnvSpec) -> Result<()> {
+        let d = spec.state_dim;
+        if self.method == Method::Grid && self.grid.len() != d || self.grid.iter().any(|&n| n < 3) {
+            let given: Vec<String> = self.grid.iter().map(|n| n.to_string()).collect();
+            bail!(
+                "grid {} must give at least 3 cells for each of the {d} state axes of {} (e.g. {})",
+                if given.is_empty() {
+                    "(none)".into()
+                } else {
+                    given.join("x")
+                },
+                spec.id,
+                vec!["301"; d].join("x")
+            );
+        }
+        if !(self.rate_a.is_finite() && self.rate_a > 0.0) {
+            bail!("rate a = {} must be positive", self.rate_a);
+        }
+        if !(self.epsilon_fraction.is_finite()
+            && self.epsilon_fraction > 0.0
+            && self.epsilon_fraction < 1.0)
+        {
+            bail!(
+                "epsilon fraction {} must be in (0, 1)",
+                self.epsilon_fraction
+            );
+        }
+        if !(self.lipschitz_safety.is_finite() && self.lipschitz_safety >= 1.0) {
+            bail!(
+                "Lipschitz safety factor {} must be at least 1",
+                self.lipschitz_safety
+            );
+        }
+        if !(self.sound_initial.is_power_of_two() && (2..=1024).contains(&self.sound_initial)) {
+            bail!(
+                "sound initial paving {} must be a power of two between 2 and 1024 boxes per axis",
+                self.sound_initial
+            );
+        }
+        if self.sound_initial.trailing_zeros() + self.sound_max_depth > 16 {
+            bail!(
+                "sound depth {} with an initial paving of {} gives more than 2^16 boxes per axis",
+                self.sound_max_depth,
+                self.sound_initial
+            );
+        }
+        if !(self.mc_confidence > 0.0 && self.mc_confidence < 1.0) {
+            bail!(
+                "Monte-Carlo confidence {} must be in (0, 1)",
+                self.mc_confidence
+            );
+        }
+        if self.mode == Mode::Sound && self.method == Method::Sampling {
+            bail!("sound mode paves the domain with boxes: use --cert-method grid (the default) with --cert-mode sound, or a heuristic mode with sampling");
+        }
+        if !(0.0..=1.0).contains(&self.mc_required) {
+            bail!(
+                "required Monte-Carlo success {} must be in [0, 1]",
+                self.mc_required
+            );
+        }
+        if self.method == Method::Sampling {
+            if self.samples == 0 {
+                bail!("sampling needs at least one sample");
+            }
+            if self.mode == Mode::Strict {
+                bail!(
+                    "strict mode needs the grid method (its margin comes from neighbouring cells): use --cert-method grid, or --cert-mode almost with sampling"
+                );
+            }
+            if !(self.sampling_beta > 0.0 && self.sampling_beta < 1.0) {
+                bail!("sampling β = {} must be in (0, 1)", self.sampling_beta);
+            }
+        }
+        Ok(())
+    }
+}
+
+impl Default for CertifyConfig {
+    fn default() -> Self {
+        Self {
+            mode: Mode::Sound,
+            lipschitz_safety: 2.0,
+            use_invariant_faces: true,
+            grid: vec![301, 301],
+            rate_a: 0.1,
+            epsilon_fraction: 1e-3,
+            mc_trials: 1000,
+            mc_horizon: 400,
+            roa_samples: 2000,
+            roa_horizon: 400,
+            roa_tolerance_fraction: 0.05,
+            mc_required: 0.99,
+            method: Method::Grid,
+            samples: 200_000,
+            sampling_beta: 1e-3,
+            boundary_layer_fraction: 0.01,
+            seed: 0,
+            sound_initial: 32,
+            sound_max_depth: 9,
+            sound_max_boxes: 3_000_000,
+            sound_time_limit_s: 600.0,
+            sound_max_counterexamples: 256,
+            mc_confidence: 0.95,
+        }
+    }
+}
