@@ -100,17 +100,39 @@ struct Summary {
     dropped_stale: u64,
     dropped_malformed: u64,
     checkpoint: Option<PathBuf>,
+    /// The final certificate (`--cert-mode`, sound by default): its verdict, whether it
+    /// is a proof (`sound`) or `heuristic`, its levels and the proven volume.
     verdict: Option<String>,
+    soundness: Option<String>,
     c1: Option<f64>,
     c2: Option<f64>,
     certified_volume_fraction: Option<f64>,
     empirical_roa_fraction: Option<f64>,
+    /// certified_volume_fraction / empirical_roa_fraction.
+    certified_over_empirical: Option<f64>,
     mc_success_fraction: Option<f64>,
+    mc_success_lower_bound: Option<f64>,
     certificate_elapsed_s: Option<f64>,
-    /// The same checkpoint certified in strict mode (no violation in B, Lipschitz
-    /// margin per cell), reported beside the almost-Lyapunov figure.
-    strict_verdict: Option<String>,
-    strict_certified_volume_fraction: Option<f64>,
+    /// Sound mode: boxes evaluated and the closed loop's fixed points (kind and V).
+    boxes_evaluated: Option<u64>,
+    fixed_points: Vec<SummaryFixedPoint>,
+    /// The paper's heuristic validation of the same checkpoint, labelled: almost mode
+    /// (cell centres, violation components ≤ ε tolerated) and strict mode (cell
+    /// centres with an assumed local-slope margin). Neither is a proof.
+    heuristic_almost_verdict: Option<String>,
+    heuristic_almost_certified_volume_fraction: Option<f64>,
+    heuristic_strict_verdict: Option<String>,
+    heuristic_strict_certified_volume_fraction: Option<f64>,
+}
+
+/// A fixed point of the final closed loop, as the summary lists it.
+#[derive(Serialize)]
+struct SummaryFixedPoint {
+    kind: String,
+    state: Vec<f64>,
+    v_low: f64,
+    v_high: f64,
+    in_certified_set: bool,
 }
 
 /// What the after-update hook has seen.
@@ -339,10 +361,12 @@ pub async fn run(a: UpArgs) -> Result<()> {
         learner_summary.version, learner_summary.counters.env_steps, wall
     );
     let want = learner_summary.version;
+    let final_mode = a.cert.config().mode;
     let deadline = tokio::time::Instant::now() + Duration::from_secs(a.certify_timeout_s);
     let final_cert = loop {
         if let Some(c) = crx.borrow().clone() {
-            if c.checkpoint_version >= want {
+            // The certifier may publish a quick heuristic certificate first.
+            if c.checkpoint_version >= want && c.mode == final_mode.name() {
                 break Some(c);
             }
         }
@@ -380,19 +404,28 @@ pub async fn run(a: UpArgs) -> Result<()> {
     };
     let solved = eval_mean >= solved_return;
     let solved_at = progress.lock().unwrap().solved_at;
-    // The strict-mode figure for the same checkpoint (about a second).
-    let strict = match (&learner_summary.last_checkpoint, &final_cert) {
-        (Some(p), Some(_)) => {
-            let ckpt = learner::checkpoint::load(p)?;
-            let mut cfg = a.cert.config();
-            cfg.mode = certifier::Mode::Strict;
+    // The heuristic figures for the same checkpoint (about a second each), labelled.
+    let heuristic = |mode: certifier::Mode| {
+        let p = learner_summary.last_checkpoint.clone();
+        let mut cfg = a.cert.config();
+        cfg.mode = mode;
+        async move {
+            let ckpt = learner::checkpoint::load(p.as_ref()?).ok()?;
             tokio::task::spawn_blocking(move || {
                 certifier::checkpoint::certify_checkpoint(&ckpt, &cfg)
             })
-            .await?
+            .await
+            .ok()?
             .ok()
         }
-        _ => None,
+    };
+    let (almost, strict) = if final_cert.is_some() {
+        (
+            heuristic(certifier::Mode::Almost).await,
+            heuristic(certifier::Mode::Strict).await,
+        )
+    } else {
+        (None, None)
     };
     let summary = Summary {
         run: run.clone(),
@@ -413,14 +446,45 @@ pub async fn run(a: UpArgs) -> Result<()> {
         dropped_malformed: learner_summary.counters.dropped_malformed,
         checkpoint: learner_summary.last_checkpoint.clone(),
         verdict: final_cert.as_ref().map(|c| c.verdict.clone()),
+        soundness: final_cert.as_ref().map(|c| c.soundness.clone()),
         c1: final_cert.as_ref().and_then(|c| c.c1),
         c2: final_cert.as_ref().and_then(|c| c.c2),
         certified_volume_fraction: final_cert.as_ref().map(|c| c.certified_volume_fraction),
         empirical_roa_fraction: final_cert.as_ref().map(|c| c.empirical_roa_fraction),
+        certified_over_empirical: final_cert
+            .as_ref()
+            .filter(|c| c.empirical_roa_fraction > 0.0)
+            .map(|c| c.certified_volume_fraction / c.empirical_roa_fraction),
         mc_success_fraction: final_cert.as_ref().map(|c| c.mc_success_fraction),
+        mc_success_lower_bound: final_cert.as_ref().and_then(|c| c.mc_success_lower_bound),
         certificate_elapsed_s: final_cert.as_ref().map(|c| c.elapsed_s),
-        strict_verdict: strict.as_ref().map(|c| c.verdict.clone()),
-        strict_certified_volume_fraction: strict.as_ref().map(|c| c.certified_volume_fraction),
+        boxes_evaluated: final_cert
+            .as_ref()
+            .and_then(|c| c.sound.as_ref())
+            .map(|s| s.boxes_evaluated),
+        fixed_points: final_cert
+            .as_ref()
+            .map(|c| {
+                c.fixed_points
+                    .iter()
+                    .map(|f| SummaryFixedPoint {
+                        kind: f.kind.clone(),
+                        state: f.state.clone(),
+                        v_low: f.v_low,
+                        v_high: f.v_high,
+                        in_certified_set: f.in_certified_set,
+                    })
+                    .collect()
+            })
+            .unwrap_or_default(),
+        heuristic_almost_verdict: almost.as_ref().map(|c| c.verdict.clone()),
+        heuristic_almost_certified_volume_fraction: almost
+            .as_ref()
+            .map(|c| c.certified_volume_fraction),
+        heuristic_strict_verdict: strict.as_ref().map(|c| c.verdict.clone()),
+        heuristic_strict_certified_volume_fraction: strict
+            .as_ref()
+            .map(|c| c.certified_volume_fraction),
     };
     let json = serde_json::to_string_pretty(&summary)?;
     learner::checkpoint::write_atomic(&run_dir.join("summary.json"), json.as_bytes())?;
@@ -455,19 +519,51 @@ pub async fn run(a: UpArgs) -> Result<()> {
         wall
     );
     match &final_cert {
-        Some(c) => println!(
-            "certificate (version {}): {} — c1 {}, c2 {}, certified {:.2}% of the domain, empirical ROA {:.1}%, Monte-Carlo {:.1}% of {} ({:.1} s){}",
-            c.checkpoint_version,
-            c.verdict,
-            level(c.c1),
-            level(c.c2),
-            100.0 * c.certified_volume_fraction,
-            100.0 * c.empirical_roa_fraction,
-            100.0 * c.mc_success_fraction,
-            c.mc_trials,
-            c.elapsed_s,
-            if c.reasons.is_empty() { String::new() } else { format!("; {}", c.reasons.join("; ")) }
-        ),
+        Some(c) => {
+            println!(
+                "certificate (version {}): {} [{}] — c1 {}, c2 {}, certified {:.2}% of the domain ({:.1}% of the empirical ROA {:.1}%), Monte-Carlo inside S {:.1}% of {}{} ({:.1} s){}",
+                c.checkpoint_version,
+                c.verdict,
+                c.soundness,
+                level(c.c1),
+                level(c.c2),
+                100.0 * c.certified_volume_fraction,
+                100.0 * summary.certified_over_empirical.unwrap_or(0.0),
+                100.0 * c.empirical_roa_fraction,
+                100.0 * c.mc_success_fraction,
+                c.mc_trials,
+                c.mc_success_lower_bound
+                    .map(|b| format!(", ≥ {:.1}% at {:.0}% confidence", 100.0 * b, 100.0 * c.mc_confidence.unwrap_or(0.0)))
+                    .unwrap_or_default(),
+                c.elapsed_s,
+                if c.reasons.is_empty() { String::new() } else { format!("; {}", c.reasons.join("; ")) }
+            );
+            if let Some(s) = &c.sound {
+                let fps: Vec<String> = c
+                    .fixed_points
+                    .iter()
+                    .map(|f| format!("{} at {:?} (V {:.3})", f.kind, f.state.iter().map(|x| (x * 1e4).round() / 1e4).collect::<Vec<_>>(), f.v_low))
+                    .collect();
+                println!(
+                    "  proof: {} boxes, {} splits; fixed points: {}; S has {} component(s), {} hole(s)",
+                    s.boxes_evaluated,
+                    s.splits,
+                    fps.join(", "),
+                    s.components.map_or("?".into(), |v| v.to_string()),
+                    s.holes.map_or("?".into(), |v| v.to_string()),
+                );
+            }
+            let h = |c: &Option<Certificate>| {
+                c.as_ref().map_or("none".to_string(), |c| {
+                    format!("{} {:.2}%", c.verdict, 100.0 * c.certified_volume_fraction)
+                })
+            };
+            println!(
+                "  heuristic (not proofs): almost {}, strict {}",
+                h(&almost),
+                h(&strict)
+            );
+        }
         None => println!("no certificate for the final checkpoint"),
     }
     println!("summary: {}", run_dir.join("summary.json").display());
