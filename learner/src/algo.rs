@@ -4,6 +4,11 @@
 //! line 10–12 train the Lyapunov critic V_θ on the discretised Lyapunov risk, line 14–17
 //! compute GAE and the Lyapunov-shaped advantage under the *updated* critic, line 18–21
 //! take PPO-clip steps on the policy and regression steps on the value net V^r.
+//!
+//! The certifier closes a second loop: states where it found the decrease condition
+//! false, and the closed loop's fixed points other than the equilibrium, come back as
+//! [`Counterexamples`] and enter every later critic update's risk (see
+//! [`PolycConfig::counterexample_weight`] and [`PolycConfig::fixed_point_weight`]).
 
 use anyhow::{bail, Result};
 use nalgebra::DMatrix;
@@ -12,6 +17,11 @@ use rand::rngs::StdRng;
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use serde::{Deserialize, Serialize};
+use std::sync::Arc;
+
+/// The quantile of V over a minibatch's states that V at a non-equilibrium fixed point
+/// is pushed up to (see [`PolycConfig::fixed_point_weight`]).
+pub const FIXED_POINT_QUANTILE: f32 = 0.9;
 
 /// Hyper-parameters of POLYC. Defaults are the ones that solve Pendulum (README).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -66,6 +76,16 @@ pub struct PolycConfig {
     /// Train the critic on mean-action successors where workers send them (the
     /// deterministic closed loop the certifier checks) instead of sampled ones.
     pub critic_mean_transitions: bool,
+    /// Weight of the certifier's counterexamples in the critic's risk: each buffered
+    /// state s is paired with its successor s' under the current policy mean and adds
+    /// this weight times the mean per-transition risk of those pairs, up to a
+    /// minibatch of them per critic step (0 = off, the ablation).
+    pub counterexample_weight: f32,
+    /// Weight of the hinge `max(0, q − V(p))` at non-equilibrium fixed points p, q the
+    /// minibatch's 90 % quantile of V (no gradient through q): a fixed point cannot
+    /// decrease, so V there is pushed above most of the domain, out of the sublevel set
+    /// (0 = off).
+    pub fixed_point_weight: f32,
 }
 
 impl Default for PolycConfig {
@@ -93,6 +113,8 @@ impl Default for PolycConfig {
             risk_shrink_weight: 0.0,
             normalize_obs: true,
             critic_mean_transitions: true,
+            counterexample_weight: 1.0,
+            fixed_point_weight: 1.0,
         }
     }
 }
@@ -125,6 +147,8 @@ impl PolycConfig {
             ("risk_rate", self.risk_rate),
             ("risk_pd_weight", self.risk_pd_weight),
             ("risk_shrink_weight", self.risk_shrink_weight),
+            ("counterexample_weight", self.counterexample_weight),
+            ("fixed_point_weight", self.fixed_point_weight),
         ] {
             if !(v.is_finite() && v >= 0.0) {
                 bail!("{name} = {v} must be a non-negative number");
@@ -201,6 +225,99 @@ pub struct UpdateStats {
     pub critic_at_equilibrium: f64,
     pub beta: f64,
     pub skipped_nonfinite_steps: u64,
+    /// Counterexample states and fixed points that entered this update's critic risk.
+    pub counterexamples: usize,
+    pub fixed_points: usize,
+    /// Mean per-transition risk of the counterexample pairs (unweighted), over the last
+    /// critic epoch; None when no counterexample entered the risk.
+    pub counterexample_risk: Option<f64>,
+    /// Fraction of counterexample pairs with `L V + a·V ≥ 0` under the updated critic.
+    pub counterexample_violation_fraction: Option<f64>,
+    /// Mean fixed-point hinge `max(0, q − V(p))` (unweighted), over the last critic epoch.
+    pub fixed_point_risk: Option<f64>,
+}
+
+/// States the certifier reported, in state coordinates, with the environment that
+/// steps them. The learner otherwise sees only transitions; a counterexample is a bare
+/// state, so its successor under the current policy mean is simulated here (as
+/// [`crate::fit`] and the actors do), one step per state and update.
+#[derive(Clone)]
+pub struct Counterexamples {
+    pub env: Arc<dyn envs::Env>,
+    /// States where the decrease condition failed, `state_dim` each.
+    pub states: Vec<Vec<f64>>,
+    /// Fixed points of the closed loop other than the equilibrium, `state_dim` each.
+    pub fixed_points: Vec<Vec<f64>>,
+}
+
+/// One update's counterexample pairs and fixed points as observations.
+struct Probes {
+    cex: Mat,
+    cex_next: Mat,
+    fixed: Mat,
+}
+
+impl Probes {
+    fn normalized(&self, norm: &RunningNorm) -> Self {
+        Self {
+            cex: norm.normalized(&self.cex),
+            cex_next: norm.normalized(&self.cex_next),
+            fixed: norm.normalized(&self.fixed),
+        }
+    }
+}
+
+/// Column layout of one critic step's forward pass:
+/// `[s (m) | s' (m) | s* | c (kc) | c' (kc) | p (kf)]`.
+#[derive(Clone, Copy, Debug)]
+struct Columns {
+    m: usize,
+    kc: usize,
+    kf: usize,
+}
+
+impl Columns {
+    fn eq(&self) -> usize {
+        2 * self.m
+    }
+    fn cex(&self, j: usize) -> usize {
+        2 * self.m + 1 + j
+    }
+    fn cex_next(&self, j: usize) -> usize {
+        2 * self.m + 1 + self.kc + j
+    }
+    fn fixed(&self, j: usize) -> usize {
+        2 * self.m + 1 + 2 * self.kc + j
+    }
+    fn total(&self) -> usize {
+        2 * self.m + 1 + 2 * self.kc + self.kf
+    }
+}
+
+/// The risk of one critic step and its gradient with respect to the critic's outputs.
+struct StepRisk {
+    /// The batch's risk: mean per-transition risk plus V(s*)² (what `lyapunov_risk`
+    /// reports, comparable with and without counterexamples).
+    batch: f64,
+    /// Mean per-transition risk of the counterexample pairs (unweighted; 0 if none).
+    counterexample: f64,
+    /// Mean fixed-point hinge (unweighted; 0 if none).
+    fixed_point: f64,
+    /// `batch + counterexample_weight·counterexample + fixed_point_weight·fixed_point`.
+    #[cfg_attr(not(test), allow(dead_code))]
+    total: f64,
+    /// ∂total/∂V at every column.
+    grad: Mat,
+}
+
+/// The `p` quantile (nearest rank) of `v`; NaN sorts last.
+fn quantile(v: &[f32], p: f32) -> f32 {
+    if v.is_empty() {
+        return 0.0;
+    }
+    let mut s = v.to_vec();
+    s.sort_by(|a, b| a.total_cmp(b));
+    s[((s.len() - 1) as f32 * p).round() as usize]
 }
 
 /// The learner's state: the three nets, their optimisers and the normaliser.
@@ -226,6 +343,9 @@ pub struct Polyc {
     /// observation normaliser stay fixed (the critic-consolidation phase, see
     /// `LearnerConfig::critic_polish_updates`).
     pub policy_frozen: bool,
+    /// States from the certifier that every update adds to the critic's risk (None or
+    /// empty: the plain risk).
+    pub counterexamples: Option<Counterexamples>,
     pub rng: StdRng,
 }
 
@@ -256,6 +376,7 @@ impl Polyc {
             norm: RunningNorm::new(od, 10.0, cfg.normalize_obs),
             beta: cfg.beta,
             policy_frozen: false,
+            counterexamples: None,
             obs_dim: od,
             act_dim: ad,
             dt: spec.dt as f32,
@@ -314,6 +435,7 @@ impl Polyc {
         let raw_next = Mat::from_vec(od, n, next_obs);
         let actions = Mat::from_vec(ad, n, actions);
         let old_logp = Vector::from_vec(old_logp);
+        let probes = self.counterexample_probes();
 
         // Observation statistics include this batch (as VecNormalize does on collection),
         // unless the policy is frozen: the normaliser is part of the policy.
@@ -325,6 +447,7 @@ impl Polyc {
         let critic_next = self.norm.normalized(&Mat::from_vec(od, n, critic_next));
         let mut eq = Mat::from_column_slice(od, 1, &self.equilibrium_obs);
         self.norm.apply(&mut eq);
+        let probes = probes.normalized(&self.norm);
 
         let mut stats = UpdateStats {
             transitions: n,
@@ -332,7 +455,15 @@ impl Polyc {
         };
 
         // Lines 10–12: train V_θ on the discretised Lyapunov risk over the buffer.
-        stats.lyapunov_risk = self.train_critic(&obs, &critic_next, &eq, &mut stats);
+        stats.lyapunov_risk = self.train_critic(&obs, &critic_next, &eq, &probes, &mut stats);
+        if probes.cex.ncols() > 0 {
+            let lie = self.lie_derivative(&probes.cex, &probes.cex_next);
+            let v = self.critic.forward(&probes.cex);
+            let a = self.cfg.risk_rate;
+            let bad = lie.iter().zip(v.iter()).filter(|(&l, &v)| l + a * v >= 0.0);
+            stats.counterexample_violation_fraction =
+                Some(bad.count() as f64 / probes.cex.ncols() as f64);
+        }
         if self.policy_frozen {
             let lie = self.lie_derivative(&obs, &critic_next);
             self.critic_stats(&obs, &eq, &lie, &mut stats);
@@ -416,64 +547,129 @@ impl Polyc {
         (adv, returns)
     }
 
+    /// Counterexample pairs (s, s' = F(s) with F one step of the current policy mean)
+    /// and fixed points, as raw observations; empty where their weight is 0. Called
+    /// before the update changes the policy or the normaliser, so F is the closed loop
+    /// the actors ran and the certifier checked.
+    fn counterexample_probes(&self) -> Probes {
+        let (od, ad) = (self.obs_dim, self.act_dim);
+        let empty = Probes {
+            cex: Mat::zeros(od, 0),
+            cex_next: Mat::zeros(od, 0),
+            fixed: Mat::zeros(od, 0),
+        };
+        let Some(c) = &self.counterexamples else {
+            return empty;
+        };
+        let env = c.env.as_ref();
+        let sd = env.spec().state_dim;
+        // The service validates; a state of the wrong length or not finite is skipped
+        // rather than allowed to panic in the environment.
+        let usable = |states: &[Vec<f64>], weight: f32| -> Vec<Vec<f64>> {
+            if weight <= 0.0 {
+                return Vec::new();
+            }
+            states
+                .iter()
+                .filter(|s| s.len() == sd && s.iter().all(|v| v.is_finite()))
+                .cloned()
+                .collect()
+        };
+        let observe = |states: &[Vec<f64>]| -> Mat {
+            let mut o = vec![0.0f32; states.len() * od];
+            for (s, out) in states.iter().zip(o.chunks_mut(od)) {
+                env.observe(s, out);
+            }
+            Mat::from_vec(od, states.len(), o)
+        };
+        let states = usable(&c.states, self.cfg.counterexample_weight);
+        let fixed = usable(&c.fixed_points, self.cfg.fixed_point_weight);
+        if states.is_empty() && fixed.is_empty() {
+            return empty;
+        }
+        let cex = observe(&states);
+        let next: Vec<Vec<f64>> = if states.is_empty() {
+            Vec::new()
+        } else {
+            let mean = self.policy.forward(&self.norm.normalized(&cex));
+            states
+                .iter()
+                .zip(mean.as_slice().chunks(ad))
+                .map(|(s, a)| {
+                    let mut s = s.clone();
+                    env.step(&mut s, a);
+                    s
+                })
+                .collect()
+        };
+        Probes {
+            cex,
+            cex_next: observe(&next),
+            fixed: observe(&fixed),
+        }
+    }
+
     /// Minimises the discretised Lyapunov risk
-    /// `mean(max(−V(s), 0) + max(0, L V(s) + a·V(s)) + pd(s)) + V(s*)²` over minibatches;
-    /// returns the mean risk of the last epoch.
-    fn train_critic(&mut self, obs: &Mat, next: &Mat, eq: &Mat, stats: &mut UpdateStats) -> f64 {
+    /// `mean(max(−V(s), 0) + max(0, L V(s) + a·V(s)) + pd(s)) + V(s*)²` over minibatches,
+    /// plus the counterexample and fixed-point terms of [`Polyc::step_risk`];
+    /// returns the batch's mean risk of the last epoch.
+    fn train_critic(
+        &mut self,
+        obs: &Mat,
+        next: &Mat,
+        eq: &Mat,
+        probes: &Probes,
+        stats: &mut UpdateStats,
+    ) -> f64 {
         let n = obs.ncols();
         let od = self.obs_dim;
         let mb = self.cfg.critic_minibatch.min(n);
-        let (dt, a, mu) = (self.dt, self.cfg.risk_rate, self.cfg.risk_pd_weight);
-        let shrink = self.cfg.risk_shrink_weight;
+        // Up to a minibatch of counterexamples per step, cycling through all of them in
+        // shuffled order; every fixed point in every step (there are few).
+        let nc = probes.cex.ncols();
+        let kc = nc.min(self.cfg.critic_minibatch);
+        let kf = probes.fixed.ncols();
+        stats.counterexamples = nc;
+        stats.fixed_points = kf;
         let mut idx: Vec<usize> = (0..n).collect();
+        let mut cidx: Vec<usize> = (0..nc).collect();
+        let mut cursor = nc;
         let mut grads = self.critic.zero_grads();
         let mut last_epoch_risk = 0.0;
+        let (mut last_cex, mut last_fp) = (None, None);
         for _ in 0..self.cfg.critic_epochs {
             idx.shuffle(&mut self.rng);
-            let mut epoch_risk = 0.0;
+            let (mut epoch_risk, mut epoch_cex, mut epoch_fp, mut steps) = (0.0, 0.0, 0.0, 0);
             for chunk in idx.chunks(mb) {
                 let m = chunk.len();
-                // One pass over [s … | s' … | s*] so a single backward gives all terms.
-                let mut x = Mat::zeros(od, 2 * m + 1);
+                let cols = Columns { m, kc, kf };
+                // One pass over all columns so a single backward gives all terms.
+                let mut x = Mat::zeros(od, cols.total());
                 for (k, &i) in chunk.iter().enumerate() {
                     x.column_mut(k).copy_from(&obs.column(i));
                     x.column_mut(m + k).copy_from(&next.column(i));
                 }
-                x.column_mut(2 * m).copy_from(&eq.column(0));
-                let (out, tape) = self.critic.forward_train(&x);
-                let mut g = Mat::zeros(1, 2 * m + 1);
-                let inv = 1.0 / m as f32;
-                let mut risk = 0.0f64;
-                for k in 0..m {
-                    let (v, vn) = (out[k], out[m + k]);
-                    if v < 0.0 {
-                        risk += -v as f64;
-                        g[k] -= inv;
+                x.column_mut(cols.eq()).copy_from(&eq.column(0));
+                for j in 0..kc {
+                    if cursor == nc {
+                        cidx.shuffle(&mut self.rng);
+                        cursor = 0;
                     }
-                    let lie = (vn - v) / dt + a * v;
-                    if lie > 0.0 {
-                        risk += lie as f64;
-                        g[m + k] += inv / dt;
-                        g[k] += inv * (a - 1.0 / dt);
-                    }
-                    if shrink > 0.0 {
-                        risk += (shrink * v) as f64;
-                        g[k] += inv * shrink;
-                    }
-                    if mu > 0.0 {
-                        let d2: f32 = (0..od).map(|r| (x[(r, k)] - x[(r, 2 * m)]).powi(2)).sum();
-                        let pd = mu * d2 - v;
-                        if pd > 0.0 {
-                            risk += pd as f64;
-                            g[k] -= inv;
-                        }
-                    }
+                    let i = cidx[cursor];
+                    cursor += 1;
+                    x.column_mut(cols.cex(j)).copy_from(&probes.cex.column(i));
+                    x.column_mut(cols.cex_next(j))
+                        .copy_from(&probes.cex_next.column(i));
                 }
-                let v_eq = out[2 * m];
-                risk = risk / m as f64 + (v_eq * v_eq) as f64;
-                g[2 * m] = 2.0 * v_eq;
+                for j in 0..kf {
+                    x.column_mut(cols.fixed(j))
+                        .copy_from(&probes.fixed.column(j));
+                }
+                let (out, tape) = self.critic.forward_train(&x);
+                let q = quantile(&out.as_slice()[..m], FIXED_POINT_QUANTILE);
+                let r = self.step_risk(&x, &out, cols, q);
                 grads.fill_zero();
-                self.critic.backward(&tape, &g, &mut grads);
+                self.critic.backward(&tape, &r.grad, &mut grads);
                 let norm = clip_global_norm(&mut grads.slices_mut(), self.cfg.max_grad_norm);
                 if !norm.is_finite() {
                     stats.skipped_nonfinite_steps += 1;
@@ -481,11 +677,120 @@ impl Polyc {
                 }
                 self.critic_opt
                     .step(&mut self.critic.param_slices_mut(), &grads.slices());
-                epoch_risk += risk * m as f64;
+                epoch_risk += r.batch * m as f64;
+                epoch_cex += r.counterexample;
+                epoch_fp += r.fixed_point;
+                steps += 1;
             }
             last_epoch_risk = epoch_risk / n as f64;
+            if steps > 0 {
+                last_cex = (kc > 0).then(|| epoch_cex / steps as f64);
+                last_fp = (kf > 0).then(|| epoch_fp / steps as f64);
+            }
         }
+        stats.counterexample_risk = last_cex;
+        stats.fixed_point_risk = last_fp;
         last_epoch_risk
+    }
+
+    /// The risk of one critic step, given the critic's outputs `out` on the columns
+    /// `cols` of `x` (normalised observations), and its gradient with respect to `out`:
+    ///
+    /// - batch: `mean_k ℓ(s_k, s'_k) + V(s*)²`,
+    /// - counterexamples: `mean_j ℓ(c_j, c'_j)`, weight `counterexample_weight`,
+    /// - fixed points: `mean_j max(0, q − V(p_j))`, weight `fixed_point_weight`, with `q`
+    ///   held constant (the caller passes the minibatch's quantile),
+    ///
+    /// where `ℓ(s, s') = max(−V(s), 0) + max(0, (V(s') − V(s))/Δt + a·V(s)) + λ·V(s)
+    /// + max(0, μ‖s − s*‖² − V(s))`.
+    fn step_risk(&self, x: &Mat, out: &Mat, cols: Columns, q: f32) -> StepRisk {
+        let mut g = Mat::zeros(1, cols.total());
+        let (m, e) = (cols.m, cols.eq());
+        let inv = 1.0 / m as f32;
+        let mut batch = 0.0f64;
+        for k in 0..m {
+            batch += self.transition_risk(x, out, &mut g, k, m + k, e, inv);
+        }
+        let v_eq = out[e];
+        batch = batch / m as f64 + (v_eq * v_eq) as f64;
+        g[e] = 2.0 * v_eq;
+
+        let wc = self.cfg.counterexample_weight;
+        let mut counterexample = 0.0f64;
+        if cols.kc > 0 {
+            let scale = wc / cols.kc as f32;
+            for j in 0..cols.kc {
+                counterexample +=
+                    self.transition_risk(x, out, &mut g, cols.cex(j), cols.cex_next(j), e, scale);
+            }
+            counterexample /= cols.kc as f64;
+        }
+
+        let wf = self.cfg.fixed_point_weight;
+        let mut fixed_point = 0.0f64;
+        if cols.kf > 0 {
+            let scale = wf / cols.kf as f32;
+            for j in 0..cols.kf {
+                let c = cols.fixed(j);
+                let hinge = q - out[c];
+                if hinge > 0.0 {
+                    fixed_point += hinge as f64;
+                    g[c] -= scale;
+                }
+            }
+            fixed_point /= cols.kf as f64;
+        }
+        StepRisk {
+            batch,
+            counterexample,
+            fixed_point,
+            total: batch + wc as f64 * counterexample + wf as f64 * fixed_point,
+            grad: g,
+        }
+    }
+
+    /// The per-transition risk ℓ(s, s') of [`Polyc::step_risk`] for s at column `i` and
+    /// s' at column `j` of `x` (`eq` the column of s*); adds `scale`·∂ℓ/∂V to `g`.
+    #[allow(clippy::too_many_arguments)]
+    fn transition_risk(
+        &self,
+        x: &Mat,
+        out: &Mat,
+        g: &mut Mat,
+        i: usize,
+        j: usize,
+        eq: usize,
+        scale: f32,
+    ) -> f64 {
+        let (dt, a, mu) = (self.dt, self.cfg.risk_rate, self.cfg.risk_pd_weight);
+        let shrink = self.cfg.risk_shrink_weight;
+        let (v, vn) = (out[i], out[j]);
+        let mut risk = 0.0f64;
+        if v < 0.0 {
+            risk += -v as f64;
+            g[i] -= scale;
+        }
+        let lie = (vn - v) / dt + a * v;
+        if lie > 0.0 {
+            risk += lie as f64;
+            g[j] += scale / dt;
+            g[i] += scale * (a - 1.0 / dt);
+        }
+        if shrink > 0.0 {
+            risk += (shrink * v) as f64;
+            g[i] += scale * shrink;
+        }
+        if mu > 0.0 {
+            let d2: f32 = (0..self.obs_dim)
+                .map(|r| (x[(r, i)] - x[(r, eq)]).powi(2))
+                .sum();
+            let pd = mu * d2 - v;
+            if pd > 0.0 {
+                risk += pd as f64;
+                g[i] -= scale;
+            }
+        }
+        risk
     }
 
     fn train_policy_and_value(
@@ -595,4 +900,388 @@ fn gather(m: &Mat, cols: &[usize], rows: usize) -> Mat {
         out.extend_from_slice(&src[c * rows..(c + 1) * rows]);
     }
     DMatrix::from_vec(rows, cols.len(), out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::Rng;
+    use std::f64::consts::PI;
+
+    fn pendulum() -> (Arc<dyn envs::Env>, envs::EnvSpec, Vec<f32>) {
+        let env = envs::make("pendulum").unwrap();
+        let spec = env.spec().clone();
+        let mut eq = vec![0.0f32; spec.obs_dim];
+        env.observe(&spec.equilibrium, &mut eq);
+        (env, spec, eq)
+    }
+
+    /// A small agent whose risk has every term switched on.
+    fn agent(counterexample_weight: f32, fixed_point_weight: f32) -> Polyc {
+        let (_, spec, eq) = pendulum();
+        let cfg = PolycConfig {
+            hidden: vec![16, 16],
+            risk_rate: 0.3,
+            risk_pd_weight: 0.2,
+            risk_shrink_weight: 0.05,
+            counterexample_weight,
+            fixed_point_weight,
+            ..PolycConfig::default()
+        };
+        Polyc::new(cfg, &spec, eq, 7)
+    }
+
+    fn random_columns(cols: Columns, rng: &mut StdRng) -> Mat {
+        let mut x = Mat::from_fn(3, cols.total(), |_, _| rng.gen_range(-1.5..1.5));
+        x.column_mut(cols.eq()).fill(0.0);
+        x
+    }
+
+    /// Checks `analytic` = ∂f/∂V at `out` entry by entry against finite differences. The
+    /// risk is piecewise linear in V (plus V(s*)²), so one-sided differences are exact up
+    /// to rounding; where the two sides disagree a kink lies within `h`, and the analytic
+    /// value must be one of the two sides' slopes. Returns how many kinks were met.
+    fn check_gradient(analytic: &Mat, out: &Mat, f: impl Fn(&Mat) -> f64, what: &str) -> usize {
+        let h = 1e-3f32;
+        let close = |g: f64, w: f64| (g - w).abs() <= 1e-3 * w.abs() + 2e-3;
+        let mut kinks = 0;
+        for k in 0..out.len() {
+            let (mut p, mut m) = (out.clone(), out.clone());
+            p[k] += h;
+            m[k] -= h;
+            let f0 = f(out);
+            let fwd = (f(&p) - f0) / (p[k] - out[k]) as f64;
+            let bwd = (f0 - f(&m)) / (out[k] - m[k]) as f64;
+            let g = analytic[k] as f64;
+            if close(fwd, bwd) {
+                assert!(
+                    close(g, 0.5 * (fwd + bwd)),
+                    "{what}: ∂risk/∂V[{k}] analytic {g}, finite difference {}",
+                    0.5 * (fwd + bwd)
+                );
+            } else {
+                kinks += 1;
+                assert!(
+                    close(g, fwd) || close(g, bwd),
+                    "{what}: ∂risk/∂V[{k}] analytic {g}, one-sided differences {bwd} / {fwd}"
+                );
+            }
+        }
+        kinks
+    }
+
+    #[test]
+    fn step_risk_gradient_matches_finite_differences() {
+        let mut rng = StdRng::seed_from_u64(3);
+        for (cols, wc, wf) in [
+            (Columns { m: 8, kc: 0, kf: 0 }, 0.0, 0.0),
+            (Columns { m: 8, kc: 5, kf: 0 }, 3.0, 0.0),
+            (Columns { m: 8, kc: 0, kf: 4 }, 0.0, 2.0),
+            (Columns { m: 8, kc: 5, kf: 4 }, 1.5, 2.5),
+        ] {
+            let a = agent(wc, wf);
+            let x = random_columns(cols, &mut rng);
+            let out = Mat::from_fn(1, cols.total(), |_, _| rng.gen_range(-1.0..2.0));
+            let q = quantile(&out.as_slice()[..cols.m], FIXED_POINT_QUANTILE);
+            let r = a.step_risk(&x, &out, cols, q);
+            // Every kind of term is exercised (not a vacuous check).
+            if cols.kf > 0 {
+                assert!(r.fixed_point > 0.0, "{cols:?}: no fixed-point hinge active");
+            }
+            if cols.kc > 0 {
+                assert!(r.counterexample > 0.0, "{cols:?}: no counterexample term");
+            }
+            let what = format!("{cols:?}");
+            let kinks = check_gradient(&r.grad, &out, |o| a.step_risk(&x, o, cols, q).total, &what);
+            assert!(kinks <= 2, "{what}: {kinks} kinks, the check says little");
+        }
+    }
+
+    /// The same through the critic: backward of the risk's output gradient is the
+    /// derivative of the risk along random directions in parameter space.
+    #[test]
+    fn step_risk_parameter_gradient_matches_directional_differences() {
+        let mut rng = StdRng::seed_from_u64(11);
+        let a = agent(2.0, 1.5);
+        let cols = Columns {
+            m: 16,
+            kc: 6,
+            kf: 3,
+        };
+        let x = random_columns(cols, &mut rng);
+        let (out, tape) = a.critic.forward_train(&x);
+        let q = quantile(&out.as_slice()[..cols.m], FIXED_POINT_QUANTILE);
+        let r = a.step_risk(&x, &out, cols, q);
+        let mut grads = a.critic.zero_grads();
+        a.critic.backward(&tape, &r.grad, &mut grads);
+        let g = grads.to_flat();
+        let flat = a.critic.to_flat();
+        let sizes = a.critic.sizes();
+        let risk_at = |p: &[f32]| {
+            let net = Mlp::from_flat(&sizes, p).unwrap();
+            a.step_risk(&x, &net.forward(&x), cols, q).total
+        };
+        for _ in 0..4 {
+            let d: Vec<f32> = (0..flat.len()).map(|_| rng.gen_range(-1.0..1.0)).collect();
+            let h = 1e-3f32;
+            let shifted =
+                |s: f32| -> Vec<f32> { flat.iter().zip(&d).map(|(p, d)| p + s * d).collect() };
+            let fd = (risk_at(&shifted(h)) - risk_at(&shifted(-h))) / (2.0 * h as f64);
+            let analytic: f64 = g.iter().zip(&d).map(|(g, d)| (g * d) as f64).sum();
+            assert!(
+                (analytic - fd).abs() <= 0.02 * fd.abs() + 1e-2,
+                "directional derivative: analytic {analytic}, finite difference {fd}"
+            );
+        }
+    }
+
+    /// Mean of `max(0, L V + a·V)` over the counterexample columns, under `net`.
+    fn counterexample_violation(a: &Polyc, net: &Mlp, x: &Mat, cols: Columns) -> f64 {
+        let v = net.forward(x);
+        (0..cols.kc)
+            .map(|j| {
+                let (vc, vn) = (v[cols.cex(j)], v[cols.cex_next(j)]);
+                ((vn - vc) / a.dt + a.cfg.risk_rate * vc).max(0.0) as f64
+            })
+            .sum::<f64>()
+            / cols.kc as f64
+    }
+
+    /// The critic's parameter gradient of one step's risk (counterexample and fixed-point
+    /// weights as configured in `a`).
+    fn param_grad(a: &Polyc, x: &Mat, cols: Columns) -> Vec<f32> {
+        let (out, tape) = a.critic.forward_train(x);
+        let q = quantile(&out.as_slice()[..cols.m], FIXED_POINT_QUANTILE);
+        let r = a.step_risk(x, &out, cols, q);
+        let mut grads = a.critic.zero_grads();
+        a.critic.backward(&tape, &r.grad, &mut grads);
+        grads.to_flat()
+    }
+
+    fn stepped(net: &Mlp, g: &[f32], lr: f32) -> Mlp {
+        let p: Vec<f32> = net
+            .to_flat()
+            .iter()
+            .zip(g)
+            .map(|(p, g)| p - lr * g)
+            .collect();
+        Mlp::from_flat(&net.sizes(), &p).unwrap()
+    }
+
+    /// With counterexamples in the risk, a gradient step lowers the decrease violation at
+    /// the counterexamples more than the plain risk's step does, and raises V at the fixed
+    /// points more; with weight 0 the gradient is the plain risk's.
+    #[test]
+    fn counterexample_terms_turn_the_gradient_the_right_way() {
+        let mut rng = StdRng::seed_from_u64(5);
+        let cols = Columns {
+            m: 32,
+            kc: 8,
+            kf: 2,
+        };
+        let plain = agent(0.0, 0.0);
+        let mut x = random_columns(cols, &mut rng);
+        // Counterexample pairs where the fresh critic does violate the condition, and
+        // fixed points below the minibatch's quantile (both are what the certifier sends).
+        let v = plain.critic.forward(&x);
+        let q = quantile(&v.as_slice()[..cols.m], FIXED_POINT_QUANTILE);
+        for j in 0..cols.kc {
+            loop {
+                let c = Mat::from_fn(3, 2, |_, _| rng.gen_range(-1.5..1.5));
+                let vc = plain.critic.forward(&c);
+                if (vc[1] - vc[0]) / plain.dt + 0.3 * vc[0] > 0.5 {
+                    x.column_mut(cols.cex(j)).copy_from(&c.column(0));
+                    x.column_mut(cols.cex_next(j)).copy_from(&c.column(1));
+                    break;
+                }
+            }
+        }
+        for j in 0..cols.kf {
+            loop {
+                let p = Mat::from_fn(3, 1, |_, _| rng.gen_range(-1.5..1.5));
+                if plain.critic.forward(&p)[0] < q - 0.1 {
+                    x.column_mut(cols.fixed(j)).copy_from(&p.column(0));
+                    break;
+                }
+            }
+        }
+        let with = {
+            let mut a = agent(1.0, 1.0);
+            a.critic = plain.critic.clone();
+            a
+        };
+        let g_plain = param_grad(&plain, &x, cols);
+        let g_with = param_grad(&with, &x, cols);
+        assert_ne!(g_plain, g_with, "the counterexample terms changed nothing");
+        let g_zero = {
+            let mut a = agent(0.0, 0.0);
+            a.critic = plain.critic.clone();
+            param_grad(&a, &x, cols)
+        };
+        assert_eq!(g_plain, g_zero);
+
+        let lr = 1e-3;
+        let (net_plain, net_with) = (
+            stepped(&plain.critic, &g_plain, lr),
+            stepped(&plain.critic, &g_with, lr),
+        );
+        let before = counterexample_violation(&plain, &plain.critic, &x, cols);
+        let after_plain = counterexample_violation(&plain, &net_plain, &x, cols);
+        let after_with = counterexample_violation(&plain, &net_with, &x, cols);
+        assert!(
+            after_with < before && after_with < after_plain,
+            "violation at the counterexamples: {before} before, {after_plain} after a plain \
+             step, {after_with} after a step with counterexamples"
+        );
+        let v_fixed = |net: &Mlp| -> f64 {
+            let v = net.forward(&x);
+            (0..cols.kf).map(|j| v[cols.fixed(j)] as f64).sum::<f64>()
+        };
+        assert!(
+            v_fixed(&net_with) > v_fixed(&net_plain),
+            "V at the fixed points: {} after a plain step, {} with the hinge",
+            v_fixed(&net_plain),
+            v_fixed(&net_with)
+        );
+    }
+
+    fn batch(a: &Polyc, seed: u64) -> proto::TransitionBatch {
+        let (env, _, _) = pendulum();
+        let policy = nn::Policy {
+            version: 0,
+            norm: a.norm.clone(),
+            mean: a.policy.clone(),
+            dist: a.dist.clone(),
+        };
+        let mut ro = actor::Rollout::new(
+            envs::VecEnv::new(env, 2, seed).with_uniform_starts(1.0, 50),
+            true,
+        );
+        ro.collect(&policy, 256, &mut StdRng::seed_from_u64(seed))
+    }
+
+    #[test]
+    fn probes_are_the_policy_means_successors() {
+        let (env, _, _) = pendulum();
+        let mut a = agent(1.0, 1.0);
+        let states = vec![vec![0.3, -1.0], vec![-2.5, 4.0]];
+        a.counterexamples = Some(Counterexamples {
+            env: env.clone(),
+            // A wrong-length and a NaN state are skipped, not a panic.
+            states: [states.clone(), vec![vec![1.0], vec![f64::NAN, 0.0]]].concat(),
+            fixed_points: vec![vec![0.41, 0.0]],
+        });
+        let p = a.counterexample_probes();
+        assert_eq!(
+            (p.cex.ncols(), p.cex_next.ncols(), p.fixed.ncols()),
+            (2, 2, 1)
+        );
+        for (j, s) in states.iter().enumerate() {
+            let mut o = [0.0f32; 3];
+            env.observe(s, &mut o);
+            assert_eq!(p.cex.column(j).as_slice(), o);
+            let mean = a
+                .policy
+                .forward(&a.norm.normalized(&Mat::from_column_slice(3, 1, &o)));
+            let mut s = s.clone();
+            env.step(&mut s, mean.as_slice());
+            env.observe(&s, &mut o);
+            assert_eq!(p.cex_next.column(j).as_slice(), o);
+        }
+        a.cfg.counterexample_weight = 0.0;
+        a.cfg.fixed_point_weight = 0.0;
+        let p = a.counterexample_probes();
+        assert_eq!((p.cex.ncols(), p.fixed.ncols()), (0, 0));
+    }
+
+    /// Critic-only updates (the polish phase) with counterexamples lower the violation
+    /// at them; weight 0 trains exactly as if there were none (the ablation switch).
+    #[test]
+    fn polish_updates_learn_from_counterexamples() {
+        let (env, _, _) = pendulum();
+        let base = {
+            let mut a = agent(0.0, 0.0);
+            a.policy_frozen = true;
+            a.cfg.critic_epochs = 4;
+            a
+        };
+        let batches: Vec<_> = (0..4).map(|i| batch(&base, 20 + i)).collect();
+        // States where the fresh critic violates the decrease condition.
+        let mut probe = base.clone();
+        let mut rng = StdRng::seed_from_u64(9);
+        let candidates: Vec<Vec<f64>> = (0..400)
+            .map(|_| vec![rng.gen_range(-PI..PI), rng.gen_range(-8.0..8.0)])
+            .collect();
+        probe.cfg.counterexample_weight = 1.0;
+        probe.counterexamples = Some(Counterexamples {
+            env: env.clone(),
+            states: candidates.clone(),
+            fixed_points: vec![],
+        });
+        let p = probe.counterexample_probes();
+        let p = p.normalized(&probe.norm);
+        let lie = probe.lie_derivative(&p.cex, &p.cex_next);
+        let v = probe.critic.forward(&p.cex);
+        let bad: Vec<Vec<f64>> = candidates
+            .iter()
+            .zip(lie.iter().zip(v.iter()))
+            .filter(|(_, (&l, &v))| l + 0.3 * v > 0.0)
+            .map(|(s, _)| s.clone())
+            .collect();
+        assert!(bad.len() >= 20, "only {} violating states", bad.len());
+
+        let train = |weight: f32, with: bool| -> (Polyc, UpdateStats) {
+            let mut a = base.clone();
+            a.cfg.counterexample_weight = weight;
+            if with {
+                a.counterexamples = Some(Counterexamples {
+                    env: env.clone(),
+                    states: bad.clone(),
+                    fixed_points: vec![],
+                });
+            }
+            let mut last = UpdateStats::default();
+            for b in &batches {
+                last = a.update(&[Segment::of(b)]).unwrap();
+            }
+            (a, last)
+        };
+        let (none, s_none) = train(0.0, false);
+        let (off, s_off) = train(0.0, true);
+        assert_eq!(
+            none.critic.to_flat(),
+            off.critic.to_flat(),
+            "weight 0 is not off"
+        );
+        assert_eq!(s_off.counterexamples, 0);
+        assert_eq!(s_off.counterexample_risk, None);
+        assert_eq!(s_none.counterexample_violation_fraction, None);
+        let (_, s_on) = train(5.0, true);
+        assert_eq!(s_on.counterexamples, bad.len());
+        // The untrained-on critic's violation fraction at the same states, for comparison.
+        let frac_off = {
+            let mut a = off.clone();
+            a.cfg.counterexample_weight = 1.0;
+            a.counterexamples = Some(Counterexamples {
+                env: env.clone(),
+                states: bad.clone(),
+                fixed_points: vec![],
+            });
+            let p = a.counterexample_probes().normalized(&a.norm);
+            let lie = a.lie_derivative(&p.cex, &p.cex_next);
+            let v = a.critic.forward(&p.cex);
+            lie.iter()
+                .zip(v.iter())
+                .filter(|(&l, &v)| l + 0.3 * v >= 0.0)
+                .count() as f64
+                / bad.len() as f64
+        };
+        let frac_on = s_on.counterexample_violation_fraction.unwrap();
+        assert!(
+            frac_on < frac_off,
+            "violating fraction at the counterexamples: {frac_on} trained on them, \
+             {frac_off} without"
+        );
+        assert!(s_on.counterexample_risk.unwrap().is_finite());
+    }
 }
