@@ -349,6 +349,7 @@ async fn dispatch(cmd: Cmd) -> Result<()> {
                 resume: a.resume,
                 critic_polish_updates: a.critic_polish_updates,
                 critic_polish_anneal: a.critic_polish_anneal,
+                counterexample_buffer: learner::DEFAULT_COUNTEREXAMPLE_BUFFER,
                 algo,
             };
             let s = learner::run(cfg, session, stop_on_signal(), None).await?;

@@ -274,6 +274,7 @@ pub async fn run(a: UpArgs) -> Result<()> {
         resume: false,
         critic_polish_updates: a.critic_polish_updates,
         critic_polish_anneal: a.critic_polish_anneal,
+        counterexample_buffer: learner::DEFAULT_COUNTEREXAMPLE_BUFFER,
         algo,
     };
     let mut learner_task = tokio::spawn(learner::run(

@@ -108,6 +108,7 @@ mod tests {
             resume: false,
             critic_polish_updates: 0,
             critic_polish_anneal: false,
+            counterexample_buffer: 0,
             algo: PolycConfig {
                 critic_epochs: 2,
                 ..PolycConfig::default()

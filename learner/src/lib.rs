@@ -8,14 +8,18 @@
 //! Key design decision: the algorithm ([`algo::Polyc`]) is a plain synchronous struct
 //! that knows nothing of Zenoh; the service ([`service::run`]) owns all I/O and runs each
 //! update on a blocking thread while it keeps receiving (and validating) the next batch.
-//! The learner only ever sees transitions — never the environment's equations; from the
-//! environment it takes only dimensions, Δt and the equilibrium observation.
+//! The learner trains on transitions — never the environment's equations; from the
+//! environment it takes dimensions, Δt and the equilibrium observation, and it steps the
+//! certifier's counterexample states once under its current policy mean (a counterexample
+//! is a bare state; [`algo::Counterexamples`]).
 
 pub mod algo;
 pub mod checkpoint;
 pub mod fit;
 pub mod service;
 
-pub use algo::{Polyc, PolycConfig, Segment, UpdateStats};
+pub use algo::{Counterexamples, Polyc, PolycConfig, Segment, UpdateStats};
 pub use fit::{fit_critic, FitCriticConfig, FittedCritic};
-pub use service::{run, AfterUpdate, Counters, LearnerConfig, LearnerSummary};
+pub use service::{
+    run, AfterUpdate, Counters, LearnerConfig, LearnerSummary, DEFAULT_COUNTEREXAMPLE_BUFFER,
+};

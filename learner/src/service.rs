@@ -1,11 +1,12 @@
 //! The learner process: gathers transition batches from rollout workers over Zenoh,
-//! runs [`Polyc::update`], publishes weights and checkpoints, answers `get`s for them.
+//! runs [`Polyc::update`], publishes weights and checkpoints, answers `get`s for them,
+//! and keeps the certifier's counterexamples for the critic's risk.
 
-use crate::algo::{Polyc, PolycConfig, Segment, UpdateStats};
+use crate::algo::{Counterexamples, Polyc, PolycConfig, Segment, UpdateStats};
 use crate::checkpoint;
 use anyhow::{bail, Context, Result};
 use nn::{mlp_to_wire, norm_to_wire};
-use proto::status::LearnerMetrics;
+use proto::status::{CounterexampleSet, LearnerMetrics};
 use proto::{keys, DecodeError, PolicyWeights, TransitionBatch};
 use serde::{Deserialize, Serialize};
 use std::collections::{BTreeSet, VecDeque};
@@ -48,8 +49,26 @@ pub struct LearnerConfig {
     /// (the last polish update then takes the smallest step).
     #[serde(default)]
     pub critic_polish_anneal: bool,
+    /// Counterexample states kept for the critic's risk: the most recent this many
+    /// received on `counterexamples/**` (0 = keep none).
+    #[serde(default = "default_counterexample_buffer")]
+    pub counterexample_buffer: usize,
     pub algo: PolycConfig,
 }
+
+/// Default of [`LearnerConfig::counterexample_buffer`].
+pub const DEFAULT_COUNTEREXAMPLE_BUFFER: usize = 4096;
+
+fn default_counterexample_buffer() -> usize {
+    DEFAULT_COUNTEREXAMPLE_BUFFER
+}
+
+/// Larger counterexample messages are refused before parsing (the certifier sends a few
+/// hundred states, tens of kilobytes).
+pub const MAX_COUNTEREXAMPLE_BYTES: usize = 4 << 20;
+/// Per message: more states or fixed points than this is malformed.
+pub const MAX_COUNTEREXAMPLE_STATES: usize = 16384;
+pub const MAX_FIXED_POINTS: usize = 256;
 
 /// Counters that survive a resume.
 #[derive(Clone, Debug, Default, Serialize, Deserialize)]
@@ -100,6 +119,13 @@ struct Learner {
     obs_dim: usize,
     act_dim: usize,
     warned: u64,
+    env: Arc<dyn envs::Env>,
+    /// The most recent counterexample states (state coordinates, canonical).
+    cex: VecDeque<Vec<f64>>,
+    /// The newest set's non-equilibrium fixed points, and that set's checkpoint version.
+    fixed_points: Vec<Vec<f64>>,
+    fixed_points_version: Option<u64>,
+    cex_sets: u64,
 }
 
 impl Learner {
@@ -128,6 +154,119 @@ impl Learner {
             return Err(Refused::Stale(b.len()));
         }
         Ok(b)
+    }
+
+    /// Decodes and validates a counterexample set: JSON, this run and env, a version the
+    /// learner has published, bounded sizes, and every state of the right dimension,
+    /// finite and in the certification domain (angles wrapped).
+    fn check_counterexamples(&self, bytes: &[u8]) -> Result<CounterexampleSet, String> {
+        if bytes.len() > MAX_COUNTEREXAMPLE_BYTES {
+            return Err(format!(
+                "counterexample message of {} bytes (limit {MAX_COUNTEREXAMPLE_BYTES})",
+                bytes.len()
+            ));
+        }
+        let mut set: CounterexampleSet = serde_json::from_slice(bytes)
+            .map_err(|e| format!("counterexample message is not a CounterexampleSet: {e}"))?;
+        if set.run != self.cfg.run || set.env != self.cfg.env {
+            return Err(format!(
+                "counterexamples for run {:?} env {:?}, this is run {:?} env {:?}",
+                set.run, set.env, self.cfg.run, self.cfg.env
+            ));
+        }
+        if set.checkpoint_version > self.version {
+            return Err(format!(
+                "counterexamples claim checkpoint version {} but the newest is {}",
+                set.checkpoint_version, self.version
+            ));
+        }
+        if set.states.len() > MAX_COUNTEREXAMPLE_STATES || set.fixed_points.len() > MAX_FIXED_POINTS
+        {
+            return Err(format!(
+                "{} counterexamples and {} fixed points (limits {MAX_COUNTEREXAMPLE_STATES}, \
+                 {MAX_FIXED_POINTS})",
+                set.states.len(),
+                set.fixed_points.len()
+            ));
+        }
+        let spec = self.env.spec();
+        for s in set.states.iter_mut().chain(set.fixed_points.iter_mut()) {
+            if s.len() != spec.state_dim {
+                return Err(format!(
+                    "a counterexample state has {} coordinates, {} has {}",
+                    s.len(),
+                    spec.id,
+                    spec.state_dim
+                ));
+            }
+            for (i, (&v, &(lo, hi))) in s.iter().zip(&spec.domain).enumerate() {
+                // One period either side for angles; a rounding's slack for the rest.
+                let slack = if spec.periodic[i] {
+                    hi - lo
+                } else {
+                    1e-6 * (hi - lo)
+                };
+                if !(v.is_finite() && v >= lo - slack && v <= hi + slack) {
+                    return Err(format!(
+                        "counterexample coordinate {} = {v} is outside the domain [{lo}, {hi}]",
+                        spec.state_names[i]
+                    ));
+                }
+            }
+            self.env.canonicalize(s);
+        }
+        Ok(set)
+    }
+
+    fn ingest_counterexamples(&mut self, bytes: &[u8]) {
+        match self.check_counterexamples(bytes) {
+            Ok(set) => {
+                self.cex_sets += 1;
+                let cap = self.cfg.counterexample_buffer;
+                for s in set.states {
+                    self.cex.push_back(s);
+                }
+                while self.cex.len() > cap {
+                    self.cex.pop_front();
+                }
+                // Fixed points belong to one policy: keep the newest checkpoint's.
+                if self
+                    .fixed_points_version
+                    .is_none_or(|v| set.checkpoint_version >= v)
+                {
+                    self.fixed_points = set.fixed_points;
+                    self.fixed_points_version = Some(set.checkpoint_version);
+                }
+                tracing::debug!(
+                    version = set.checkpoint_version,
+                    buffered = self.cex.len(),
+                    fixed_points = self.fixed_points.len(),
+                    "counterexamples received"
+                );
+            }
+            Err(why) => {
+                self.counters.dropped_malformed += 1;
+                self.warned += 1;
+                if self.warned <= 10 || self.warned.is_multiple_of(1000) {
+                    tracing::warn!(
+                        dropped = self.counters.dropped_malformed,
+                        "dropped a counterexample message: {why}"
+                    );
+                }
+            }
+        }
+    }
+
+    /// What the next update adds to the critic's risk.
+    fn counterexamples(&self) -> Option<Counterexamples> {
+        if self.cex.is_empty() && self.fixed_points.is_empty() {
+            return None;
+        }
+        Some(Counterexamples {
+            env: self.env.clone(),
+            states: self.cex.iter().cloned().collect(),
+            fixed_points: self.fixed_points.clone(),
+        })
     }
 
     fn ingest(&mut self, bytes: &[u8]) {
@@ -234,6 +373,12 @@ impl Learner {
             critic_at_equilibrium: s.critic_at_equilibrium,
             beta: s.beta,
             update_s,
+            counterexample_sets: self.cex_sets,
+            counterexamples_buffered: self.cex.len() as u64,
+            fixed_points_buffered: self.fixed_points.len() as u64,
+            counterexample_risk: s.counterexample_risk,
+            counterexample_violation_fraction: s.counterexample_violation_fraction,
+            fixed_point_risk: s.fixed_point_risk,
         }
     }
 }
@@ -304,6 +449,11 @@ pub async fn run(
         returns: VecDeque::new(),
         workers: BTreeSet::new(),
         warned: 0,
+        env: env.clone(),
+        cex: VecDeque::new(),
+        fixed_points: Vec::new(),
+        fixed_points_version: None,
+        cex_sets: 0,
         cfg,
     };
     let run = l.cfg.run.clone();
@@ -314,6 +464,10 @@ pub async fn run(
 
     let subscriber = session
         .declare_subscriber(keys::transitions_all(&run))
+        .await
+        .map_err(proto::net::zerr)?;
+    let cex_subscriber = session
+        .declare_subscriber(keys::counterexamples_all(&run))
         .await
         .map_err(proto::net::zerr)?;
     let _token = session
@@ -401,6 +555,7 @@ pub async fn run(
                 l.pending_len = 0;
                 // The update works on a copy; `l.agent` keeps serving weights meanwhile.
                 let mut agent = l.agent.clone();
+                agent.counterexamples = l.counterexamples();
                 agent.anneal(l.counters.env_steps);
                 if let (Some(left), true) = (polish_left, l.cfg.critic_polish_anneal) {
                     agent.anneal_critic(left as f32 / l.cfg.critic_polish_updates as f32);
@@ -418,6 +573,12 @@ pub async fn run(
                 match sample {
                     Ok(s) => l.ingest(&s.payload().to_bytes()),
                     Err(e) => bail!("transition subscriber closed: {e}"),
+                }
+            }
+            sample = cex_subscriber.recv_async() => {
+                match sample {
+                    Ok(s) => l.ingest_counterexamples(&s.payload().to_bytes()),
+                    Err(e) => bail!("counterexample subscriber closed: {e}"),
                 }
             }
             done = async { updating.as_mut().expect("guarded").await }, if updating.is_some() => {

@@ -292,6 +292,25 @@ pub struct LearnerMetrics {
     pub critic_at_equilibrium: f64,
     pub beta: f64,
     pub update_s: f64,
+    /// Counterexample sets accepted from the certifier on `counterexamples/<version>`.
+    #[serde(default)]
+    pub counterexample_sets: u64,
+    /// Counterexample states in the learner's buffer (the most recent ones, bounded).
+    #[serde(default)]
+    pub counterexamples_buffered: u64,
+    /// Non-equilibrium fixed points of the newest set, held for the critic's risk.
+    #[serde(default)]
+    pub fixed_points_buffered: u64,
+    /// Mean per-transition risk of the counterexample pairs in this update's last critic
+    /// epoch (unweighted); null when none entered the risk.
+    #[serde(default)]
+    pub counterexample_risk: Option<f64>,
+    /// Fraction of those pairs whose decrease condition still fails after this update.
+    #[serde(default)]
+    pub counterexample_violation_fraction: Option<f64>,
+    /// Mean fixed-point hinge max(0, q − V(p)) in this update's last critic epoch.
+    #[serde(default)]
+    pub fixed_point_risk: Option<f64>,
 }
 
 /// A rollout worker's metrics.
