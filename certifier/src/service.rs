@@ -1,10 +1,11 @@
 //! The certifier process: follows checkpoints, certifies the newest, publishes
-//! certificates.
+//! certificates, and sends the learner what it found wrong (counterexamples and fixed
+//! points) on `counterexamples/<version>`.
 
 use crate::grid::{certify, CertifyConfig, CriticCandidate, Landscape};
 use anyhow::{Context, Result};
 use nn::{Critic, Policy};
-use proto::status::Certificate;
+use proto::status::{Certificate, CounterexampleSet};
 use proto::{keys, Checkpoint};
 use serde::{Deserialize, Serialize};
 use std::io::Write;
@@ -24,6 +25,47 @@ pub struct CertifierConfig {
     /// Where `certificates.jsonl` is appended.
     pub run_dir: PathBuf,
     pub certify: CertifyConfig,
+}
+
+/// At most this many counterexample states per published set (the most violated first),
+/// so the message stays a few tens of kilobytes.
+pub const MAX_PUBLISHED_COUNTEREXAMPLES: usize = 512;
+/// At most this many fixed points per published set.
+pub const MAX_PUBLISHED_FIXED_POINTS: usize = 64;
+
+/// What to publish on `counterexamples/<version>` for `cert`: its counterexample states
+/// (largest decrease bound `g` first, capped) and its fixed points other than the
+/// equilibrium; None when it has neither.
+pub fn counterexample_set(cert: &Certificate) -> Option<CounterexampleSet> {
+    let finite = |s: &[f64]| s.iter().all(|v| v.is_finite());
+    let mut cex: Vec<_> = cert
+        .counterexamples
+        .iter()
+        .filter(|c| finite(&c.state) && c.g.is_finite())
+        .collect();
+    cex.sort_by(|a, b| b.g.total_cmp(&a.g));
+    let states: Vec<Vec<f64>> = cex
+        .iter()
+        .take(MAX_PUBLISHED_COUNTEREXAMPLES)
+        .map(|c| c.state.clone())
+        .collect();
+    let fixed_points: Vec<Vec<f64>> = cert
+        .fixed_points
+        .iter()
+        .filter(|f| f.kind != "equilibrium" && finite(&f.state))
+        .take(MAX_PUBLISHED_FIXED_POINTS)
+        .map(|f| f.state.clone())
+        .collect();
+    if states.is_empty() && fixed_points.is_empty() {
+        return None;
+    }
+    Some(CounterexampleSet {
+        run: cert.run.clone(),
+        env: cert.env.clone(),
+        checkpoint_version: cert.checkpoint_version,
+        states,
+        fixed_points,
+    })
 }
 
 /// Certifies one checkpoint with the learned critic.
@@ -211,6 +253,16 @@ pub async fn run(
             certified = cert.certified_volume_fraction,
             "certificate published on {key}"
         );
+        if let Some(set) = counterexample_set(&cert) {
+            let key = keys::counterexamples(&cfg.run, version);
+            proto::net::put_json(&session, &key, &set).await?;
+            tracing::info!(
+                version,
+                states = set.states.len(),
+                fixed_points = set.fixed_points.len(),
+                "counterexamples published on {key}"
+            );
+        }
         if let Some((png, svg)) = pictures {
             publish_landscape(&session, &cfg, version, png, svg, &latest_picture).await?;
         }
@@ -251,4 +303,108 @@ async fn publish_landscape(
         .map_err(proto::net::zerr)?;
     tracing::debug!(version, "landscape picture published on {key}");
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::grid::{certify, CertifyConfig, CriticCandidate};
+    use nn::{Critic, DiagGaussian, Mlp, Policy, RunningNorm};
+    use proto::status::{Counterexample, FixedPoint};
+    use rand::rngs::StdRng;
+    use rand::SeedableRng;
+
+    const METRICS_SCHEMA: &str = include_str!("../../docs/metrics.schema.json");
+
+    /// A real (coarse) certificate of an untrained controller.
+    fn certificate() -> Certificate {
+        let mut rng = StdRng::seed_from_u64(3);
+        let norm = RunningNorm::new(3, 10.0, true);
+        let policy = Policy {
+            version: 7,
+            norm: norm.clone(),
+            mean: Mlp::new(&[3, 8, 1], 0.01, &mut rng),
+            dist: DiagGaussian::new(1, 0.0),
+        };
+        let critic = CriticCandidate(Critic {
+            norm,
+            net: Mlp::new(&[3, 8, 1], 1.0, &mut rng),
+        });
+        let env = envs::make("pendulum").unwrap();
+        let cfg = CertifyConfig {
+            grid: vec![21, 21],
+            mc_trials: 10,
+            roa_samples: 10,
+            ..Default::default()
+        };
+        certify(&env, &policy, &critic, &cfg, "cex-test", 7)
+            .unwrap()
+            .0
+    }
+
+    fn fixed_point(kind: &str, theta: f64) -> FixedPoint {
+        FixedPoint {
+            state: vec![theta, 0.0],
+            box_low: vec![theta - 1e-3, -1e-3],
+            box_high: vec![theta + 1e-3, 1e-3],
+            v_low: 0.0,
+            v_high: 0.1,
+            kind: kind.into(),
+            eigenvalue_moduli: vec![1.2, 0.8],
+            proven: true,
+            in_certified_set: false,
+        }
+    }
+
+    #[test]
+    fn nothing_to_send_sends_nothing() {
+        let mut cert = certificate();
+        cert.counterexamples.clear();
+        cert.fixed_points = vec![fixed_point("equilibrium", 0.0)];
+        assert_eq!(counterexample_set(&cert), None);
+    }
+
+    #[test]
+    fn the_set_is_capped_worst_first_and_leaves_out_the_equilibrium() {
+        let mut cert = certificate();
+        let n = MAX_PUBLISHED_COUNTEREXAMPLES + 100;
+        cert.counterexamples = (0..n)
+            .map(|i| Counterexample {
+                state: vec![-3.0 + 6.0 * i as f64 / n as f64, 1.0],
+                v: 0.5,
+                g: i as f64,
+            })
+            .collect();
+        cert.counterexamples.push(Counterexample {
+            state: vec![f64::NAN, 0.0],
+            v: 0.0,
+            g: 1e9,
+        });
+        cert.fixed_points = vec![
+            fixed_point("equilibrium", 0.0),
+            fixed_point("saddle", 0.41),
+            fixed_point("unstable", std::f64::consts::PI),
+        ];
+        let set = counterexample_set(&cert).unwrap();
+        assert_eq!(
+            (set.run.as_str(), set.env.as_str()),
+            ("cex-test", "pendulum")
+        );
+        assert_eq!(set.checkpoint_version, 7);
+        assert_eq!(set.states.len(), MAX_PUBLISHED_COUNTEREXAMPLES);
+        // The largest g first; the NaN state is not sent.
+        assert_eq!(set.states[0], cert.counterexamples[n - 1].state);
+        assert!(set.states.iter().flatten().all(|v| v.is_finite()));
+        assert_eq!(
+            set.fixed_points,
+            vec![vec![0.41, 0.0], vec![std::f64::consts::PI, 0.0]]
+        );
+
+        // What goes on the wire is what docs/metrics.schema.json documents.
+        let schema: serde_json::Value = serde_json::from_str(METRICS_SCHEMA).unwrap();
+        let v = serde_json::to_value(&set).unwrap();
+        let errors = proto::schema::validate_def(&schema, "counterexamples", &v);
+        assert!(errors.is_empty(), "{errors:#?}");
+        assert!(serde_json::to_vec(&set).unwrap().len() < 64 << 10);
+    }
 }
