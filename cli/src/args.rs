@@ -146,6 +146,12 @@ pub struct AlgoArgs {
     /// Lagrangian step size for β (0 = fixed β).
     #[arg(long, value_parser = nonneg_f32, allow_negative_numbers = true)]
     pub beta_lr: Option<f32>,
+    /// Weight of the certifier's counterexamples in the critic's risk (0 = off).
+    #[arg(long, value_parser = nonneg_f32, allow_negative_numbers = true)]
+    pub counterexample_weight: Option<f32>,
+    /// Weight of the hinge that pushes V up at non-equilibrium fixed points (0 = off).
+    #[arg(long, value_parser = nonneg_f32, allow_negative_numbers = true)]
+    pub fixed_point_weight: Option<f32>,
 }
 
 impl AlgoArgs {
@@ -173,7 +179,9 @@ impl AlgoArgs {
             critic_epochs,
             risk_rate,
             risk_pd_weight,
-            beta_lr
+            beta_lr,
+            counterexample_weight,
+            fixed_point_weight
         );
         c.validate()?;
         Ok(c)

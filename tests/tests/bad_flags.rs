@@ -60,6 +60,22 @@ fn bad_flag_values_are_named() {
         (&["learner", "--run", "r", "--lr=-1"], &["--lr", "-1"]),
         (&["learner", "--run", "r", "--lr=nan"], &["--lr", "nan"]),
         (
+            &["up", "--counterexample-weight", "-1"],
+            &["--counterexample-weight", "-1"],
+        ),
+        (
+            &["learner", "--run", "r", "--counterexample-weight=inf"],
+            &["--counterexample-weight", "inf"],
+        ),
+        (
+            &["up", "--fixed-point-weight=nan"],
+            &["--fixed-point-weight", "nan"],
+        ),
+        (
+            &["learner", "--run", "r", "--fixed-point-weight", "-0.5"],
+            &["--fixed-point-weight", "-0.5"],
+        ),
+        (
             &["up", "--listen", "tcp/127.0.0.1"],
             &["--listen", "tcp/127.0.0.1"],
         ),
