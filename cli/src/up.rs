@@ -296,6 +296,7 @@ pub async fn run(a: UpArgs) -> Result<()> {
         resume: false,
         critic_polish_updates: a.critic_polish_updates,
         critic_polish_anneal: a.critic_polish_anneal,
+        counterexample_buffer: learner::DEFAULT_COUNTEREXAMPLE_BUFFER,
         algo,
     };
     let mut learner_task = tokio::spawn(learner::run(
@@ -542,7 +543,17 @@ pub async fn run(a: UpArgs) -> Result<()> {
                 let fps: Vec<String> = c
                     .fixed_points
                     .iter()
-                    .map(|f| format!("{} at {:?} (V {:.3})", f.kind, f.state.iter().map(|x| (x * 1e4).round() / 1e4).collect::<Vec<_>>(), f.v_low))
+                    .map(|f| {
+                        format!(
+                            "{} at {:?} (V {:.3})",
+                            f.kind,
+                            f.state
+                                .iter()
+                                .map(|x| (x * 1e4).round() / 1e4)
+                                .collect::<Vec<_>>(),
+                            f.v_low
+                        )
+                    })
                     .collect();
                 println!(
                     "  proof: {} boxes, {} splits; fixed points: {}; S has {} component(s), {} hole(s)",
