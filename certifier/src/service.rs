@@ -185,7 +185,8 @@ pub async fn run(
         }
         let version = ckpt.version;
         // Sound certificates take seconds: publish the quick heuristic one first
-        // (labelled so), then the proof unless a newer checkpoint has arrived meanwhile.
+        // (labelled so), then the proof. Checkpoints that arrive meanwhile wait in the
+        // ring of one, so the certifier always moves on to the newest.
         let mut passes = vec![cfg.certify.clone()];
         if cfg.certify.mode == crate::Mode::Sound {
             let mut quick = cfg.certify.clone();
@@ -193,19 +194,7 @@ pub async fn run(
             passes.insert(0, quick);
         }
         let ckpt = Arc::new(ckpt);
-        for (pass, c) in passes.into_iter().enumerate() {
-            if pass > 0 {
-                if let Ok(Some(s)) = sub.try_recv() {
-                    match proto::decode::<Checkpoint>(&s.payload().to_bytes()) {
-                        Ok(newer) if newer.run == cfg.run && newer.version != version => {
-                            pending = Some(newer);
-                            break;
-                        }
-                        Ok(_) => {}
-                        Err(e) => tracing::warn!("dropped a checkpoint message: {e}"),
-                    }
-                }
-            }
+        for c in passes {
             let ck = ckpt.clone();
             let cert = tokio::task::spawn_blocking(move || {
                 let (cert, land) = certify_checkpoint_landscape(&ck, &c)?;
