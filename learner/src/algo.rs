@@ -79,12 +79,13 @@ pub struct PolycConfig {
     /// Weight of the certifier's counterexamples in the critic's risk: each buffered
     /// state s is paired with its successor s' under the current policy mean and adds
     /// this weight times the mean per-transition risk of those pairs, up to a
-    /// minibatch of them per critic step (0 = off, the ablation).
+    /// minibatch of them per critic step (0 = off: the default, since weight 1 with the
+    /// fixed-point hinge wrecked seed 0's critic; see README).
     pub counterexample_weight: f32,
     /// Weight of the hinge `max(0, q − V(p))` at non-equilibrium fixed points p, q the
     /// minibatch's 90 % quantile of V (no gradient through q): a fixed point cannot
     /// decrease, so V there is pushed above most of the domain, out of the sublevel set
-    /// (0 = off).
+    /// (0 = off, the default).
     pub fixed_point_weight: f32,
 }
 
@@ -113,8 +114,8 @@ impl Default for PolycConfig {
             risk_shrink_weight: 0.0,
             normalize_obs: true,
             critic_mean_transitions: true,
-            counterexample_weight: 1.0,
-            fixed_point_weight: 1.0,
+            counterexample_weight: 0.0,
+            fixed_point_weight: 0.0,
         }
     }
 }
