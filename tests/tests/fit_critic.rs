@@ -112,6 +112,9 @@ fn a_critic_fitted_to_plain_ppo_certifies_the_same_controller() {
             "certify",
             "--checkpoint",
             fitted.to_str().unwrap(),
+            // The paper's (heuristic) check, as Fig. 1's candidates were compared.
+            "--cert-mode",
+            "almost",
             "--mc-trials",
             "1000",
         ],

@@ -604,30 +604,39 @@ pub fn certify_sound(
         );
     }
     let index = search.as_ref().map(|s| Index::build(&geo, &s.leaves));
+    // Whether a fixed point lies in S: V ≤ c2 possible over its (tight) box, and its
+    // estimate inside a leaf of the component; and, a contradiction with the proof, a
+    // non-equilibrium one inside a leaf on which V ≤ c2 is proven.
+    let leaf_with = |x: &[f64], proven: bool| -> bool {
+        match (&search, &index, c2) {
+            (Some(s), Some(index), Some(c2)) => {
+                let ranges: Vec<(i64, i64)> =
+                    (0..d).map(|k| geo.cell_range(k, Iv::point(x[k]))).collect();
+                let mut hit = false;
+                index.visit(&geo, &ranges, |j| {
+                    let j = j as usize;
+                    let (lo, hi) = geo.real(&s.leaves[j]);
+                    let inside = (0..d).all(|k| lo[k] <= x[k] && x[k] <= hi[k]);
+                    let level = if proven { s.bounds[j].v.hi } else { s.bounds[j].v.lo };
+                    hit |= inside && s.join[j] <= c2 && level <= c2;
+                });
+                hit
+            }
+            _ => false,
+        }
+    };
+    let mut contradictions = Vec::new();
     let fixed_points: Vec<FixedPoint> = fps
         .iter()
         .map(|f| {
-            let v = candidate
-                .enclose(env.as_ref(), &Tv::box_coordinates(&f.lo, &f.hi), 1, d)
-                .map(|v| v[0].v)
-                .unwrap_or(Iv::ENTIRE);
-            let is_eq = ellipsoid
-                .as_ref()
-                .is_ok_and(|e| (0..d).all(|k| f.lo[k] <= e.box_hi[k] && e.box_lo[k] <= f.hi[k]));
-            let in_set = match (&search, &index, c2) {
-                (Some(s), Some(index), Some(c2)) => {
-                    let ranges: Vec<(i64, i64)> = (0..d)
-                        .map(|k| geo.cell_range(k, Iv::new(f.lo[k], f.hi[k])))
-                        .collect();
-                    let mut hit = false;
-                    index.visit(&geo, &ranges, |j| {
-                        let j = j as usize;
-                        hit |= s.join[j] <= c2 && s.bounds[j].v.lo <= c2;
-                    });
-                    hit
-                }
-                _ => false,
-            };
+            let v = local::v_over_box(env.as_ref(), candidate, &f.lo, &f.hi, 4);
+            let is_eq = ellipsoid.as_ref().is_ok_and(|e| {
+                (0..d).all(|k| f.lo[k] <= e.box_hi[k] && e.box_lo[k] <= f.hi[k])
+            });
+            let in_set = c2.is_some_and(|c2| v.lo <= c2) && leaf_with(&f.estimate, false);
+            if !is_eq && leaf_with(&f.estimate, true) {
+                contradictions.push(f.estimate.clone());
+            }
             let m = &f.eigenvalue_moduli;
             let kind = if is_eq {
                 "equilibrium"
@@ -654,13 +663,10 @@ pub fn certify_sound(
         })
         .collect();
     // The proof excludes other fixed points from S; if one shows up, something is wrong.
-    for f in &fixed_points {
-        if f.in_certified_set && f.kind != "equilibrium" && c2.is_some() {
-            reasons.push(format!(
-                "inconsistent: the {} fixed point at {:?} meets the certified set, which the decrease condition excludes; the certificate is withheld",
-                f.kind, f.state
-            ));
-        }
+    for x in &contradictions {
+        reasons.push(format!(
+            "inconsistent: a fixed point at {x:?} lies in a box on which V ≤ c2 is proven, which the decrease condition excludes; the certificate is withheld"
+        ));
     }
 
     // Stage 5: topology.

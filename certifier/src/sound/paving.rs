@@ -291,6 +291,7 @@ impl Evaluator<'_> {
             .map(|t| t.get())
             .unwrap_or(1)
             .min(chunks.len().max(1));
+        tracing::debug!(boxes = boxes.len(), threads, "bounding boxes");
         let mut parts: Vec<Vec<(usize, Vec<BoxBounds>)>> = Vec::new();
         std::thread::scope(|s| {
             let handles: Vec<_> = (0..threads)
