@@ -26,6 +26,7 @@ fn bench(c: &mut Criterion) {
     g.sample_size(10);
     for n in [301usize, 1000] {
         let cfg = CertifyConfig {
+            mode: polyc_certifier::Mode::Almost,
             grid: vec![n, n],
             mc_trials: 10,
             roa_samples: 10,

@@ -93,8 +93,11 @@ fn zero_policy() -> Policy {
     }
 }
 
+/// The heuristic (almost-mode) grid check these known answers are about; sound mode has
+/// its own in `sound.rs`.
 fn config(n: usize) -> CertifyConfig {
     CertifyConfig {
+        mode: polyc_certifier::Mode::Almost,
         grid: vec![n, n],
         mc_trials: 300,
         mc_horizon: 600,

@@ -23,6 +23,7 @@ fn zero_policy(obs_dim: usize) -> Policy {
 
 fn quick_config(n: usize) -> CertifyConfig {
     CertifyConfig {
+        mode: polyc_certifier::Mode::Almost,
         grid: vec![n, n],
         mc_trials: 20,
         mc_horizon: 50,

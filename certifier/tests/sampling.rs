@@ -81,6 +81,7 @@ fn zero_policy() -> Policy {
 
 fn sampling(grid: Vec<usize>) -> CertifyConfig {
     CertifyConfig {
+        mode: polyc_certifier::Mode::Almost,
         method: Method::Sampling,
         samples: 20_000,
         grid,
