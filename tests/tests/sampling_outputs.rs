@@ -54,7 +54,10 @@ fn sampling_certificate(stdout: &str) -> serde_json::Value {
     cert
 }
 
-const SAMPLING: [&str; 6] = [
+/// Sampling is a heuristic method: it goes with a heuristic mode (sound mode paves).
+const SAMPLING: [&str; 8] = [
+    "--cert-mode",
+    "almost",
     "--cert-method",
     "sampling",
     "--samples",
