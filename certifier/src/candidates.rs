@@ -3,7 +3,7 @@
 //! from LQR on the linearised system ([`lqr`]).
 
 use anyhow::{bail, Result};
-use envs::interval::Tv;
+use envs::interval::{Iv, Tv};
 use envs::Env;
 use nalgebra::DMatrix;
 use nn::{Critic, Mat};
@@ -100,6 +100,137 @@ impl Candidate for Quadratic {
             })
             .collect()
     }
+    /// Σᵢⱼ Pᵢⱼ·yᵢ·yⱼ with y = x − x* in interval arithmetic with slopes. A periodic axis
+    /// is wrapped into [low, low + period) as [`Env::canonicalize`] does (the period is
+    /// taken as an interval a hair above the f64 width of the domain, as the paving
+    /// does). V jumps where a box's value on such an axis straddles the wrap point: the
+    /// result is then the hull of V over the pieces on either side, with every slope
+    /// [`Iv::ENTIRE`], so a mean-value form falls back to that hull.
+    fn enclose(&self, env: &dyn Env, x: &[Tv], n: usize, nd: usize) -> Option<Vec<Tv>> {
+        let sp = env.spec();
+        let d = self.equilibrium.len();
+        if sp.state_dim != d || x.len() != n * d {
+            return None;
+        }
+        let out = x
+            .chunks_exact(d)
+            .map(|s| {
+                let mut y = s.to_vec();
+                let mut pieces: Vec<Vec<Iv>> = Vec::with_capacity(d);
+                let mut straddles = false;
+                for k in 0..d {
+                    if sp.periodic[k] {
+                        let (lo, hi) = sp.domain[k];
+                        let (p, split) = wrap_pieces(s[k].v, lo, hi - lo);
+                        straddles |= split;
+                        if !split {
+                            y[k].v = p[0];
+                        }
+                        pieces.push(p);
+                    } else {
+                        pieces.push(vec![s[k].v]);
+                    }
+                }
+                if !straddles {
+                    return self.form(&y, nd);
+                }
+                // The hull over every combination of pieces, values only.
+                let mut hull: Option<Iv> = None;
+                let mut choice = vec![0usize; d];
+                loop {
+                    let pt: Vec<Tv> = (0..d)
+                        .map(|k| Tv::constant(pieces[k][choice[k]], 0))
+                        .collect();
+                    let v = self.form(&pt, 0).v;
+                    hull = Some(hull.map_or(v, |h| h.hull(v)));
+                    let mut k = d;
+                    loop {
+                        if k == 0 {
+                            let mut t = Tv::constant(hull.expect("one piece at least"), nd);
+                            for g in t.g.iter_mut().take(nd) {
+                                *g = Iv::ENTIRE;
+                            }
+                            return t;
+                        }
+                        k -= 1;
+                        if choice[k] + 1 < pieces[k].len() {
+                            choice[k] += 1;
+                            break;
+                        }
+                        choice[k] = 0;
+                    }
+                }
+            })
+            .collect();
+        Some(out)
+    }
+}
+
+impl Quadratic {
+    /// (y − x*)ᵀ P (y − x*) for canonical coordinates `y`, with `nd` slopes.
+    fn form(&self, y: &[Tv], nd: usize) -> Tv {
+        let d = self.equilibrium.len();
+        let dy: Vec<Tv> = y
+            .iter()
+            .zip(&self.equilibrium)
+            .map(|(t, e)| t.add_scalar(-e))
+            .collect();
+        let mut v = Tv::constant(Iv::ZERO, nd);
+        for i in 0..d {
+            v = v.add(dy[i].sqr().scale(self.p[(i, i)]));
+            for j in i + 1..d {
+                let prod = dy[i].mul(dy[j]);
+                v = v
+                    .add(prod.scale(self.p[(i, j)]))
+                    .add(prod.scale(self.p[(j, i)]));
+            }
+        }
+        v
+    }
+}
+
+/// Where the values `v` of a coordinate on a periodic axis `[low, low + width)` land
+/// once wrapped: one interval (false) when `v` wraps as a whole, else the pieces on
+/// either side of the wrap point (true). The period is taken as any real in
+/// [width, width + 2 ulp], so the answer holds for the true period the f64 width
+/// approximates (2π for angles).
+fn wrap_pieces(v: Iv, low: f64, width: f64) -> (Vec<Iv>, bool) {
+    let period = Iv::new(width, width.next_up().next_up());
+    let top = Iv::point(low).add(period);
+    let whole = || (vec![Iv::new(low, top.hi)], true);
+    if !v.is_finite() || v.hi - v.lo >= width {
+        return whole();
+    }
+    let m = ((v.lo - low) / width).floor();
+    if !m.is_finite() {
+        return whole();
+    }
+    let y = v.sub(period.scale(m));
+    if y.lo >= low && y.hi < top.lo {
+        return (vec![y], false);
+    }
+    let mut pieces = Vec::with_capacity(3);
+    // Values that need no further wrap.
+    let (a, b) = (y.lo.max(low), y.hi.min(top.hi));
+    if a <= b {
+        pieces.push(Iv::new(a, b));
+    }
+    // Values below `low` wrap up by one period.
+    if y.lo < low {
+        let a = Iv::point(y.lo).add(period).lo.max(low);
+        if a <= top.hi {
+            pieces.push(Iv::new(a, top.hi));
+        }
+    }
+    // Values at or above `low + period` wrap down by one period.
+    if y.hi >= top.lo {
+        let b = Iv::point(y.hi).sub(period).hi.max(low);
+        pieces.push(Iv::new(low, b.min(top.hi)));
+    }
+    if pieces.is_empty() {
+        return whole();
+    }
+    (pieces, true)
 }
 
 /// The discrete-time linearisation x' ≈ A x + B u of `env.step` at the equilibrium with
@@ -189,6 +320,81 @@ mod tests {
         assert!(
             (b[(0, 0)] - 3.0 * dt * dt).abs() < 1e-6 && (b[(1, 0)] - 3.0 * dt).abs() < 1e-6,
             "B = {b}"
+        );
+    }
+
+    /// The interval extension of the LQR quadratic on the pendulum (θ periodic) holds V
+    /// at dense samples of random boxes, also boxes across the wrap point, boxes a few
+    /// periods away and boxes wider than a period, in its plain and mean-value forms,
+    /// and its slopes hold between the samples and the centre.
+    #[test]
+    fn quadratic_enclosure_holds_dense_samples_across_the_wrap() {
+        use rand::{Rng, SeedableRng};
+        let env = envs::make("pendulum").unwrap();
+        let mut q = lqr(env.as_ref()).unwrap();
+        // An equilibrium off 0 makes V jump at the wrap point.
+        q.equilibrium = vec![0.3, -0.2];
+        let pi = std::f64::consts::PI;
+        let mut rng = rand::rngs::StdRng::seed_from_u64(11);
+        let mut straddled = 0;
+        for trial in 0..600 {
+            let w0 = match trial % 4 {
+                0 => rng.gen_range(0.0..0.05),
+                1 => rng.gen_range(0.0..1.0),
+                2 => rng.gen_range(6.0..7.0),
+                _ => 0.0,
+            };
+            let c0 = match trial % 3 {
+                0 => pi * if rng.gen::<bool>() { 1.0 } else { -1.0 } + rng.gen_range(-0.03..0.03),
+                1 => rng.gen_range(-10.0..10.0),
+                _ => rng.gen_range(-pi..pi),
+            };
+            let (lo, hi) = (
+                [c0 - 0.5 * w0, rng.gen_range(-8.0..7.0)],
+                [c0 + 0.5 * w0, 0.0],
+            );
+            let hi = [hi[0], lo[1] + rng.gen_range(0.0..1.0)];
+            let c = [0.5 * (lo[0] + hi[0]), 0.5 * (lo[1] + hi[1])];
+            let t = q
+                .enclose(env.as_ref(), &Tv::box_coordinates(&lo, &hi), 1, 2)
+                .unwrap()[0];
+            let tc = q
+                .enclose(env.as_ref(), &Tv::box_coordinates(&c, &c), 1, 0)
+                .unwrap()[0];
+            if !t.g[0].is_finite() {
+                straddled += 1;
+            }
+            let xs = [Iv::new(lo[0], hi[0]), Iv::new(lo[1], hi[1])];
+            let mv = t.mean_value(tc.v, &xs, &c);
+            let vc = q.values(env.as_ref(), &c)[0];
+            let slack = |v: f64| 1e-12 * (1.0 + v.abs());
+            assert!(
+                tc.v.widen(slack(vc)).contains(vc),
+                "centre {c:?}: {vc} ∉ {:?}",
+                tc.v
+            );
+            for i in 0..=40 {
+                for j in 0..=10 {
+                    let x = [
+                        lo[0] + (hi[0] - lo[0]) * i as f64 / 40.0,
+                        lo[1] + (hi[1] - lo[1]) * j as f64 / 10.0,
+                    ];
+                    let v = q.values(env.as_ref(), &x)[0];
+                    assert!(
+                        t.v.widen(slack(v)).contains(v) && mv.widen(slack(v)).contains(v),
+                        "{v} at {x:?} outside {:?} / {mv:?} (box {lo:?}..{hi:?})",
+                        t.v
+                    );
+                    let s = t.g[0]
+                        .mul(Iv::point(x[0] - c[0]))
+                        .add(t.g[1].mul(Iv::point(x[1] - c[1])));
+                    assert!(s.widen(1e-9 * (1.0 + v.abs())).contains(v - vc));
+                }
+            }
+        }
+        assert!(
+            straddled > 50,
+            "only {straddled} boxes straddled the wrap point"
         );
     }
 
