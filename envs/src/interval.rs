@@ -16,6 +16,11 @@
 //! stays valid for piecewise-smooth steps. Its excess shrinks with the square of the box
 //! width, which plain interval evaluation does not.
 
+// The operations are methods named add, sub, mul, neg on purpose (each rounds outward;
+// no operator overloading hides that), and NaN bounds mean "unknown", so `!(lo > hi)`
+// is the intended test.
+#![allow(clippy::should_implement_trait, clippy::neg_cmp_op_on_partial_ord)]
+
 /// Relative widening for libm's transcendental functions (≈ 4.5 ulp at 1).
 pub const LIBM_SLACK: f64 = 1e-15;
 

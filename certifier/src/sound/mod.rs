@@ -19,6 +19,10 @@
 //! converges exponentially. The certified volume is the volume of the leaves on which
 //! V ≤ c2 is proven, nothing else.
 
+// Loops over state axes index several parallel arrays at once; comparisons are written
+// so that a NaN bound fails them (proves nothing).
+#![allow(clippy::needless_range_loop, clippy::neg_cmp_op_on_partial_ord)]
+
 pub mod bounds;
 pub mod fixed;
 pub mod local;
