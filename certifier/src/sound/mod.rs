@@ -261,6 +261,8 @@ fn level_search(
                 "the box budget or time limit was reached before it was decided"
             } else if b.v.lo < v_offset {
                 "V may fall below the offset there"
+            } else if b.g_hi - ev_a_offset(ev, v_offset) < 0.0 {
+                "one step from it may leave D across a face the dynamics can cross"
             } else {
                 "the condition could not be decided at the minimum box width"
             };
