@@ -1,0 +1,800 @@
+//! Known answers of sound mode: hand-made systems and candidates whose right answer is
+//! worked out here, and the committed Pendulum fixture.
+//!
+//! Each test states what it asserts; the systems are small, so the paving is kept
+//! coarse (`sound_initial`, `sound_max_depth`) and the Monte-Carlo parts short.
+
+use envs::interval::{Iv, Tv};
+use envs::{Env, EnvSpec};
+use nalgebra::DMatrix;
+use nn::{DiagGaussian, Mlp, Policy, RunningNorm};
+use polyc_certifier::candidates::Quadratic;
+use polyc_certifier::{certify, Candidate, CertifyConfig, CriticCandidate, Mode};
+use proto::status::Certificate;
+use rand::RngCore;
+use std::sync::Arc;
+
+const U: f64 = f64::EPSILON / 2.0;
+
+/// x' = A·x + B·u on a box of R² (no periodic axis, no invariant face), observation x.
+struct Affine {
+    a: [[f64; 2]; 2],
+    /// `2 × act_dim`.
+    b: Vec<[f64; 2]>,
+    spec: EnvSpec,
+}
+
+impl Affine {
+    fn env(a: [[f64; 2]; 2], b: Vec<[f64; 2]>, dt: f64, domain: [(f64, f64); 2]) -> Arc<dyn Env> {
+        let m = b.len();
+        Arc::new(Self {
+            a,
+            b,
+            spec: EnvSpec {
+                id: "affine",
+                obs_dim: 2,
+                act_dim: m,
+                state_dim: 2,
+                action_low: vec![-10.0; m],
+                action_high: vec![10.0; m],
+                dt,
+                max_episode_steps: 1000,
+                state_names: vec!["x", "y"],
+                action_names: vec!["u"; m],
+                domain: domain.to_vec(),
+                periodic: vec![false, false],
+                invariant: vec![false, false],
+                observation_lipschitz: 1.0,
+                equilibrium: vec![0.0, 0.0],
+                solved_return: 0.0,
+            },
+        })
+    }
+}
+
+impl Env for Affine {
+    fn spec(&self) -> &EnvSpec {
+        &self.spec
+    }
+    fn reset(&self, _rng: &mut dyn RngCore, state: &mut [f64]) {
+        state.fill(0.1);
+    }
+    fn observe(&self, s: &[f64], obs: &mut [f32]) {
+        obs[0] = s[0] as f32;
+        obs[1] = s[1] as f32;
+    }
+    fn step(&self, s: &mut [f64], u: &[f32]) -> f64 {
+        let x = [s[0], s[1]];
+        for (i, si) in s.iter_mut().enumerate() {
+            let mut v = self.a[i][0] * x[0] + self.a[i][1] * x[1];
+            for (k, bk) in self.b.iter().enumerate() {
+                v += bk[i] * u[k] as f64;
+            }
+            *si = v;
+        }
+        0.0
+    }
+    fn observe_enclosure(&self, s: &[Tv], obs: &mut [Tv]) -> bool {
+        obs[0] = s[0];
+        obs[1] = s[1];
+        true
+    }
+    fn step_enclosure(&self, s: &mut [Tv], u: &[Tv]) -> bool {
+        let x = [s[0], s[1]];
+        for (i, si) in s.iter_mut().enumerate() {
+            let mut v = x[0].scale(self.a[i][0]).add(x[1].scale(self.a[i][1]));
+            for (k, bk) in self.b.iter().enumerate() {
+                v = v.add(u[k].scale(bk[i]));
+            }
+            *si = v;
+        }
+        true
+    }
+    /// At most 2 + act_dim products and as many sums per coordinate: each rounding is
+    /// below U times the sum of the magnitudes involved (γₙ of Higham, generously).
+    fn step_rounding(&self) -> f64 {
+        let xm = self
+            .spec
+            .domain
+            .iter()
+            .map(|r| r.0.abs().max(r.1.abs()))
+            .fold(0.0, f64::max);
+        let um = 10.0;
+        let size = (0..2)
+            .map(|i| {
+                (self.a[i][0].abs() + self.a[i][1].abs()) * xm
+                    + self.b.iter().map(|b| b[i].abs() * um).sum::<f64>()
+            })
+            .fold(0.0, f64::max);
+        2.0 * (4 + 2 * self.b.len()) as f64 * U * size + 1e-300
+    }
+}
+
+/// A policy whose mean is the linear map `k` (rows: actions) of the observation.
+fn linear_policy(k: &[[f32; 2]]) -> Policy {
+    let m = k.len();
+    let mut mean = Mlp::from_flat(&[2, m], &vec![0.0; 2 * m + m]).unwrap();
+    for (i, row) in k.iter().enumerate() {
+        mean.weights[0][(i, 0)] = row[0];
+        mean.weights[0][(i, 1)] = row[1];
+    }
+    Policy {
+        version: 0,
+        norm: RunningNorm::new(2, 10.0, false),
+        mean,
+        dist: DiagGaussian::new(m, 0.0),
+    }
+}
+
+/// Solves the discrete Lyapunov equation AᵀPA − P = −I.
+fn discrete_lyapunov(a: &DMatrix<f64>) -> DMatrix<f64> {
+    let d = a.nrows();
+    let at = a.transpose();
+    let lhs = DMatrix::identity(d * d, d * d) - at.kronecker(&at);
+    let rhs = DMatrix::from_fn(d * d, 1, |i, _| if i % (d + 1) == 0 { 1.0 } else { 0.0 });
+    let p = lhs.lu().solve(&rhs).unwrap();
+    DMatrix::from_fn(d, d, |i, k| 0.5 * (p[(i + k * d, 0)] + p[(k + i * d, 0)]))
+}
+
+/// A small, fast configuration: `initial` boxes per axis, `depth` halvings.
+fn sound_config(initial: usize, depth: u32) -> CertifyConfig {
+    CertifyConfig {
+        mode: Mode::Sound,
+        sound_initial: initial,
+        sound_max_depth: depth,
+        grid: vec![101, 101],
+        mc_trials: 200,
+        mc_horizon: 300,
+        roa_samples: 200,
+        roa_horizon: 300,
+        ..CertifyConfig::default()
+    }
+}
+
+fn summary(c: &Certificate) -> String {
+    let mut c = c.clone();
+    c.claim.clear();
+    c.assumptions.clear();
+    c.counterexamples.truncate(3);
+    format!("{c:#?}")
+}
+
+/// Known answer 1: x' = A x + B u with u = K x: the closed loop A + BK = λ·R(45°) with
+/// λ = 0.625·√2, V = xᵀPx with AᵀPA − P = −I, i.e. P = I/(1 − λ²), on D = [−1, 1]² whose faces
+/// the dynamics may cross.
+///
+/// The analytic largest invariant level: S_c = {V ≤ c} ∩ D is the disc of radius
+/// r = √(c(1 − λ²)) cut by the square. V(F(x)) = λ²V(x), so F(S_c) lies in the disc of
+/// radius λr, and S_c is invariant iff F(S_c) ⊂ D. For r ≤ 1/λ that holds (λr ≤ 1). For
+/// 1/λ < r ≤ √2 the point of S_c on the diagonal at radius r, (r/√2, r/√2), maps to
+/// (0, λr), outside D. So the largest invariant level is r* = 1/λ, i.e.
+/// c* = 1/(λ²(1 − λ²)) = 1/(0.78125 · 0.21875) ≈ 5.8514 — above the level 1/(1 − λ²)
+/// of the largest disc inside D, so the faces bound the certificate through F(S) ⊂ D,
+/// not through S ⊂ D.
+#[test]
+fn linear_lqr_like_system_certifies_the_analytic_invariant_level() {
+    let s = 0.625;
+    let a = [[1.0, 0.125], [0.0, 1.0]];
+    // B = I and K = λR(45°) − A, all dyadic (exact in f32 and f64).
+    let k = [
+        [s as f32 - 1.0, -(s as f32) - 0.125],
+        [s as f32, s as f32 - 1.0],
+    ];
+    let env = Affine::env(
+        a,
+        vec![[1.0, 0.0], [0.0, 1.0]],
+        0.1,
+        [(-1.0, 1.0), (-1.0, 1.0)],
+    );
+    let acl = DMatrix::from_row_slice(2, 2, &[s, -s, s, s]);
+    let p = discrete_lyapunov(&acl);
+    let lam2: f64 = 2.0 * s * s;
+    assert!((p[(0, 0)] - 1.0 / (1.0 - lam2)).abs() < 1e-9 && p[(0, 1)].abs() < 1e-9);
+    let analytic = 1.0 / (lam2 * (1.0 - lam2));
+    let cand = Quadratic {
+        name: "lyapunov".into(),
+        p,
+        equilibrium: vec![0.0, 0.0],
+    };
+    let cfg = sound_config(16, 6);
+    let (cert, _) = certify(&env, &linear_policy(&k), &cand, &cfg, "t", 0).unwrap();
+    assert_eq!(cert.verdict, "validated", "{}", summary(&cert));
+    assert_eq!(cert.soundness, "sound");
+    let c2 = cert.c2.unwrap();
+    eprintln!(
+        "c2 {c2}, analytic {analytic}; {}",
+        cert.sound.as_ref().unwrap().limited_by
+    );
+    assert!(
+        c2 <= analytic && c2 >= 0.95 * analytic,
+        "c2 {c2} vs the analytic invariant level {analytic}: {}",
+        summary(&cert)
+    );
+    // What stops it is F(S) ⊂ D, not the decrease condition.
+    let report = cert.sound.as_ref().unwrap();
+    assert!(
+        report.limited_by.contains("leave D"),
+        "{}",
+        report.limited_by
+    );
+    // The certified set reaches past the largest disc inside D.
+    assert!(c2 > 1.2 / (1.0 - lam2), "{c2}");
+    // The proven volume: S_{c2} is inside S_{c*}, whose area is that of the disc of
+    // radius 1/λ cut by the square.
+    let r = (c2 * (1.0 - lam2)).sqrt();
+    let n = 2000;
+    let inside = (0..n * n)
+        .filter(|i| {
+            let x = -1.0 + 2.0 * ((i / n) as f64 + 0.5) / n as f64;
+            let y = -1.0 + 2.0 * ((i % n) as f64 + 0.5) / n as f64;
+            x * x + y * y <= r * r
+        })
+        .count() as f64
+        / (n * n) as f64;
+    assert!(
+        cert.certified_volume_fraction <= inside + 1e-3
+            && cert.certified_volume_fraction >= 0.9 * inside,
+        "volume {} vs {inside}",
+        cert.certified_volume_fraction
+    );
+    assert!(cert.mc_success_fraction == 1.0, "{}", summary(&cert));
+}
+
+/// V = |x|² plus a piecewise-linear tent of height `h` and L1 half-width `w` at `b`
+/// (built from |·| and a clip, so its interval extension is exact up to rounding).
+struct Tent {
+    b: [f64; 2],
+    w: f64,
+    h: f64,
+}
+
+impl Tent {
+    fn value(&self, x: f64, y: f64) -> f64 {
+        let t = 1.0 - ((x - self.b[0]).abs() + (y - self.b[1]).abs()) / self.w;
+        x * x + y * y + self.h * t.clamp(0.0, 1.0)
+    }
+}
+
+impl Candidate for Tent {
+    fn name(&self) -> &str {
+        "tent"
+    }
+    fn values(&self, _env: &dyn Env, states: &[f64]) -> Vec<f64> {
+        states
+            .chunks_exact(2)
+            .map(|s| self.value(s[0], s[1]))
+            .collect()
+    }
+    fn enclose(&self, _env: &dyn Env, x: &[Tv], _n: usize, nd: usize) -> Option<Vec<Tv>> {
+        Some(
+            x.chunks_exact(2)
+                .map(|s| {
+                    let l1 = s[0]
+                        .add_scalar(-self.b[0])
+                        .abs()
+                        .add(s[1].add_scalar(-self.b[1]).abs());
+                    let t = Tv::constant(Iv::point(1.0), nd)
+                        .sub(l1.scale(1.0 / self.w))
+                        .clamp(0.0, 1.0);
+                    s[0].sqr().add(s[1].sqr()).add(t.scale(self.h))
+                })
+                .collect(),
+        )
+    }
+}
+
+/// Known answer 2: A planted bump narrower than a grid cell. x' = 0.998·x, V = |x|² + a
+/// tent of L1 half-width 0.0015 and height 0.02 centred on a corner of the 301×301 grid's
+/// cells (so no cell centre is within 0.0066 of it). Where the flow climbs the tent's outer
+/// flank V rises: the decrease condition fails on a region about 0.004 across at V ≈ 0.25,
+/// deep inside {V ≤ 2} = D which would otherwise be certified. Almost mode on the default
+/// grid sees no violating centre and validates a set containing the bump; sound mode must
+/// stop below it.
+#[test]
+fn a_bump_narrower_than_a_grid_cell_is_found_by_sound_mode_and_missed_by_the_grid() {
+    let lam = 0.998;
+    let env = Affine::env(
+        [[lam, 0.0], [0.0, lam]],
+        vec![[0.0, 0.0]],
+        0.01,
+        [(-1.0, 1.0), (-1.0, 1.0)],
+    );
+    let policy = linear_policy(&[[0.0, 0.0]]);
+    let h = 2.0 / 301.0;
+    let cand = Tent {
+        b: [-1.0 + 226.0 * h, -1.0 + 150.0 * h],
+        w: 0.0015,
+        h: 0.02,
+    };
+    // The violating states, densely sampled: G = V(F(x)) − (1 − aΔt)V(x) ≥ 0.
+    let k = 1.0 - 0.1 * 0.01;
+    let mut violating = Vec::new();
+    let step = 2e-5;
+    for i in -300..=300 {
+        for j in -300..=300 {
+            let (x, y) = (cand.b[0] + i as f64 * step, cand.b[1] + j as f64 * step);
+            if cand.value(lam * x, lam * y) - k * cand.value(x, y) >= 0.0 {
+                violating.push((x, y, cand.value(x, y)));
+            }
+        }
+    }
+    assert!(
+        violating.len() > 100,
+        "{} violating samples",
+        violating.len()
+    );
+    let v_min = violating.iter().map(|v| v.2).fold(f64::INFINITY, f64::min);
+    let v_max = violating.iter().map(|v| v.2).fold(0.0, f64::max);
+    // No cell centre of the heuristic grid is among them.
+    let centre = |t: f64| ((t + 1.0) / h - 0.5).round() * h + 0.5 * h - 1.0;
+    for &(x, y, _) in &violating {
+        assert!((x - centre(x)).abs() > 1e-3 || (y - centre(y)).abs() > 1e-3);
+    }
+
+    let almost_cfg = CertifyConfig {
+        mode: Mode::Almost,
+        grid: vec![301, 301],
+        mc_trials: 300,
+        mc_horizon: 3000,
+        roa_samples: 300,
+        roa_horizon: 3000,
+        ..CertifyConfig::default()
+    };
+    let (almost, land) = certify(&env, &policy, &cand, &almost_cfg, "t", 0).unwrap();
+    assert_eq!(almost.verdict, "validated", "{}", summary(&almost));
+    // The only violating centre of the grid is the equilibrium's (where G = 0).
+    for (i, _) in land.violating.iter().enumerate().filter(|(_, &v)| v) {
+        let (x, y) = (
+            -1.0 + ((i / 301) as f64 + 0.5) * h,
+            -1.0 + ((i % 301) as f64 + 0.5) * h,
+        );
+        assert!(
+            x.abs() < 1e-9 && y.abs() < 1e-9,
+            "violating centre ({x}, {y})"
+        );
+    }
+    assert!(
+        almost.c2.unwrap() > v_max,
+        "the heuristic set should hold the bump: c2 {:?} vs {v_max}",
+        almost.c2
+    );
+
+    let cfg = CertifyConfig {
+        mc_horizon: 3000,
+        ..sound_config(16, 7)
+    };
+    let (sound, _) = certify(&env, &policy, &cand, &cfg, "t", 0).unwrap();
+    assert_eq!(sound.verdict, "validated", "{}", summary(&sound));
+    let c2 = sound.c2.unwrap();
+    eprintln!(
+        "almost c2 {:?}, sound c2 {c2}, violations at V ∈ [{v_min}, {v_max}]; {}",
+        almost.c2,
+        sound.sound.as_ref().unwrap().limited_by
+    );
+    assert!(
+        c2 < v_min,
+        "sound c2 {c2} reaches the violations at V ≥ {v_min}: {}",
+        summary(&sound)
+    );
+    // It certifies everything below the bump, not next to nothing.
+    assert!(c2 > 0.9 * v_min, "c2 {c2}: {}", summary(&sound));
+}
+
+/// θ' = θ − 0.005·sin θ (θ periodic), y' = 0.98·y, observation (sin θ, y): the
+/// cylinder S¹ × [−1, 1], the stable fixed point (0, 0) and the unstable one (π, 0).
+struct Cylinder {
+    spec: EnvSpec,
+}
+
+impl Cylinder {
+    const ALPHA: f64 = 0.005;
+    const MU: f64 = 0.98;
+    fn env() -> Arc<dyn Env> {
+        use std::f64::consts::PI;
+        Arc::new(Self {
+            spec: EnvSpec {
+                id: "cylinder",
+                obs_dim: 2,
+                act_dim: 1,
+                state_dim: 2,
+                action_low: vec![-1.0],
+                action_high: vec![1.0],
+                dt: 0.01,
+                max_episode_steps: 1000,
+                state_names: vec!["theta", "y"],
+                action_names: vec!["u"],
+                domain: vec![(-PI, PI), (-1.0, 1.0)],
+                periodic: vec![true, false],
+                invariant: vec![false, false],
+                observation_lipschitz: 1.0,
+                equilibrium: vec![0.0, 0.0],
+                solved_return: 0.0,
+            },
+        })
+    }
+}
+
+impl Env for Cylinder {
+    fn spec(&self) -> &EnvSpec {
+        &self.spec
+    }
+    fn reset(&self, _rng: &mut dyn RngCore, state: &mut [f64]) {
+        state.fill(0.1);
+    }
+    fn observe(&self, s: &[f64], obs: &mut [f32]) {
+        obs[0] = s[0].sin() as f32;
+        obs[1] = s[1] as f32;
+    }
+    fn step(&self, s: &mut [f64], _u: &[f32]) -> f64 {
+        s[0] -= Self::ALPHA * s[0].sin();
+        s[1] *= Self::MU;
+        0.0
+    }
+    fn canonicalize(&self, s: &mut [f64]) {
+        use std::f64::consts::PI;
+        s[0] = (s[0] + PI).rem_euclid(2.0 * PI) - PI;
+    }
+    fn observe_enclosure(&self, s: &[Tv], obs: &mut [Tv]) -> bool {
+        obs[0] = s[0].sin();
+        obs[1] = s[1];
+        true
+    }
+    fn step_enclosure(&self, s: &mut [Tv], _u: &[Tv]) -> bool {
+        s[0] = s[0].sub(s[0].sin().scale(Self::ALPHA));
+        s[1] = s[1].scale(Self::MU);
+        true
+    }
+    /// Two roundings of numbers below 7 and libm's sin: far below 1e-14.
+    fn step_rounding(&self) -> f64 {
+        1e-14
+    }
+}
+
+/// The wrapped quadratic θ² + y² (the library's [`Quadratic`], which wraps θ) plus a
+/// ring: a tent in y alone, of half-width `w` and height `h` at y = `y0`.
+struct Ring {
+    q: Quadratic,
+    y0: f64,
+    w: f64,
+    h: f64,
+}
+
+impl Ring {
+    fn bump(&self, y: f64) -> f64 {
+        self.h * (1.0 - (y - self.y0).abs() / self.w).clamp(0.0, 1.0)
+    }
+}
+
+impl Candidate for Ring {
+    fn name(&self) -> &str {
+        "ring"
+    }
+    fn values(&self, env: &dyn Env, states: &[f64]) -> Vec<f64> {
+        let mut v = self.q.values(env, states);
+        for (vi, s) in v.iter_mut().zip(states.chunks_exact(2)) {
+            *vi += self.bump(s[1]);
+        }
+        v
+    }
+    fn enclose(&self, env: &dyn Env, x: &[Tv], n: usize, nd: usize) -> Option<Vec<Tv>> {
+        let mut v = self.q.enclose(env, x, n, nd)?;
+        for (vi, s) in v.iter_mut().zip(x.chunks_exact(2)) {
+            let t = Tv::constant(Iv::point(1.0), nd)
+                .sub(s[1].add_scalar(-self.y0).abs().scale(1.0 / self.w))
+                .clamp(0.0, 1.0);
+            *vi = vi.add(t.scale(self.h));
+        }
+        Some(v)
+    }
+}
+
+/// Known answer 3: A ring of violations around the cylinder. V = θ² + y² plus a low ridge
+/// (a tent of height 0.04, half-width 0.002) along the whole circle at y = y0 ≈ 0.498; y' =
+/// 0.98·y carries every state with y ≈ y0/0.98 onto the ridge in one step, which V's rate
+/// condition does not allow: it fails on a band y ∈ ≈ [0.506, 0.510] all the way around θ
+/// (θ contracts too slowly to make up for it), between two rows of the heuristic grids'
+/// cell centres. Every path from the equilibrium to the band crosses the ridge, at best at
+/// θ = 0 where V peaks at y0² + 0.04 ≈ 0.288 (V's y-part rises on the ridge's inner flank,
+/// as its slope 20 beats 2y): that is the level at which the band joins the equilibrium's
+/// component, and the sound c2 must stay below it.
+#[test]
+fn a_ring_of_violations_around_a_cylinder_is_never_inside_the_certified_set() {
+    let env = Cylinder::env();
+    let h = 2.0 / 301.0;
+    // The band's middle y0/μ on a boundary between cell rows 226 and 227.
+    let y0 = Cylinder::MU * (-1.0 + 227.0 * h);
+    let cand = Ring {
+        q: Quadratic {
+            name: "q".into(),
+            p: DMatrix::identity(2, 2),
+            equilibrium: vec![0.0, 0.0],
+        },
+        y0,
+        w: 0.002,
+        h: 0.04,
+    };
+    let k = 1.0 - 0.1 * 0.01;
+    let ridge_level = y0 * y0 + cand.h;
+    // The band, sampled on a fine grid of y for 64 angles around the circle.
+    let mut band_min = f64::INFINITY;
+    let mut angles_hit = 0;
+    for i in 0..64 {
+        let th = -std::f64::consts::PI + (i as f64 + 0.5) * std::f64::consts::TAU / 64.0;
+        let mut hit = false;
+        for j in 0..4000 {
+            let y = 0.49 + j as f64 * 1e-5;
+            let x = [th, y];
+            let mut fx = x;
+            env.step(&mut fx, &[0.0]);
+            let v = cand.values(env.as_ref(), &x)[0];
+            if cand.values(env.as_ref(), &fx)[0] - k * v >= 0.0 && y > y0 + cand.w {
+                band_min = band_min.min(v);
+                hit = true;
+            }
+        }
+        angles_hit += hit as usize;
+    }
+    assert_eq!(angles_hit, 64, "the band must go all around");
+    assert!(
+        band_min > 0.25 && band_min < ridge_level,
+        "{band_min} {ridge_level}"
+    );
+    let cfg = CertifyConfig {
+        mc_horizon: 3000,
+        ..sound_config(16, 7)
+    };
+    let (cert, _) = certify(&env, &linear_policy(&[[0.0, 0.0]]), &cand, &cfg, "t", 0).unwrap();
+    assert_eq!(cert.verdict, "validated", "{}", summary(&cert));
+    let c2 = cert.c2.unwrap();
+    eprintln!(
+        "c2 {c2}, band from V = {band_min}, ridge {ridge_level}; {}",
+        cert.sound.as_ref().unwrap().limited_by
+    );
+    assert!(
+        c2 < ridge_level,
+        "c2 {c2} reaches the ring (it joins at V = {ridge_level}): {}",
+        summary(&cert)
+    );
+    // Everything below the ridge is certified, not next to nothing.
+    assert!(c2 > 0.9 * y0 * y0, "c2 {c2}: {}", summary(&cert));
+}
+
+/// V = |x|² plus a tent in x alone, of half-width `w` and height `h` at x = `m`: a moat.
+struct Moat {
+    m: f64,
+    w: f64,
+    h: f64,
+}
+
+impl Moat {
+    fn value(&self, x: f64, y: f64) -> f64 {
+        x * x + y * y + self.h * (1.0 - (x - self.m).abs() / self.w).clamp(0.0, 1.0)
+    }
+}
+
+impl Candidate for Moat {
+    fn name(&self) -> &str {
+        "moat"
+    }
+    fn values(&self, _env: &dyn Env, states: &[f64]) -> Vec<f64> {
+        states
+            .chunks_exact(2)
+            .map(|s| self.value(s[0], s[1]))
+            .collect()
+    }
+    fn enclose(&self, _env: &dyn Env, x: &[Tv], _n: usize, nd: usize) -> Option<Vec<Tv>> {
+        Some(
+            x.chunks_exact(2)
+                .map(|s| {
+                    let t = Tv::constant(Iv::point(1.0), nd)
+                        .sub(s[0].add_scalar(-self.m).abs().scale(1.0 / self.w))
+                        .clamp(0.0, 1.0);
+                    s[0].sqr().add(s[1].sqr()).add(t.scale(self.h))
+                })
+                .collect(),
+        )
+    }
+}
+
+/// Known answer 5: A one-step jump across a thin moat. x' = −0.9·x, y' = 0.5·y, V = |x|² +
+/// a moat (tent of height 1, half-width 0.002) at x = −0.3. For 0.09 < c < 1.09, {V ≤ c}
+/// has two components: the equilibrium's (x > −0.298) and another (x < −0.302), where the
+/// decrease condition holds (V(F(x)) = 0.81x² + 0.25y²). States with x > 0.3356 jump in one
+/// step over the moat into the other component; they join the equilibrium's component at V
+/// = 0.3356² ≈ 0.1126. (By continuity the states just before them, with −0.9x on the moat,
+/// violate the decrease condition: a thin strip at x ∈ ≈ [0.331, 0.336].) The certificate
+/// must not certify a level at which the jump lands in the other component: it must stop
+/// below the jump's level, and say why.
+#[test]
+fn a_jump_across_a_thin_moat_into_another_component_is_not_certified() {
+    let env = Affine::env(
+        [[-0.9, 0.0], [0.0, 0.5]],
+        vec![[0.0, 0.0]],
+        0.01,
+        [(-1.0, 1.0), (-1.0, 1.0)],
+    );
+    let cand = Moat {
+        m: -0.3,
+        w: 0.002,
+        h: 1.0,
+    };
+    let jump_level = ((0.3 + cand.w) / 0.9f64).powi(2);
+    let other_level = (0.3 + cand.w).powi(2);
+    let (cert, _) = certify(
+        &env,
+        &linear_policy(&[[0.0, 0.0]]),
+        &cand,
+        &sound_config(16, 7),
+        "t",
+        0,
+    )
+    .unwrap();
+    let report = cert.sound.as_ref().unwrap();
+    assert_eq!(cert.verdict, "validated", "{}", summary(&cert));
+    let c2 = cert.c2.unwrap();
+    eprintln!(
+        "c2 {c2}, jump from V = {jump_level}, other component from {other_level}; {}",
+        report.limited_by
+    );
+    assert!(
+        c2 < jump_level,
+        "c2 {c2} lets states jump into the other component (from V = {jump_level}): {}",
+        summary(&cert)
+    );
+    assert!(
+        report.limited_by.contains("another component")
+            || report.limited_by.contains("violated")
+            || report.limited_by.contains("could not be decided"),
+        "{}",
+        report.limited_by
+    );
+    // The certified set is the equilibrium's component alone.
+    assert_eq!(report.components, Some(1), "{}", summary(&cert));
+    assert!(c2 > other_level, "c2 {c2}: {}", summary(&cert));
+}
+
+/// Known answer 6: Outward rounding at the certificate level: x' = λx, y' = 0.5y,
+/// V = x² + y², where λ·λ rounds to exactly 1 − aΔt, so that in round-to-nearest
+/// V(F(x)) and (1 − aΔt)·V(x) evaluate equal at dyadic states on the x-axis.
+/// - With Δt = 0.1 and λ the f64 nearest √0.99, λ² exceeds 0.99 by a quarter of an ulp:
+///   in the reals the rate condition fails on the whole x-axis, so nothing beyond the
+///   local-stability ellipsoid may be certified.
+/// - With Δt = 0.07 and λ the f64 just below √0.993, λ² falls short of 0.993 by a third
+///   of an ulp: the condition holds in the reals everywhere but at 0, so no state may be
+///   published as a (proven) counterexample.
+/// - With λ² 0.05 below 0.99 the same system certifies nearly all of D.
+#[test]
+fn rate_conditions_decided_by_a_fraction_of_an_ulp_are_neither_certified_nor_refuted() {
+    let policy = linear_policy(&[[0.0, 0.0]]);
+    let cand = Quadratic {
+        name: "q".into(),
+        p: DMatrix::identity(2, 2),
+        equilibrium: vec![0.0, 0.0],
+    };
+    let cfg = sound_config(16, 6);
+    let make = |l: f64, dt: f64| {
+        Affine::env(
+            [[l, 0.0], [0.0, 0.5]],
+            vec![[0.0, 0.0]],
+            dt,
+            [(-1.0, 1.0), (-1.0, 1.0)],
+        )
+    };
+
+    let k: f64 = 1.0 - 0.1 * 0.1;
+    let lam = 0.99498743710662f64;
+    assert_eq!(lam * lam, k, "round-to-nearest sees equality");
+    assert!(lam.mul_add(lam, -k) > 0.0, "the exact λ² exceeds 1 − aΔt");
+    let (cert, _) = certify(&make(lam, 0.1), &policy, &cand, &cfg, "t", 0).unwrap();
+    let e_x = cert.sound.as_ref().unwrap().local_box_high[0];
+    // Any level the search settles on lies below V on the x-axis just outside E.
+    assert!(
+        cert.c2.is_none_or(|c2| c2 <= 1.01 * e_x * e_x),
+        "{}",
+        summary(&cert)
+    );
+    eprintln!("λ² above: c2 {:?}; {:?}", cert.c2, cert.reasons);
+    assert_eq!(cert.verdict, "not_validated", "{}", summary(&cert));
+    assert_eq!(cert.certified_volume_fraction, 0.0);
+
+    let k: f64 = 1.0 - 0.1 * 0.07;
+    let lam = 0.9964938534682489f64;
+    assert_eq!(lam * lam, k, "round-to-nearest sees equality");
+    assert!(lam.mul_add(lam, -k) < 0.0, "the exact λ² is below 1 − aΔt");
+    let (cert, _) = certify(&make(lam, 0.07), &policy, &cand, &cfg, "t", 0).unwrap();
+    eprintln!("λ² below: c2 {:?}; {:?}", cert.c2, cert.reasons);
+    assert!(
+        cert.counterexamples.is_empty(),
+        "counterexamples where the condition holds: {:?}",
+        &cert.counterexamples[..cert.counterexamples.len().min(5)]
+    );
+
+    let (control, _) = certify(&make((0.94f64).sqrt(), 0.1), &policy, &cand, &cfg, "t", 0).unwrap();
+    assert_eq!(control.verdict, "validated", "{}", summary(&control));
+    assert!(
+        control.certified_volume_fraction > 0.9,
+        "{}",
+        summary(&control)
+    );
+}
+
+/// The LQR quadratic (periodic θ wrapped) certifies the pendulum under a linear
+/// controller on (sin θ, θ̇) in sound mode.
+#[test]
+fn lqr_candidate_certifies_the_pendulum_in_sound_mode() {
+    let env = envs::make("pendulum").unwrap();
+    let cand = polyc_certifier::candidates::lqr(env.as_ref()).unwrap();
+    let mut mean = Mlp::from_flat(&[3, 1], &[0.0; 4]).unwrap();
+    mean.weights[0][(0, 1)] = -10.0;
+    mean.weights[0][(0, 2)] = -2.0;
+    let policy = Policy {
+        version: 0,
+        norm: RunningNorm::new(3, 10.0, false),
+        mean,
+        dist: DiagGaussian::new(1, 0.0),
+    };
+    let cfg = CertifyConfig {
+        grid: vec![101, 101],
+        ..sound_config(32, 5)
+    };
+    let (cert, _) = certify(&env, &policy, &cand, &cfg, "t", 0).unwrap();
+    assert_eq!(cert.verdict, "validated", "{}", summary(&cert));
+    assert!(cert.certified_volume_fraction > 0.01, "{}", summary(&cert));
+}
+
+/// Known answer 4: The committed Pendulum checkpoint: the sound certificate validates and
+/// lists the closed loop's fixed points — the equilibrium near θ ≈ −0.007, the two saddles
+/// at θ = ±0.4115 rad (proven, outside S, with V above c2) and an unstable one near the
+/// hanging position — and Monte-Carlo from S succeeds every time.
+#[test]
+fn pendulum_fixture_certificate_lists_its_saddles() {
+    let path = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/tests/data/pendulum-seed0-v93.bin"
+    );
+    let ckpt = proto::decode::<proto::Checkpoint>(&std::fs::read(path).unwrap()).unwrap();
+    let env = envs::make(&ckpt.env).unwrap();
+    let policy = Policy::from_checkpoint(&ckpt).unwrap();
+    let cand = CriticCandidate(nn::Critic::from_checkpoint(&ckpt).unwrap());
+    let cfg = CertifyConfig {
+        roa_samples: 500,
+        ..CertifyConfig::default()
+    };
+    assert_eq!(cfg.mode, Mode::Sound);
+    let (cert, _) = certify(&env, &policy, &cand, &cfg, "t", ckpt.version).unwrap();
+    assert_eq!(cert.verdict, "validated", "{}", summary(&cert));
+    assert_eq!(cert.soundness, "sound");
+    let c2 = cert.c2.unwrap();
+    let fps = &cert.fixed_points;
+    for sign in [-1.0, 1.0] {
+        let saddle = fps
+            .iter()
+            .find(|f| f.kind == "saddle" && (f.state[0] - sign * 0.4115).abs() < 1e-3)
+            .unwrap_or_else(|| panic!("no saddle at θ = {}: {fps:#?}", sign * 0.4115));
+        assert!(saddle.state[1].abs() < 1e-9, "{saddle:?}");
+        assert!(saddle.proven && !saddle.in_certified_set, "{saddle:?}");
+        assert!(saddle.v_low > c2, "{saddle:?} vs c2 {c2}");
+        assert!(saddle.box_low[0] <= saddle.state[0] && saddle.state[0] <= saddle.box_high[0]);
+    }
+    let eq = fps
+        .iter()
+        .find(|f| f.kind == "equilibrium")
+        .expect("the equilibrium");
+    assert!((eq.state[0] + 0.007).abs() < 1e-3, "{eq:?}");
+    assert!(eq.proven && eq.in_certified_set, "{eq:?}");
+    let hanging = fps
+        .iter()
+        .find(|f| f.kind == "unstable")
+        .expect("an unstable fixed point");
+    let from_hanging = (hanging.state[0].abs() - std::f64::consts::PI).abs();
+    assert!(from_hanging < 0.1, "{hanging:?}");
+    assert!(
+        !hanging.in_certified_set && hanging.v_low > c2,
+        "{hanging:?}"
+    );
+    assert!(fps
+        .iter()
+        .all(|f| f.kind == "equilibrium" || !f.in_certified_set));
+    assert_eq!(cert.mc_success_fraction, 1.0, "{}", summary(&cert));
+    assert!(cert.mc_trials > 0);
+}
