@@ -414,6 +414,179 @@ mod tests {
         }
     }
 
+    include!("interval_exact_cases.rs");
+
+    fn f(bits: u64) -> f64 {
+        f64::from_bits(bits)
+    }
+
+    /// Exact brackets (from 300-bit arithmetic) of sin and cos over intervals at, next to
+    /// and around the f64 neighbours of kπ/2 (k up to 10⁶), where a crest or a zero is
+    /// a fraction of an ulp away, and of tiny and subnormal arguments.
+    #[test]
+    fn trig_encloses_exact_ranges_near_multiples_of_half_pi() {
+        for c in TRIG_CASES {
+            let x = Iv::new(f(c[0]), f(c[1]));
+            let (s, co) = (x.sin(), x.cos());
+            assert!(
+                s.lo <= f(c[2]) && f(c[3]) <= s.hi,
+                "sin {x:?} = {s:?} misses [{:e}, {:e}]",
+                f(c[2]),
+                f(c[3])
+            );
+            assert!(
+                co.lo <= f(c[4]) && f(c[5]) <= co.hi,
+                "cos {x:?} = {co:?} misses [{:e}, {:e}]",
+                f(c[4]),
+                f(c[5])
+            );
+        }
+    }
+
+    /// Exact brackets of tanh and of tanh' = 1 − tanh² near 0 (down to subnormals, where
+    /// tanh x rounds to x but lies below it), across 0, and where tanh saturates.
+    #[test]
+    fn tanh_encloses_exact_ranges_near_zero_and_at_saturation() {
+        for c in TANH_CASES {
+            let x = Iv::new(f(c[0]), f(c[1]));
+            let (t, d) = (x.tanh(), x.tanh_slope());
+            assert!(
+                t.lo <= f(c[2]) && f(c[3]) <= t.hi,
+                "tanh {x:?} = {t:?} misses [{:e}, {:e}]",
+                f(c[2]),
+                f(c[3])
+            );
+            assert!(
+                d.lo <= f(c[4]) && f(c[5]) <= d.hi,
+                "tanh' {x:?} = {d:?} misses [{:e}, {:e}]",
+                f(c[4]),
+                f(c[5])
+            );
+        }
+    }
+
+    /// The exact sum a + b as s + e (TwoSum), for finite s.
+    fn two_sum(a: f64, b: f64) -> (f64, f64) {
+        let s = a + b;
+        let bb = s - a;
+        (s, (a - (s - bb)) + (b - bb))
+    }
+
+    /// The exact product as p + e (FMA; e's sign is exact unless it underflows to 0).
+    fn two_prod(a: f64, b: f64) -> (f64, f64) {
+        let p = a * b;
+        (p, a.mul_add(b, -p))
+    }
+
+    /// `lo` is at most the real number p + e.
+    fn below(lo: f64, (p, e): (f64, f64)) -> bool {
+        if p == f64::INFINITY {
+            return lo <= f64::MAX;
+        }
+        if p == f64::NEG_INFINITY {
+            return lo == f64::NEG_INFINITY;
+        }
+        lo < p || lo == p && e >= 0.0
+    }
+
+    /// `hi` is at least the real number p + e.
+    fn above(hi: f64, (p, e): (f64, f64)) -> bool {
+        if p == f64::NEG_INFINITY {
+            return hi >= -f64::MAX;
+        }
+        if p == f64::INFINITY {
+            return hi == f64::INFINITY;
+        }
+        hi > p || hi == p && e <= 0.0
+    }
+
+    const ADVERSARIAL: &[f64] = &[
+        0.0,
+        1.0,
+        -1.0,
+        0.1,
+        -0.2,
+        0.3,
+        1.0 / 3.0,
+        -2.0 / 3.0,
+        1.0 + f64::EPSILON,
+        1.0 - f64::EPSILON / 2.0,
+        1.7320508075688772,
+        std::f64::consts::PI,
+        1e16,
+        -1e16 - 2.0,
+        9007199254740993.0,
+        123456789.123456789,
+        1e-300,
+        -5e-324,
+        f64::MIN_POSITIVE,
+        1.5e-308,
+        1e154,
+        -1.3407807929942596e154,
+        1e300,
+        f64::MAX,
+        -f64::MAX,
+    ];
+
+    /// Every arithmetic operation, on points and on intervals of adversarial f64s
+    /// (cancellation, ties, subnormals, overflow), holds the exact real result.
+    #[test]
+    fn arithmetic_holds_exact_results_for_adversarial_inputs() {
+        let adv = ADVERSARIAL;
+        for &a in adv {
+            for &b in adv {
+                let (pa, pb) = (Iv::point(a), Iv::point(b));
+                let sum = two_sum(a, b);
+                let dif = two_sum(a, -b);
+                let prod = two_prod(a, b);
+                let ok = |iv: Iv, exact: (f64, f64)| below(iv.lo, exact) && above(iv.hi, exact);
+                if sum.0.is_finite() {
+                    assert!(ok(pa.add(pb), sum), "{a} + {b}");
+                    assert!(ok(pa.add_scalar(b), sum), "{a} + {b}");
+                }
+                if dif.0.is_finite() {
+                    assert!(ok(pa.sub(pb), dif), "{a} − {b}: {:?}", pa.sub(pb));
+                    assert!(ok(pa.widen(b.abs()), two_sum(a, -b.abs())), "{a} ± {b}");
+                }
+                assert!(ok(pa.mul(pb), prod), "{a} · {b}: {:?}", pa.mul(pb));
+                assert!(
+                    ok(pa.scale(b), prod),
+                    "{a} scaled by {b}: {:?}",
+                    pa.scale(b)
+                );
+                assert!(ok(pa.sqr(), two_prod(a, a)), "{a}²: {:?}", pa.sqr());
+                // Intervals: [a, b] − [c, d] = [a − d, b − c], k·[a, b], [a, b]².
+                let x = Iv::new(a.min(b), a.max(b));
+                for &c in adv {
+                    for &d in adv.iter().step_by(3) {
+                        let y = Iv::new(c.min(d), c.max(d));
+                        let (l, h) = (two_sum(x.lo, -y.hi), two_sum(x.hi, -y.lo));
+                        let z = x.sub(y);
+                        if l.0.is_finite() {
+                            assert!(below(z.lo, l), "{x:?} − {y:?} = {z:?}");
+                        }
+                        if h.0.is_finite() {
+                            assert!(above(z.hi, h), "{x:?} − {y:?} = {z:?}");
+                        }
+                    }
+                    let z = x.scale(c);
+                    let (e1, e2) = (two_prod(x.lo, c), two_prod(x.hi, c));
+                    let (l, h) = if c >= 0.0 { (e1, e2) } else { (e2, e1) };
+                    assert!(below(z.lo, l) && above(z.hi, h), "{c}·{x:?} = {z:?}");
+                }
+                let s = x.sqr();
+                if x.lo <= 0.0 && 0.0 <= x.hi {
+                    assert!(s.lo <= 0.0, "{x:?}² = {s:?}");
+                } else {
+                    let m = if x.lo > 0.0 { x.lo } else { x.hi };
+                    assert!(below(s.lo, two_prod(m, m)), "{x:?}² = {s:?}");
+                }
+                let m = if x.lo.abs() > x.hi.abs() { x.lo } else { x.hi };
+                assert!(above(s.hi, two_prod(m, m)), "{x:?}² = {s:?}");
+            }
+        }
+    }
+
     #[test]
     fn slopes_satisfy_the_mean_value_form() {
         // f(x, y) = clip(sin(x)·y + tanh(3x), −0.5, 0.7) over a box.
