@@ -653,15 +653,16 @@ fn a_jump_across_a_thin_moat_into_another_component_is_not_certified() {
     assert!(c2 > other_level, "c2 {c2}: {}", summary(&cert));
 }
 
-/// Known answer 6: Outward rounding at the certificate level: x' = λx, y' = 0.5y,
-/// V = x² + y², where λ·λ rounds to exactly 1 − aΔt, so that in round-to-nearest
-/// V(F(x)) and (1 − aΔt)·V(x) evaluate equal at dyadic states on the x-axis.
-/// - With Δt = 0.1 and λ the f64 nearest √0.99, λ² exceeds 0.99 by a quarter of an ulp:
-///   in the reals the rate condition fails on the whole x-axis, so nothing beyond the
+/// Known answer 6: outward rounding at the certificate level: x' = λx, y' = 0.5y,
+/// V = x² + y², a = 0.1, with λ·λ rounding to exactly 1 − aΔt, so that in
+/// round-to-nearest V(F(x)) and (1 − aΔt)·V(x) evaluate equal at dyadic states on the
+/// x-axis.
+/// - Δt = 0.1 and λ the f64 nearest √0.99: λ² exceeds 0.99 by a quarter of an ulp, so in
+///   the reals the rate condition fails on the whole x-axis: nothing beyond the
 ///   local-stability ellipsoid may be certified.
-/// - With Δt = 0.07 and λ the f64 just below √0.993, λ² falls short of 0.993 by a third
-///   of an ulp: the condition holds in the reals everywhere but at 0, so no state may be
-///   published as a (proven) counterexample.
+/// - Δt = 0.07 and λ the f64 just below √0.993: λ² falls short of 0.993 by a third of an
+///   ulp, so the condition holds everywhere but at 0 and no state may be published as a
+///   proven counterexample.
 /// - With λ² 0.05 below 0.99 the same system certifies nearly all of D.
 #[test]
 fn rate_conditions_decided_by_a_fraction_of_an_ulp_are_neither_certified_nor_refuted() {
@@ -686,6 +687,7 @@ fn rate_conditions_decided_by_a_fraction_of_an_ulp_are_neither_certified_nor_ref
     assert_eq!(lam * lam, k, "round-to-nearest sees equality");
     assert!(lam.mul_add(lam, -k) > 0.0, "the exact λ² exceeds 1 − aΔt");
     let (cert, _) = certify(&make(lam, 0.1), &policy, &cand, &cfg, "t", 0).unwrap();
+    eprintln!("λ² above: c2 {:?}; {:?}", cert.c2, cert.reasons);
     let e_x = cert.sound.as_ref().unwrap().local_box_high[0];
     // Any level the search settles on lies below V on the x-axis just outside E.
     assert!(
@@ -693,7 +695,6 @@ fn rate_conditions_decided_by_a_fraction_of_an_ulp_are_neither_certified_nor_ref
         "{}",
         summary(&cert)
     );
-    eprintln!("λ² above: c2 {:?}; {:?}", cert.c2, cert.reasons);
     assert_eq!(cert.verdict, "not_validated", "{}", summary(&cert));
     assert_eq!(cert.certified_volume_fraction, 0.0);
 
@@ -703,6 +704,8 @@ fn rate_conditions_decided_by_a_fraction_of_an_ulp_are_neither_certified_nor_ref
     assert!(lam.mul_add(lam, -k) < 0.0, "the exact λ² is below 1 − aΔt");
     let (cert, _) = certify(&make(lam, 0.07), &policy, &cand, &cfg, "t", 0).unwrap();
     eprintln!("λ² below: c2 {:?}; {:?}", cert.c2, cert.reasons);
+    // V ≥ 0 is enclosed exactly on E, so the proof's offset is 0 and its condition is V's.
+    assert!(cert.sound.as_ref().unwrap().v_offset.abs() < 1e-300);
     assert!(
         cert.counterexamples.is_empty(),
         "counterexamples where the condition holds: {:?}",

@@ -174,11 +174,16 @@ pub struct FixedPoint {
 }
 
 /// A state where the decrease condition G(x) = V(F(x)) − (1 − aΔt)·V(x) < 0 fails.
+/// In sound mode it is the condition the proof checks, that of W = V − v_offset
+/// (`SoundReport::v_offset`): G(x) < aΔt·v_offset. With v_offset < 0 (a lower bound of V
+/// on the local-stability ellipsoid below V's minimum there), a state may be listed
+/// where V's own condition holds, by less than aΔt·|v_offset|.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Counterexample {
     pub state: Vec<f64>,
     pub v: f64,
-    /// A rigorous lower bound on the decrease function at `state` (≥ 0: violated).
+    /// A rigorous lower bound on the decrease function at `state` (≥ 0: violated); in
+    /// sound mode that of W, G(x) − aΔt·v_offset.
     pub g: f64,
 }
 
