@@ -719,6 +719,13 @@ fn rate_conditions_decided_by_a_fraction_of_an_ulp_are_neither_certified_nor_ref
         "{}",
         summary(&control)
     );
+    // Nothing limits the level there: c2 is V's maximum over D (2, at the corners), a
+    // finite number that survives JSON.
+    let c2 = control.c2.unwrap();
+    assert!((2.0..2.01).contains(&c2), "c2 {c2}: {}", summary(&control));
+    let back: Certificate =
+        serde_json::from_str(&serde_json::to_string(&control).unwrap()).unwrap();
+    assert_eq!(back.c2, Some(c2));
 }
 
 /// The LQR quadratic (periodic θ wrapped) certifies the pendulum under a linear

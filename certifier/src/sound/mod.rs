@@ -307,6 +307,19 @@ fn level_search(
             }
         }
         if jumping.is_empty() {
+            if c2 == f64::INFINITY {
+                // Nothing limited the level: every leaf is in S. V's largest bound over
+                // them names the same set with a finite level (an infinite one would
+                // not survive JSON).
+                let top = (0..leaves.len())
+                    .filter(|&i| join[i] <= c2)
+                    .map(|i| bounds[i].v.hi)
+                    .fold(f64::NEG_INFINITY, f64::max);
+                c2 = if top.is_finite() { top } else { f64::MAX };
+                limited_by = format!(
+                    "nothing: every box of D is proven, and c2 = {c2:.6} is V's largest bound over them"
+                );
+            }
             return LevelSearch {
                 leaves,
                 bounds,
