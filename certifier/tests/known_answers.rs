@@ -93,8 +93,10 @@ fn zero_policy() -> Policy {
     }
 }
 
+/// The heuristic grid method (these systems have no interval extension for sound mode).
 fn config(n: usize) -> CertifyConfig {
     CertifyConfig {
+        mode: polyc_certifier::grid::Mode::Almost,
         grid: vec![n, n],
         mc_trials: 300,
         mc_horizon: 600,

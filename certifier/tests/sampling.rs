@@ -81,6 +81,8 @@ fn zero_policy() -> Policy {
 
 fn sampling(grid: Vec<usize>) -> CertifyConfig {
     CertifyConfig {
+        // Sampling is a heuristic method; sound mode (the default) paves with boxes.
+        mode: polyc_certifier::Mode::Almost,
         method: Method::Sampling,
         samples: 20_000,
         grid,
