@@ -19,6 +19,10 @@
 //! converges exponentially. The certified volume is the volume of the leaves on which
 //! V ≤ c2 is proven, nothing else.
 
+// Loops over state axes index several parallel arrays at once; comparisons are written
+// so that a NaN bound fails them (proves nothing).
+#![allow(clippy::needless_range_loop, clippy::neg_cmp_op_on_partial_ord)]
+
 pub mod bounds;
 pub mod fixed;
 pub mod local;
@@ -257,6 +261,8 @@ fn level_search(
                 "the box budget or time limit was reached before it was decided"
             } else if b.v.lo < v_offset {
                 "V may fall below the offset there"
+            } else if b.g_hi - ev_a_offset(ev, v_offset) < 0.0 {
+                "one step from it may leave D across a face the dynamics can cross"
             } else {
                 "the condition could not be decided at the minimum box width"
             };
@@ -301,6 +307,19 @@ fn level_search(
             }
         }
         if jumping.is_empty() {
+            if c2 == f64::INFINITY {
+                // Nothing limited the level: every leaf is in S. V's largest bound over
+                // them names the same set with a finite level (an infinite one would
+                // not survive JSON).
+                let top = (0..leaves.len())
+                    .filter(|&i| join[i] <= c2)
+                    .map(|i| bounds[i].v.hi)
+                    .fold(f64::NEG_INFINITY, f64::max);
+                c2 = if top.is_finite() { top } else { f64::MAX };
+                limited_by = format!(
+                    "nothing: every box of D is proven, and c2 = {c2:.6} is V's largest bound over them"
+                );
+            }
             return LevelSearch {
                 leaves,
                 bounds,
