@@ -1,15 +1,22 @@
 //! The certifier's JSON validates against `docs/certificate.schema.json`, with the small
-//! validator in `proto::schema` (the subset of JSON Schema the documented schemas use).
+//! validator in `proto::schema` (the subset of JSON Schema the documented schemas use):
+//! heuristic certificates (`almost`, `strict`, grid and sampling), a sound one that does not
+//! validate (an untrained network) and a real sound one, of the committed checkpoint
+//! `tests/data/pendulum-seed0-v93.bin` (version 93 of `polyc up --env pendulum --seed 0`).
 
 use nn::{Critic, DiagGaussian, Mlp, Policy, RunningNorm};
+use polyc_certifier::checkpoint::certify_checkpoint;
 use polyc_certifier::grid::certify;
 use polyc_certifier::CriticCandidate;
-use proto::schema::validate;
+use proto::schema::{validate, validate_def};
+use proto::status::Certificate;
+use proto::Checkpoint;
 use rand::rngs::StdRng;
 use rand::SeedableRng;
 use serde_json::Value;
 
 const SCHEMA: &str = include_str!("../../docs/certificate.schema.json");
+const FIXTURE: &[u8] = include_bytes!("data/pendulum-seed0-v93.bin");
 
 fn certificate_json() -> Value {
     certificate_json_with(Default::default(), Default::default())
@@ -50,16 +57,67 @@ fn certificates_validate_against_the_documented_schema() {
         (Mode::Almost, Method::Grid),
         (Mode::Strict, Method::Grid),
         (Mode::Almost, Method::Sampling),
+        (Mode::Sound, Method::Grid),
     ] {
         let cert = certificate_json_with(mode, method);
-        let mut errors = Vec::new();
-        errors.extend(validate(&schema, &cert));
+        let errors = validate(&schema, &cert);
         assert!(
             errors.is_empty(),
             "{mode:?} {method:?}: {errors:#?}\n{cert:#}"
         );
         assert_eq!(cert["mode"], mode.name());
+        assert!(!cert["claim"].as_str().unwrap().is_empty(), "{cert:#}");
+        if mode == Mode::Sound {
+            assert_eq!(cert["soundness"], "sound");
+            assert_eq!(cert["method"], "branch-and-bound");
+            assert!(cert["sound"].is_object(), "{cert:#}");
+        } else {
+            assert_eq!(cert["soundness"], "heuristic");
+            assert!(cert["sound"].is_null(), "{cert:#}");
+            assert_eq!(cert["fixed_points"], serde_json::json!([]));
+            assert_eq!(cert["counterexamples"], serde_json::json!([]));
+        }
     }
+}
+
+/// A real sound certificate: the committed checkpoint, certified in the default mode.
+#[test]
+fn a_real_sound_certificate_validates_against_the_documented_schema() {
+    let schema: Value = serde_json::from_str(SCHEMA).unwrap();
+    let ckpt: Checkpoint = proto::decode(FIXTURE).expect("the fixture decodes");
+    let cfg = polyc_certifier::CertifyConfig::default();
+    assert_eq!(
+        cfg.mode,
+        polyc_certifier::Mode::Sound,
+        "sound is the default"
+    );
+    let cert = certify_checkpoint(&ckpt, &cfg).unwrap();
+    let json = serde_json::to_value(&cert).unwrap();
+    let errors = validate(&schema, &json);
+    assert!(errors.is_empty(), "{errors:#?}\n{json:#}");
+    assert_eq!(json["soundness"], "sound");
+    assert_eq!(json["verdict"], "validated", "{json:#}");
+    // The sub-objects are filled, each valid against its own definition.
+    let fixed_points = json["fixed_points"].as_array().unwrap();
+    assert!(
+        fixed_points.iter().any(|f| f["kind"] == "equilibrium"),
+        "{json:#}"
+    );
+    let counterexamples = json["counterexamples"].as_array().unwrap();
+    assert!(!counterexamples.is_empty(), "{json:#}");
+    for (def, v) in fixed_points
+        .iter()
+        .map(|f| ("fixed_point", f))
+        .chain(counterexamples.iter().map(|c| ("counterexample", c)))
+        .chain([("sound_report", &json["sound"])])
+    {
+        let errors = validate_def(&schema, def, v);
+        assert!(errors.is_empty(), "{def}: {errors:#?}\n{v:#}");
+    }
+    assert!(json["mc_success_lower_bound"].is_number(), "{json:#}");
+    // What the schema describes reads back as the Rust type.
+    let back: Certificate = serde_json::from_value(json).unwrap();
+    assert_eq!(back.sound, cert.sound);
 }
 
 #[test]
