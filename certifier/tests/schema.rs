@@ -66,6 +66,10 @@ fn certificates_validate_against_the_documented_schema() {
             "{mode:?} {method:?}: {errors:#?}\n{cert:#}"
         );
         assert_eq!(cert["mode"], mode.name());
+        // Non-finite numbers (no ellipsoid in a sound certificate that fails) are
+        // written as null and read back.
+        let back: Result<Certificate, _> = serde_json::from_value(cert.clone());
+        assert!(back.is_ok(), "{mode:?} {method:?}: {back:?}\n{cert:#}");
         assert!(!cert["claim"].as_str().unwrap().is_empty(), "{cert:#}");
         if mode == Mode::Sound {
             assert_eq!(cert["soundness"], "sound");

@@ -148,6 +148,12 @@ fn heuristic() -> String {
     "heuristic".into()
 }
 
+/// serde_json writes a non-finite `f64` as `null`; this reads `null` back as NaN, so a
+/// certificate that does not validate (no ellipsoid: NaN contraction) parses again.
+fn nan_if_null<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+    Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
+}
+
 /// A fixed point of the closed loop, x = F(x), isolated in a small box.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct FixedPoint {
@@ -156,8 +162,10 @@ pub struct FixedPoint {
     /// A box that holds the fixed point (and, when `proven`, exactly one).
     pub box_low: Vec<f64>,
     pub box_high: Vec<f64>,
-    /// Bounds on V over that box.
+    /// Bounds on V over that box (`null` in JSON when unbounded).
+    #[serde(deserialize_with = "nan_if_null")]
     pub v_low: f64,
+    #[serde(deserialize_with = "nan_if_null")]
     pub v_high: f64,
     /// `equilibrium` (the one the certificate is about), `stable`, `saddle`,
     /// `unstable` (from the eigenvalues of the closed loop's Jacobian there) or
@@ -196,7 +204,9 @@ pub struct SoundReport {
     /// Smallest box width allowed per axis.
     pub min_width: Vec<f64>,
     /// V is shifted by this constant (a lower bound of V on E) in the rate condition:
-    /// W = V − v_offset ≥ 0 and W(F(x)) < (1 − aΔt)·W(x) on S outside E.
+    /// W = V − v_offset ≥ 0 and W(F(x)) < (1 − aΔt)·W(x) on S outside E. NaN (`null`
+    /// in JSON) when no ellipsoid was found, as are the two other local numbers below.
+    #[serde(deserialize_with = "nan_if_null")]
     pub v_offset: f64,
     /// The local-stability ellipsoid E = {x : ‖R(x − centre)‖₂ ≤ radius}.
     pub local_centre: Vec<f64>,
@@ -204,8 +214,10 @@ pub struct SoundReport {
     pub local_r: Vec<f64>,
     pub local_radius: f64,
     /// Proven bound on ‖R·J·R⁻¹‖₂ over E (J the closed loop's Jacobian): F contracts E.
+    #[serde(deserialize_with = "nan_if_null")]
     pub local_contraction: f64,
     /// The deployed closed loop is driven into this R-norm ball around `local_centre`.
+    #[serde(deserialize_with = "nan_if_null")]
     pub local_ultimate_radius: f64,
     /// Bounding box of E.
     pub local_box_low: Vec<f64>,
@@ -324,4 +336,52 @@ pub struct ActorMetrics {
     pub batches_sent: u64,
     pub mean_return: Option<f64>,
     pub episodes: u64,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A sound certificate that does not validate has no ellipsoid: its NaN local
+    /// numbers go out as `null` and must read back.
+    #[test]
+    fn a_sound_report_without_an_ellipsoid_round_trips() {
+        let report = SoundReport {
+            boxes_evaluated: 1186,
+            splits: 0,
+            leaves: 0,
+            leaves_certified: 0,
+            min_width: vec![0.1, 0.2],
+            v_offset: f64::NAN,
+            local_centre: vec![],
+            local_r: vec![],
+            local_radius: 0.0,
+            local_contraction: f64::NAN,
+            local_ultimate_radius: f64::NAN,
+            local_box_low: vec![],
+            local_box_high: vec![],
+            components: None,
+            holes: None,
+            euler_characteristic: None,
+            wraps_around: None,
+            action_error_bound: vec![1e-4],
+            simulator_rounding: 1e-13,
+            limited_by: String::new(),
+            search_s: 0.0,
+            fixed_point_s: 0.03,
+        };
+        let json = serde_json::to_value(&report).unwrap();
+        assert!(json["local_contraction"].is_null(), "{json}");
+        let back: SoundReport = serde_json::from_value(json).unwrap();
+        assert!(back.v_offset.is_nan() && back.local_contraction.is_nan());
+        assert!(back.local_ultimate_radius.is_nan());
+        assert_eq!(back.boxes_evaluated, 1186);
+        let fp: FixedPoint = serde_json::from_str(
+            r#"{"state":[0.0,0.0],"box_low":[0.0,0.0],"box_high":[0.0,0.0],"v_low":null,
+                "v_high":1.0,"kind":"unknown","eigenvalue_moduli":[],"proven":false,
+                "in_certified_set":false}"#,
+        )
+        .unwrap();
+        assert!(fp.v_low.is_nan() && fp.v_high == 1.0);
+    }
 }
