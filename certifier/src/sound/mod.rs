@@ -617,7 +617,11 @@ pub fn certify_sound(
                     let j = j as usize;
                     let (lo, hi) = geo.real(&s.leaves[j]);
                     let inside = (0..d).all(|k| lo[k] <= x[k] && x[k] <= hi[k]);
-                    let level = if proven { s.bounds[j].v.hi } else { s.bounds[j].v.lo };
+                    let level = if proven {
+                        s.bounds[j].v.hi
+                    } else {
+                        s.bounds[j].v.lo
+                    };
                     hit |= inside && s.join[j] <= c2 && level <= c2;
                 });
                 hit
@@ -630,9 +634,9 @@ pub fn certify_sound(
         .iter()
         .map(|f| {
             let v = local::v_over_box(env.as_ref(), candidate, &f.lo, &f.hi, 4);
-            let is_eq = ellipsoid.as_ref().is_ok_and(|e| {
-                (0..d).all(|k| f.lo[k] <= e.box_hi[k] && e.box_lo[k] <= f.hi[k])
-            });
+            let is_eq = ellipsoid
+                .as_ref()
+                .is_ok_and(|e| (0..d).all(|k| f.lo[k] <= e.box_hi[k] && e.box_lo[k] <= f.hi[k]));
             let in_set = c2.is_some_and(|c2| v.lo <= c2) && leaf_with(&f.estimate, false);
             if !is_eq && leaf_with(&f.estimate, true) {
                 contradictions.push(f.estimate.clone());
