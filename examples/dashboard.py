@@ -6,8 +6,12 @@
     venv/bin/python examples/dashboard.py --connect tcp/ROUTER:7447 --run demo
 
 One row per learner update (policy version, env steps, mean return, actors seen) and one
-per certificate (checkpoint version, verdict, certified volume, empirical region of
-attraction). All payloads read here are JSON with encoding application/json.
+per certificate (checkpoint version, verdict, soundness, certified volume, empirical
+region of attraction). The soundness says what the verdict is worth: `sound` is a proof
+over the whole continuum (the certified volume is that of proven boxes), `heuristic` a
+check at cell centres or samples (the "volume" is a count of centres). The certifier
+publishes a quick heuristic certificate of a checkpoint, then the sound one of the same
+version. All payloads read here are JSON with encoding application/json.
 """
 
 import argparse
@@ -18,10 +22,10 @@ import time
 
 import zenoh
 
-COLUMNS = "{:<8}  {:<26}  {:<11}  {:>7}  {:>10}  {:>11}  {:>6}  {:<13}  {:>9}  {:>8}"
+COLUMNS = "{:<8}  {:<26}  {:<11}  {:>7}  {:>10}  {:>11}  {:>6}  {:<13}  {:<9}  {:>9}  {:>8}"
 HEADER = COLUMNS.format(
     "time", "run", "event", "version", "env steps", "mean return", "actors",
-    "verdict", "certified", "emp. ROA",
+    "verdict", "soundness", "certified", "emp. ROA",
 )
 
 
@@ -40,6 +44,8 @@ def main():
     p.add_argument("--run", default="*", help="run id, or * for every run (default)")
     p.add_argument("--until-certificate", action="store_true",
                    help="exit 0 once a certificate has been shown")
+    p.add_argument("--until-sound", action="store_true",
+                   help="exit 0 once a sound certificate (validated or not) has been shown")
     p.add_argument("--timeout", type=float, metavar="S",
                    help="give up after S seconds (exit 1 with a message)")
     p.add_argument("--every", type=float, default=1.0, metavar="S",
@@ -74,7 +80,8 @@ def main():
         while True:
             wait = None if deadline is None else deadline - time.monotonic()
             if wait is not None and wait <= 0:
-                what = "a certificate" if args.until_certificate else "the end of --timeout"
+                what = ("a sound certificate" if args.until_sound else
+                        "a certificate" if args.until_certificate else "the end of --timeout")
                 sys.exit(f"dashboard: timed out after {args.timeout:g} s waiting for {what}")
             try:
                 sample = samples.get(timeout=wait)
@@ -95,20 +102,23 @@ def main():
                 last_row[run] = time.monotonic()
                 print(COLUMNS.format(
                     now, run, "learner", msg["policy_version"], msg["env_steps"],
-                    num(msg["mean_return"]), len(actors.get(run, ())), "", "", ""), flush=True)
+                    num(msg["mean_return"]), len(actors.get(run, ())), "", "", "", ""), flush=True)
             elif topic == "metrics" and key[3] == "eval":
                 if time.monotonic() - last_row.get((run, "eval"), -1e9) < args.every:
                     continue
                 last_row[(run, "eval")] = time.monotonic()
                 print(COLUMNS.format(
                     now, run, "eval", msg["policy_version"], msg["env_steps"],
-                    num(msg["mean_return"]), "", "", "", ""), flush=True)
+                    num(msg["mean_return"]), "", "", "", "", ""), flush=True)
             elif topic == "certificates":
+                # Schema 2 certificates carry no soundness: they were all heuristic.
+                soundness = msg.get("soundness", "heuristic")
                 print(COLUMNS.format(
                     now, run, "certificate", msg["checkpoint_version"], "", "", "",
-                    msg["verdict"], pct(msg["certified_volume_fraction"]),
+                    msg["verdict"], soundness,
+                    pct(msg["certified_volume_fraction"]),
                     pct(msg["empirical_roa_fraction"])), flush=True)
-                if args.until_certificate:
+                if args.until_certificate or (args.until_sound and soundness == "sound"):
                     return
     except KeyboardInterrupt:
         pass

@@ -1,16 +1,25 @@
 //! `examples/dashboard.py` (the eclipse-zenoh Python package) against a real distributed
 //! run: a learner, one actor and a certifier as separate processes. The dashboard must
 //! show learner rows, time out with a message while no certificate exists, and then print
-//! the certificate row with the verdict and volumes the certifier published.
+//! the certificate row with the verdict, soundness and volumes the certifier published.
+//! A second test sends a certifier alone the committed trained checkpoint, whose sound
+//! certificate validates, and checks the dashboard's rows for it (heuristic, then sound).
 //!
 //! Python: `$POLYC_PYTHON`, else `python3`. Without `import zenoh` the test skips with a
 //! message, except under `CI=true`, where it fails (`.ci/run` installs the package).
 
 use polyc_tests::*;
 use proto::status::{Certificate, LearnerMetrics};
+use proto::Checkpoint;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 use std::time::Duration;
+use zenoh::handlers::FifoChannelHandler;
+use zenoh::pubsub::Subscriber;
+use zenoh::sample::Sample;
+
+/// A trained checkpoint: version 93 of `polyc up --env pendulum --seed 0`.
+const FIXTURE: &[u8] = include_bytes!("../../certifier/tests/data/pendulum-seed0-v93.bin");
 
 fn dashboard_script() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../examples/dashboard.py")
@@ -146,7 +155,8 @@ async fn python_dashboard_shows_training_and_the_published_certificate() {
     }
     assert!(rows(&stdout, &run, "certificate").is_empty(), "{stdout}");
 
-    // With a certifier: the dashboard prints its certificate and exits 0.
+    // With a certifier: the dashboard prints its first certificate (the quick heuristic
+    // one of a checkpoint; the sound one follows) and exits 0.
     let mut certifier = Proc::spawn(
         "certifier",
         dir.path(),
@@ -188,34 +198,197 @@ async fn python_dashboard_shows_training_and_the_published_certificate() {
     );
     let cert_rows = rows(&stdout, &run, "certificate");
     assert_eq!(cert_rows.len(), 1, "{stdout}");
-    let row = &cert_rows[0];
-    assert_eq!(
-        row.len(),
-        7,
-        "time run event version verdict certified ROA: {row:?}"
-    );
-    let version: u64 = row[3].parse().unwrap();
-
-    // The certificate the certifier published for that version, as this test saw it.
-    let (_, published) = wait_json::<Certificate>(
+    check_certificate_rows(
+        &cert_rows,
         &certs,
-        Duration::from_secs(30),
+        &mut Vec::new(),
         &mut [&mut learner, &mut actor, &mut certifier],
-        "the certificate the dashboard showed",
-        |_, c| c.checkpoint_version == version,
+    )
+    .await;
+}
+
+/// Each certificate row shows the verdict, soundness and volumes of a certificate the
+/// certifier published, as the test saw it on `certs`. A checkpoint has two (a quick
+/// heuristic one, then the sound one): the soundness tells them apart. The dashboard's
+/// `get` at start may repeat one its subscription delivered, or deliver it out of order.
+/// `seen`: certificates already taken from `certs`. Returns the certificate of each row.
+async fn check_certificate_rows(
+    cert_rows: &[Vec<&str>],
+    certs: &Subscriber<FifoChannelHandler<Sample>>,
+    seen: &mut Vec<Certificate>,
+    procs: &mut [&mut Proc],
+) -> Vec<Certificate> {
+    let mut shown = Vec::new();
+    for row in cert_rows {
+        assert_eq!(
+            row.len(),
+            8,
+            "time run event version verdict soundness certified ROA: {row:?}"
+        );
+        let version: u64 = row[3].parse().unwrap();
+        let soundness = row[5];
+        assert!(["sound", "heuristic"].contains(&soundness), "{row:?}");
+        let is_it = |c: &Certificate| c.checkpoint_version == version && c.soundness == soundness;
+        let published = match seen.iter().find(|c| is_it(c)) {
+            Some(c) => c.clone(),
+            None => {
+                wait_json::<Certificate>(
+                    certs,
+                    Duration::from_secs(30),
+                    procs,
+                    "the certificate the dashboard showed",
+                    |_, c| {
+                        seen.push(c.clone());
+                        is_it(c)
+                    },
+                )
+                .await
+                .unwrap()
+                .1
+            }
+        };
+        assert_eq!(row[4], published.verdict, "{row:?} vs {published:?}");
+        assert_eq!(
+            published.method == "branch-and-bound",
+            soundness == "sound",
+            "{row:?} vs {published:?}"
+        );
+        // Printed as percentages with two decimals.
+        for (shown, actual) in [
+            (row[6], published.certified_volume_fraction),
+            (row[7], published.empirical_roa_fraction),
+        ] {
+            assert!(
+                (percent(shown) - actual).abs() <= 0.00005 + 1e-12,
+                "dashboard shows {shown}, the certifier published {actual}: {row:?}"
+            );
+        }
+        shown.push(published);
+    }
+    shown
+}
+
+/// A trained controller's sound certificate: a certifier alone is sent the committed
+/// checkpoint (version 93 of `polyc up --env pendulum --seed 0`, renamed to this run);
+/// with `--until-sound` the dashboard prints the quick heuristic certificate, then exits
+/// after the sound one, which validates.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn python_dashboard_shows_a_sound_certificate() {
+    let Some(python) = python_with_zenoh() else {
+        return;
+    };
+    let dir = TestDir::new("dashboard-py-sound");
+    let run = unique_run("dashpys");
+    let port = free_port();
+    let ep = endpoint(port);
+    let runs = dir.path().join("runs");
+    let mut certifier = Proc::spawn(
+        "certifier",
+        dir.path(),
+        &[
+            "certifier",
+            "--run",
+            &run,
+            "--listen",
+            &ep,
+            "--runs-dir",
+            runs.to_str().unwrap(),
+            "--grid",
+            "101x101",
+            "--mc-trials",
+            "200",
+        ],
+    );
+    wait_listening(port, Duration::from_secs(20), &mut [&mut certifier])
+        .await
+        .unwrap();
+    let session = client_session(port).await.unwrap();
+    let certs = subscribe(&session, &format!("polyc/{run}/certificates/*"))
+        .await
+        .unwrap();
+    wait_tokens(
+        &session,
+        &format!("polyc/{run}/alive/certifier/*"),
+        Duration::from_secs(30),
+        &mut [&mut certifier],
+        "the certifier's liveliness token",
+        |t| !t.is_empty(),
     )
     .await
     .unwrap();
-    assert_eq!(row[4], published.verdict, "{row:?} vs {published:?}");
-    // Printed as percentages with two decimals.
-    for (shown, actual) in [
-        (row[5], published.certified_volume_fraction),
-        (row[6], published.empirical_roa_fraction),
-    ] {
-        assert!(
-            (percent(shown) - actual).abs() <= 0.00005 + 1e-12,
-            "dashboard shows {shown}, the certifier published {actual}: {row:?}"
-        );
+
+    let py = python.clone();
+    let args: Vec<String> = [
+        "--connect",
+        &ep,
+        "--run",
+        &run,
+        "--until-sound",
+        "--timeout",
+        "120",
+    ]
+    .map(String::from)
+    .to_vec();
+    let shown = tokio::spawn(async move {
+        let args: Vec<&str> = args.iter().map(String::as_str).collect();
+        dashboard(&py, &args, Duration::from_secs(180)).await
+    });
+    tokio::time::sleep(Duration::from_secs(2)).await;
+
+    // The checkpoint, until the certifier has taken it in (it certifies a version once,
+    // so a repeat is skipped).
+    let mut ckpt: Checkpoint = proto::decode(FIXTURE).expect("the fixture decodes");
+    ckpt.run = run.clone();
+    let bytes = proto::encode(&ckpt);
+    let key = proto::keys::checkpoints(&run);
+    let mut seen = Vec::new();
+    for attempt in 0.. {
+        session.put(&key, bytes.clone()).await.unwrap();
+        let first = wait_json::<Certificate>(
+            &certs,
+            Duration::from_secs(3),
+            &mut [&mut certifier],
+            "a certificate of the checkpoint",
+            |_, _| true,
+        )
+        .await;
+        match first {
+            Ok((_, c)) => {
+                seen.push(c);
+                break;
+            }
+            Err(e) if attempt >= 20 => panic!("{e:#}\n{}", certifier.report()),
+            Err(_) => {}
+        }
+    }
+
+    let out = shown.await.unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        out.status.success(),
+        "dashboard failed ({}):\n{stdout}\n{stderr}\n{}",
+        out.status,
+        certifier.report()
+    );
+    let cert_rows = rows(&stdout, &run, "certificate");
+    let shown = check_certificate_rows(&cert_rows, &certs, &mut seen, &mut [&mut certifier]).await;
+    let last = shown
+        .last()
+        .unwrap_or_else(|| panic!("no certificate row:\n{stdout}"));
+    assert_eq!(
+        (
+            last.checkpoint_version,
+            last.verdict.as_str(),
+            last.soundness.as_str()
+        ),
+        (93, "validated", "sound"),
+        "{stdout}"
+    );
+    assert!(last.sound.is_some() && last.certified_volume_fraction > 0.0);
+    // The heuristic certificate, if the dashboard saw it, came first and says so.
+    for c in &shown[..shown.len() - 1] {
+        assert_eq!(c.soundness, "heuristic", "{stdout}");
     }
 }
 
