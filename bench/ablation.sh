@@ -43,7 +43,7 @@ for entry in "${configs[@]}"; do
     [ -f "$summary" ] || continue
     # The same final checkpoint at a stricter ε: how much rests on the ε allowance.
     ckpt="$(python3 -c 'import json,sys; print(json.load(open(sys.argv[1]))["checkpoint"])' "$summary")"
-    "$polyc" certify --checkpoint "$ckpt" --epsilon-fraction 0.0002 > "$RUNS_DIR/$run/cert-eps0.0002.json" 2>/dev/null || true
+    "$polyc" certify --checkpoint "$ckpt" --cert-mode almost --epsilon-fraction 0.0002 > "$RUNS_DIR/$run/cert-eps0.0002.json" 2>/dev/null || true
     rows+=("$name|$summary")
   done
 done
@@ -60,8 +60,8 @@ def med(xs):
     xs = [x for x in xs if x is not None]
     return statistics.median(xs) if xs else float("nan")
 print(f"Seeds {' '.join(seeds)}; medians over seeds. certified/empirical = certified volume fraction / empirical ROA fraction (0 when not validated).\n")
-print("| configuration | validated | certified / empirical (almost) | almost, ε 0.02 % | strict (validated) | Monte-Carlo success | eval return | solved | env steps | wall s |")
-print("|---|---|---|---|---|---|---|---|---|---|")
+print("| configuration | validated (sound) | **sound** certified / empirical | heuristic almost | heuristic almost, ε 0.02 % | heuristic strict (validated) | Monte-Carlo success | eval return | solved | env steps | wall s |")
+print("|---|---|---|---|---|---|---|---|---|---|---|")
 import os
 def tight(path):
     try:
@@ -72,9 +72,10 @@ def tight(path):
 for name, ss in by.items():
     ratio = [ (s["certified_volume_fraction"] or 0) / s["empirical_roa_fraction"] if s.get("empirical_roa_fraction") else 0 for s in ss]
     val = sum(1 for s in ss if s.get("verdict") == "validated")
-    strict = [ (s.get("strict_certified_volume_fraction") or 0) / s["empirical_roa_fraction"] if s.get("empirical_roa_fraction") else 0 for s in ss]
-    sval = sum(1 for s in ss if s.get("strict_verdict") == "validated")
+    almost = [ (s.get("heuristic_almost_certified_volume_fraction") or 0) / s["empirical_roa_fraction"] if s.get("empirical_roa_fraction") else 0 for s in ss]
+    strict = [ (s.get("heuristic_strict_certified_volume_fraction") or 0) / s["empirical_roa_fraction"] if s.get("empirical_roa_fraction") else 0 for s in ss]
+    sval = sum(1 for s in ss if s.get("heuristic_strict_verdict") == "validated")
     mc = [s.get("mc_success_fraction") for s in ss if s.get("verdict") == "validated"]
     tt = [tight(s["_path"]) for s in ss]
-    print(f"| {name} | {val}/{len(ss)} | {med(ratio):.4f} | {med(tt):.4f} | {med(strict):.4f} ({sval}/{len(ss)}) | {med(mc) if mc else float('nan'):.3f} | {med([s['eval_mean_return'] for s in ss]):.1f} | {sum(s['solved'] for s in ss)}/{len(ss)} | {med([s['env_steps'] for s in ss]):.0f} | {med([s['wall_s'] for s in ss]):.1f} |")
+    print(f"| {name} | {val}/{len(ss)} | {med(ratio):.4f} | {med(almost):.4f} | {med(tt):.4f} | {med(strict):.4f} ({sval}/{len(ss)}) | {med(mc) if mc else float('nan'):.3f} | {med([s['eval_mean_return'] for s in ss]):.1f} | {sum(s['solved'] for s in ss)}/{len(ss)} | {med([s['env_steps'] for s in ss]):.0f} | {med([s['wall_s'] for s in ss]):.1f} |")
 PY
