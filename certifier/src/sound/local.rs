@@ -204,24 +204,12 @@ pub fn contraction_ellipsoid(
         let box_lo: Vec<f64> = (0..d).map(|k| (centre[k] - half[k]).next_down()).collect();
         let box_hi: Vec<f64> = (0..d).map(|k| (centre[k] + half[k]).next_up()).collect();
         // Sub-boxes of the bounding box.
-        let count = SUB.pow(d as u32);
-        let mut xs = Vec::with_capacity(count * d);
-        for s in 0..count {
-            let mut rem = s;
-            let (mut lo, mut hi) = (vec![0.0; d], vec![0.0; d]);
-            for k in 0..d {
-                let i = rem % SUB;
-                rem /= SUB;
-                let w = (box_hi[k] - box_lo[k]) / SUB as f64;
-                lo[k] = box_lo[k] + w * i as f64;
-                hi[k] = if i + 1 == SUB {
-                    box_hi[k]
-                } else {
-                    box_lo[k] + w * (i + 1) as f64
-                };
-            }
-            xs.extend(Tv::box_coordinates(&lo, &hi));
-        }
+        let subs = sub_boxes(&box_lo, &box_hi, SUB);
+        let count = subs.len();
+        let xs: Vec<Tv> = subs
+            .iter()
+            .flat_map(|(lo, hi)| Tv::box_coordinates(lo, hi))
+            .collect();
         let (_, fx) = cl.step(&xs, count, d, ActionError::Widen);
         let mut q: f64 = 0.0;
         for s in 0..count {
@@ -282,24 +270,12 @@ pub fn v_over_box(
     sub: usize,
 ) -> Iv {
     let d = lo.len();
-    let count = sub.pow(d as u32);
+    let subs = sub_boxes(lo, hi, sub);
+    let count = subs.len();
     let mut xs = Vec::with_capacity(count * d);
     let mut cs = Vec::with_capacity(count * d);
     let mut boxes = Vec::with_capacity(count);
-    for s in 0..count {
-        let mut rem = s;
-        let (mut a, mut b) = (vec![0.0; d], vec![0.0; d]);
-        for k in 0..d {
-            let i = rem % sub;
-            rem /= sub;
-            let w = (hi[k] - lo[k]) / sub as f64;
-            a[k] = lo[k] + w * i as f64;
-            b[k] = if i + 1 == sub {
-                hi[k]
-            } else {
-                lo[k] + w * (i + 1) as f64
-            };
-        }
+    for (a, b) in subs {
         xs.extend(Tv::box_coordinates(&a, &b));
         let c: Vec<f64> = a.iter().zip(&b).map(|(p, q)| 0.5 * (p + q)).collect();
         cs.extend(c.iter().map(|&v| Tv::constant(Iv::point(v), 0)));
@@ -318,4 +294,28 @@ pub fn v_over_box(
         out = Iv::new(out.lo.min(v.lo), out.hi.max(v.hi));
     }
     out
+}
+
+/// The `sub`^d boxes that split `lo..hi` evenly along every axis (the last one per axis
+/// ends exactly at `hi`, so they cover the box).
+fn sub_boxes(lo: &[f64], hi: &[f64], sub: usize) -> Vec<(Vec<f64>, Vec<f64>)> {
+    let d = lo.len();
+    (0..sub.pow(d as u32))
+        .map(|s| {
+            let mut rem = s;
+            let (mut a, mut b) = (vec![0.0; d], vec![0.0; d]);
+            for k in 0..d {
+                let i = rem % sub;
+                rem /= sub;
+                let w = (hi[k] - lo[k]) / sub as f64;
+                a[k] = lo[k] + w * i as f64;
+                b[k] = if i + 1 == sub {
+                    hi[k]
+                } else {
+                    lo[k] + w * (i + 1) as f64
+                };
+            }
+            (a, b)
+        })
+        .collect()
 }
