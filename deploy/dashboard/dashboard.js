@@ -43,22 +43,47 @@ function onEval(m) {
   scheduleDraw();
 }
 
+// What a certificate's verdict is worth (docs/certificate.md): `sound` is a proof over
+// the whole continuum, `heuristic` a check at cell centres or samples. Certificates of
+// schema 2 carry no soundness; they were all heuristic.
+const soundnessOf = (c) => c.soundness || "heuristic";
+const SOUNDNESS_TEXT = {
+  sound: { validated: "(sound proof)", not_validated: "(no sound proof)" },
+  heuristic: { validated: "(heuristic)", not_validated: "(heuristic)" },
+};
+
 function onCertificate(c) {
-  // The GET at start may answer after a newer certificate arrived as an event.
-  if (shownCert && shownCert.run === c.run && c.checkpoint_version < shownCert.checkpoint_version) return;
+  // The GET at start may answer after a newer certificate arrived as an event; and a
+  // checkpoint's quick heuristic certificate never replaces its sound one.
+  if (shownCert && shownCert.run === c.run) {
+    if (c.checkpoint_version < shownCert.checkpoint_version) return;
+    if (c.checkpoint_version === shownCert.checkpoint_version &&
+        soundnessOf(shownCert) === "sound" && soundnessOf(c) !== "sound") return;
+  }
   shownCert = c;
+  const soundness = soundnessOf(c);
+  const sound = soundness === "sound";
   $("certificate").dataset.verdict = c.verdict;
+  $("certificate").dataset.soundness = soundness;
   $("certificate").dataset.run = c.run;
   $("certificate").dataset.version = c.checkpoint_version;
   $("cert-version").textContent = `(${c.run}, checkpoint ${c.checkpoint_version})`;
-  $("verdict").textContent = c.verdict === "validated" ? "validated" : "not validated";
+  $("verdict-word").textContent = c.verdict === "validated" ? "validated" : "not validated";
+  $("soundness").textContent =
+    (SOUNDNESS_TEXT[soundness] || {})[c.verdict] || `(${soundness})`;
+  $("claim").textContent = c.claim || "";
+  $("claim").title = c.claim ? "the certificate's claim (click to show it whole)" : "";
   $("c1").textContent = c.c1 === null ? "–" : c.c1.toPrecision(4);
   $("c2").textContent = c.c2 === null ? "–" : c.c2.toPrecision(4);
+  // Sound: the volume of the proven boxes. Heuristic: a count of cell centres (samples).
+  $("certified-label").textContent = sound ? "certified volume (proven)" : "certified cells (count)";
   $("certified").textContent = pct(c.certified_volume_fraction);
   $("empirical").textContent = pct(c.empirical_roa_fraction);
   $("ratio").textContent = c.empirical_roa_fraction > 0
     ? (c.certified_volume_fraction / c.empirical_roa_fraction).toFixed(3) : "–";
-  $("mc").textContent = `${pct(c.mc_success_fraction)} of ${c.mc_trials}`;
+  $("mc").textContent = `${pct(c.mc_success_fraction)} of ${c.mc_trials}` +
+    (c.mc_success_lower_bound == null ? ""
+      : ` (≥ ${pct(c.mc_success_lower_bound)} at ${Math.round(100 * c.mc_confidence)}%)`);
   $("created").textContent = c.created;
   $("reasons").replaceChildren(...c.reasons.map((r) => {
     const li = document.createElement("li");
@@ -196,6 +221,7 @@ function draw() {
 // ---- start ----------------------------------------------------------------------------
 
 $("run").textContent = RUN === "*" ? "(every run)" : RUN;
+$("claim").addEventListener("click", () => $("claim").classList.toggle("whole"));
 draw();
 subscribe(`${PREFIX}/metrics/learner/**`);
 subscribe(`${PREFIX}/metrics/eval/**`);

@@ -1,12 +1,16 @@
 //! `deploy/dashboard/` in headless Chromium against `polyc router` (REST plugin) with a
 //! real learner, actor and certifier connected to it. The page is opened before any
 //! certificate exists, so what it shows arrived by Server-Sent Events: the learning
-//! curve grows, the certificate panel shows the verdict and volumes the certifier
+//! curve grows, the certificate panel shows the verdict with its soundness ("validated
+//! (heuristic)", "validated (sound proof)"), the claim and the volumes the certifier
 //! published, and the landscape PNG (base64 in the event) is displayed.
 //!
+//! A second test sends a certifier alone the committed trained checkpoint and checks that
+//! the page shows its sound certificate as "validated (sound proof)".
+//!
 //! A screenshot is kept in the test directory; with `$POLYC_DASHBOARD_SCREENSHOT` set,
-//! the test also waits for a validated certificate and writes a second screenshot there
-//! (that is how `docs/dashboard.png` is made).
+//! the test also waits for a validated certificate (a sound one, if one comes within 5
+//! minutes) and writes a second screenshot there (that is how `docs/dashboard.png` is made).
 //!
 //! Chromium: `$POLYC_CHROMIUM`, else `chromium`. Missing, the test skips with a message,
 //! except under `CI=true`, where it fails (`.ci/run` installs Debian's package).
@@ -15,9 +19,13 @@ use polyc_tests::cdp::{chromium_available, Browser};
 use polyc_tests::compose::in_ci;
 use polyc_tests::*;
 use proto::status::Certificate;
+use proto::Checkpoint;
 use serde_json::Value;
 use std::path::Path;
 use std::time::{Duration, Instant};
+
+/// A trained checkpoint: version 93 of `polyc up --env pendulum --seed 0`.
+const FIXTURE: &[u8] = include_bytes!("../../certifier/tests/data/pendulum-seed0-v93.bin");
 
 /// What the page shows, read from its DOM (null while it loads).
 const STATE_JS: &str = r#"(() => {
@@ -31,6 +39,10 @@ const STATE_JS: &str = r#"(() => {
     points: Number(document.getElementById("curve").dataset.points || 0),
     policy_version: t("policy-version"),
     verdict: cert.verdict,
+    soundness: cert.soundness || null,
+    soundness_text: t("soundness"),
+    claim: t("claim"),
+    certified_label: t("certified-label"),
     run: cert.run || null,
     version: cert.version === undefined ? null : Number(cert.version),
     verdict_text: t("verdict"),
@@ -47,6 +59,50 @@ fn percent(s: &str) -> f64 {
         .and_then(|p| p.parse::<f64>().ok())
         .unwrap_or_else(|| panic!("{s:?} is not a percentage"))
         / 100.0
+}
+
+/// The certificate panel shows `published`: verdict and soundness, claim, the certified
+/// fraction under the label its soundness calls for, empirical ROA, Monte-Carlo success.
+fn check_panel(state: &Value, published: &Certificate) {
+    assert_eq!(
+        state["soundness"],
+        published.soundness.as_str(),
+        "{state:#}"
+    );
+    assert_eq!(state["verdict"], published.verdict.as_str(), "{state:#}");
+    let verdict_text = match (published.is_validated(), published.soundness.as_str()) {
+        (true, "sound") => "validated (sound proof)",
+        (false, "sound") => "not validated (no sound proof)",
+        (true, _) => "validated (heuristic)",
+        (false, _) => "not validated (heuristic)",
+    };
+    assert_eq!(state["verdict_text"], verdict_text, "{state:#}");
+    assert_eq!(state["claim"], published.claim.as_str(), "{state:#}");
+    let certified_label = if published.soundness == "sound" {
+        "certified volume (proven)"
+    } else {
+        "certified cells (count)"
+    };
+    assert_eq!(state["certified_label"], certified_label, "{state:#}");
+    for (field, actual) in [
+        ("certified", published.certified_volume_fraction),
+        ("empirical", published.empirical_roa_fraction),
+    ] {
+        let shown = state[field].as_str().unwrap();
+        assert!(
+            (percent(shown) - actual).abs() <= 0.00005 + 1e-12,
+            "page shows {field} {shown}, the certifier published {actual}: {state:#}"
+        );
+    }
+    let mut mc = format!(
+        "{:.2}% of {}",
+        100.0 * published.mc_success_fraction,
+        published.mc_trials
+    );
+    if let (Some(low), Some(conf)) = (published.mc_success_lower_bound, published.mc_confidence) {
+        mc += &format!(" (≥ {:.2}% at {}%)", 100.0 * low, (100.0 * conf).round());
+    }
+    assert_eq!(state["mc"].as_str().unwrap(), mc, "{state:#}");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -177,55 +233,197 @@ async fn browser_dashboard_shows_the_learning_curve_and_the_certificate() {
 
     // The certificate the page shows is the one the certifier published.
     let version = state["version"].as_u64().unwrap();
+    // A checkpoint gets two (a quick heuristic one, then the sound one): the soundness
+    // tells them apart.
+    let soundness = state["soundness"].as_str().unwrap_or_default().to_string();
+    assert!(
+        ["sound", "heuristic"].contains(&soundness.as_str()),
+        "{state:#}"
+    );
     let (_, published) = wait_json::<Certificate>(
         &certs,
         Duration::from_secs(30),
         &mut [&mut router, &mut learner, &mut actor, &mut certifier],
         "the certificate the page shows",
-        |_, c| c.checkpoint_version == version,
+        |_, c| c.checkpoint_version == version && c.soundness == soundness,
     )
     .await
     .unwrap();
-    assert_eq!(state["verdict"], published.verdict.as_str(), "{state:#}");
-    let verdict_text = if published.is_validated() {
-        "validated"
-    } else {
-        "not validated"
-    };
-    assert_eq!(state["verdict_text"], verdict_text, "{state:#}");
-    for (field, actual) in [
-        ("certified", published.certified_volume_fraction),
-        ("empirical", published.empirical_roa_fraction),
-    ] {
-        let shown = state[field].as_str().unwrap();
-        assert!(
-            (percent(shown) - actual).abs() <= 0.00005 + 1e-12,
-            "page shows {field} {shown}, the certifier published {actual}: {state:#}"
-        );
-    }
-    assert_eq!(
-        state["mc"].as_str().unwrap(),
-        format!(
-            "{:.2}% of {}",
-            100.0 * published.mc_success_fraction,
-            published.mc_trials
-        ),
-        "{state:#}"
-    );
+    check_panel(&state, &published);
 
-    // For docs/dashboard.png: a later moment of the same run, once a certificate is
-    // validated (or after 5 more minutes, whatever the page shows then).
+    // For docs/dashboard.png: a later moment of the same run, once a sound certificate
+    // is validated (or after 5 more minutes, the last validated one the page showed, else
+    // whatever it shows then).
     if let Some(out) = std::env::var_os("POLYC_DASHBOARD_SCREENSHOT") {
         let until = Instant::now() + Duration::from_secs(300);
-        while Instant::now() < until {
+        let (mut sound, mut heuristic): (Option<Vec<u8>>, Option<Vec<u8>>) = (None, None);
+        while sound.is_none() && Instant::now() < until {
             let s = browser.eval(STATE_JS).unwrap();
             if s["verdict"] == "validated" && s["points"].as_u64().unwrap_or(0) >= 15 {
-                break;
+                // Give its picture a moment; the next checkpoint's quick heuristic
+                // certificate may replace it meanwhile.
+                tokio::time::sleep(Duration::from_secs(1)).await;
+                let png = browser.screenshot().unwrap();
+                let now = browser.eval(STATE_JS).unwrap();
+                if now["version"] == s["version"] && now["soundness"] == s["soundness"] {
+                    if s["soundness"] == "sound" {
+                        sound = Some(png);
+                    } else {
+                        heuristic = Some(png);
+                    }
+                }
             }
             tokio::time::sleep(Duration::from_millis(500)).await;
         }
-        tokio::time::sleep(Duration::from_secs(1)).await;
-        std::fs::write(&out, browser.screenshot().unwrap()).unwrap();
+        let png = match sound.or(heuristic) {
+            Some(png) => png,
+            None => browser.screenshot().unwrap(),
+        };
+        std::fs::write(&out, png).unwrap();
         eprintln!("screenshot written to {}", Path::new(&out).display());
     }
+}
+
+/// A trained controller's sound certificate on the page: `polyc router` with a certifier
+/// alone, sent the committed checkpoint (version 93 of `polyc up --env pendulum --seed 0`,
+/// renamed to this run). The page shows the quick heuristic certificate, then the sound
+/// one, "validated (sound proof)", which the next heuristic one of the same checkpoint
+/// could not replace.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn browser_dashboard_shows_a_sound_certificate() {
+    if let Err(e) = chromium_available() {
+        let help = "install Debian's `chromium` package or set POLYC_CHROMIUM";
+        assert!(
+            !in_ci(),
+            "CI=true and headless Chromium cannot run: {e:#}; {help}"
+        );
+        eprintln!("SKIPPED dashboard_browser: {e:#}; {help}");
+        return;
+    }
+    let dir = TestDir::new("dashboard-browser-sound");
+    let run = unique_run("dashwebs");
+    let (zport, hport) = (free_port(), free_port());
+    let ep = endpoint(zport);
+    let rest = format!("127.0.0.1:{hport}");
+    let runs = dir.path().join("runs");
+
+    let mut router = Proc::spawn(
+        "router",
+        dir.path(),
+        &["router", "--listen", &ep, "--rest-http-port", &rest],
+    );
+    wait_listening(zport, Duration::from_secs(20), &mut [&mut router])
+        .await
+        .unwrap();
+    wait_listening(hport, Duration::from_secs(20), &mut [&mut router])
+        .await
+        .unwrap();
+    let session = client_session(zport).await.unwrap();
+    let certs = subscribe(&session, &format!("polyc/{run}/certificates/*"))
+        .await
+        .unwrap();
+    let mut certifier = Proc::spawn(
+        "certifier",
+        dir.path(),
+        &[
+            &[
+                "certifier",
+                "--run",
+                &run,
+                "--runs-dir",
+                runs.to_str().unwrap(),
+            ][..],
+            &["--grid", "101x101", "--mc-trials", "200"],
+            &["--mode", "client", "--connect", &ep],
+        ]
+        .concat(),
+    );
+    wait_tokens(
+        &session,
+        &format!("polyc/{run}/alive/certifier/*"),
+        Duration::from_secs(30),
+        &mut [&mut router, &mut certifier],
+        "the certifier's liveliness token",
+        |t| !t.is_empty(),
+    )
+    .await
+    .unwrap();
+
+    let page = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../deploy/dashboard/index.html")
+        .canonicalize()
+        .expect("deploy/dashboard/index.html exists");
+    let url = format!("file://{}?router=http://{rest}&run={run}", page.display());
+    let mut browser = Browser::launch(&dir.path().join("chromium"), 1280, 1000).unwrap();
+    browser.navigate(&url).unwrap();
+
+    // The checkpoint, until the certifier has taken it in (it certifies a version once).
+    let mut ckpt: Checkpoint = proto::decode(FIXTURE).expect("the fixture decodes");
+    ckpt.run = run.clone();
+    let bytes = proto::encode(&ckpt);
+    let key = proto::keys::checkpoints(&run);
+    let mut published: Vec<Certificate> = Vec::new();
+    for attempt in 0.. {
+        session.put(&key, bytes.clone()).await.unwrap();
+        match wait_json::<Certificate>(
+            &certs,
+            Duration::from_secs(3),
+            &mut [&mut router, &mut certifier],
+            "a certificate of the checkpoint",
+            |_, _| true,
+        )
+        .await
+        {
+            Ok((_, c)) => {
+                published.push(c);
+                break;
+            }
+            Err(e) if attempt >= 20 => panic!("{e:#}\n{}", certifier.report()),
+            Err(_) => {}
+        }
+    }
+    let (_, sound) = wait_json::<Certificate>(
+        &certs,
+        Duration::from_secs(120),
+        &mut [&mut router, &mut certifier],
+        "the sound certificate",
+        |_, c| c.soundness == "sound",
+    )
+    .await
+    .unwrap();
+    assert_eq!(published[0].soundness, "heuristic", "{:?}", published[0]);
+    assert_eq!(
+        (sound.checkpoint_version, sound.verdict.as_str()),
+        (93, "validated"),
+        "{sound:?}"
+    );
+
+    // Until the page shows it, with its picture.
+    let deadline = Instant::now() + Duration::from_secs(30);
+    let state = loop {
+        let s = browser.eval(STATE_JS).unwrap();
+        if s["soundness"] == "sound" && s["picture_width"].as_u64().unwrap_or(0) > 0 {
+            break s;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "the page shows no sound certificate 30 s after it was published: {s:#}\n{}",
+            reports(&[&router, &certifier])
+        );
+        tokio::time::sleep(Duration::from_millis(250)).await;
+    };
+    assert_eq!(
+        state["verdict_text"], "validated (sound proof)",
+        "{state:#}"
+    );
+    check_panel(&state, &sound);
+    assert!(
+        state["mc"].as_str().unwrap().contains(" at 95%)"),
+        "the Monte-Carlo lower bound: {state:#}"
+    );
+    std::fs::write(
+        dir.path().join("dashboard.png"),
+        browser.screenshot().unwrap(),
+    )
+    .unwrap();
 }
