@@ -217,6 +217,21 @@ fn level_search(
             .collect()
     };
     let mut exempt: Vec<bool> = leaves.iter().map(is_exempt).collect();
+    // The search's result, from wherever it ends.
+    macro_rules! finish {
+        ($join:expr) => {
+            LevelSearch {
+                leaves,
+                bounds,
+                exempt,
+                join: $join,
+                c2,
+                evaluated,
+                splits,
+                limited_by,
+            }
+        };
+    }
     loop {
         let levels: Vec<f64> = bounds.iter().map(vlo).collect();
         let join = paving::join_levels(geo, &leaves, &levels, &start_leaves(&leaves));
@@ -277,16 +292,7 @@ fn level_search(
             );
             c2 = join[worst].next_down();
             if !(c2 > ellipsoid.v.hi) {
-                return LevelSearch {
-                    leaves,
-                    bounds,
-                    exempt,
-                    join,
-                    c2,
-                    evaluated,
-                    splits,
-                    limited_by,
-                };
+                return finish!(join);
             }
             continue;
         }
@@ -320,16 +326,7 @@ fn level_search(
                     "nothing: every box of D is proven, and c2 = {c2:.6} is V's largest bound over them"
                 );
             }
-            return LevelSearch {
-                leaves,
-                bounds,
-                exempt,
-                join,
-                c2,
-                evaluated,
-                splits,
-                limited_by,
-            };
+            return finish!(join);
         }
         let splittable_jumps: Vec<usize> = if out_of_budget {
             Vec::new()
@@ -380,16 +377,7 @@ fn level_search(
         );
         c2 = join[worst].next_down();
         if !(c2 > ellipsoid.v.hi) {
-            return LevelSearch {
-                leaves,
-                bounds,
-                exempt,
-                join,
-                c2,
-                evaluated,
-                splits,
-                limited_by,
-            };
+            return finish!(join);
         }
     }
 }
