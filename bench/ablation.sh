@@ -16,6 +16,7 @@ RUNS_DIR="${RUNS_DIR:-/tmp/ablation-runs}"
 polyc="${POLYC:-$root/target/release/polyc}"
 [ -n "${POLYC:-}" ] || (cd "$root" && cargo build --release -p polyc >&2)
 tmp="$(mktemp -d)"
+mkdir -p "$RUNS_DIR"
 echo '{"critic_mean_transitions": false}' > "$tmp/no-mean.json"
 
 configs=(
@@ -32,15 +33,23 @@ configs=(
   "plain PPO (β 0), default critic|--beta 0"
 )
 rows=()
+failed=()
 for entry in "${configs[@]}"; do
   name="${entry%%|*}"; flags="${entry#*|}"
   for s in $SEEDS; do
     run="abl-$(echo "$name" | tr -c 'a-zA-Z0-9' '-' | cut -c1-40)-s$s"
     rm -rf "$RUNS_DIR/$run"
     # shellcheck disable=SC2086
-    "$polyc" up --env pendulum --seed "$s" --no-progress --runs-dir "$RUNS_DIR" --run "$run" $flags >/dev/null 2>&1 || true
+    if ! "$polyc" up --env pendulum --seed "$s" --no-progress --runs-dir "$RUNS_DIR" --run "$run" $flags \
+        > "$RUNS_DIR/$run.stdout" 2> "$RUNS_DIR/$run.stderr"; then
+      failed+=("$name, seed $s: polyc up failed (see $RUNS_DIR/$run.stderr)")
+      continue
+    fi
     summary="$RUNS_DIR/$run/summary.json"
-    [ -f "$summary" ] || continue
+    if [ ! -f "$summary" ]; then
+      failed+=("$name, seed $s: no $summary")
+      continue
+    fi
     # The same final checkpoint at a stricter ε: how much rests on the ε allowance.
     ckpt="$(python3 -c 'import json,sys; print(json.load(open(sys.argv[1]))["checkpoint"])' "$summary")"
     "$polyc" certify --checkpoint "$ckpt" --cert-mode almost --epsilon-fraction 0.0002 > "$RUNS_DIR/$run/cert-eps0.0002.json" 2>/dev/null || true
@@ -79,3 +88,13 @@ for name, ss in by.items():
     tt = [tight(s["_path"]) for s in ss]
     print(f"| {name} | {val}/{len(ss)} | {med(ratio):.4f} | {med(almost):.4f} | {med(tt):.4f} | {med(strict):.4f} ({sval}/{len(ss)}) | {med(mc) if mc else float('nan'):.3f} | {med([s['eval_mean_return'] for s in ss]):.1f} | {sum(s['solved'] for s in ss)}/{len(ss)} | {med([s['env_steps'] for s in ss]):.0f} | {med([s['wall_s'] for s in ss]):.1f} |")
 PY
+if [ "${#failed[@]}" -gt 0 ]; then
+  echo "" >&2
+  echo "${#failed[@]} run(s) failed and are not in the table:" >&2
+  printf '  %s\n' "${failed[@]}" >&2
+  exit 1
+fi
+if [ "${#rows[@]}" -eq 0 ]; then
+  echo "no run produced a summary" >&2
+  exit 1
+fi

@@ -4,6 +4,7 @@
 #   deploy/build-images.sh                                # the polyc:latest image
 #   docker-compose -f deploy/docker-compose.yml up -d --scale actor=2
 #   curl http://127.0.0.1:8000/polyc/pendulum/certificates/**
+#   curl http://127.0.0.1:8000/polyc/pendulum/status     # training … done (+ summary)
 #   docker-compose -f deploy/docker-compose.yml down      # keeps the runs volume
 #
 # Settings come from environment variables (or a .env file next to this one):
@@ -12,6 +13,7 @@
 #   POLYC_SEED                    learner seed (0); actors derive theirs from their id
 #   POLYC_BATCH_SIZE              transitions per update (4096)
 #   POLYC_CHECKPOINT_EVERY        updates between checkpoints (5)
+#   POLYC_MAX_ENV_STEPS           the learner's step budget (300000; 0 = none)
 #   POLYC_N_ENVS, POLYC_N_STEPS   per actor: environments (2), steps per segment (1024)
 #   POLYC_CERT_GRID               certifier grid (301x301)
 #   POLYC_MC_TRIALS               certifier Monte-Carlo trials (1000)
@@ -40,8 +42,11 @@ services:
 
   learner:
     <<: *polyc
-    # --resume continues the newest checkpoint on the volume, or starts the run if
-    # there is none yet; no --max-env-steps: a cluster learner trains until stopped.
+    # --resume continues the newest checkpoint on the volume (in the phase it was in),
+    # or starts the run if there is none yet. The run ends by itself: solved (or the
+    # step budget), critic polished, final checkpoint certified, summary.json on the
+    # volume and `status: done`, which --linger keeps serving until the cluster stops.
+    # To train for ever instead, add deploy/docker-compose.forever.yml.
     command:
       - learner
       - --run=${POLYC_RUN:-pendulum}
@@ -49,8 +54,10 @@ services:
       - --seed=${POLYC_SEED:-0}
       - --batch-size=${POLYC_BATCH_SIZE:-4096}
       - --checkpoint-every=${POLYC_CHECKPOINT_EVERY:-5}
+      - --max-env-steps=${POLYC_MAX_ENV_STEPS:-300000}
       - --runs-dir=/runs
       - --resume
+      - --linger
       - --zenoh-config=/etc/polyc/zenoh.json5
     volumes:
       - runs:/runs

@@ -5,8 +5,10 @@
     venv/bin/python examples/dashboard.py                              # `polyc up` on this machine
     venv/bin/python examples/dashboard.py --connect tcp/ROUTER:7447 --run demo
 
-One row per learner update (policy version, env steps, mean return, actors seen) and one
-per certificate (checkpoint version, verdict, soundness, certified volume, empirical
+One row per learner update (policy version, env steps, mean return, actors seen), one per
+evaluation, one per phase of the run (training, polishing, certifying, done: from
+`polyc/<run>/status`; the `done` row carries the summary's held-out return and final
+verdict) and one per certificate (checkpoint version, verdict, soundness, certified volume, empirical
 region of attraction). The soundness says what the verdict is worth: `sound` is a proof
 over the whole continuum (the certified volume is that of proven boxes), `heuristic` a
 check at cell centres or samples (the "volume" is a count of centres). The certifier
@@ -46,6 +48,8 @@ def main():
                    help="exit 0 once a certificate has been shown")
     p.add_argument("--until-sound", action="store_true",
                    help="exit 0 once a sound certificate (validated or not) has been shown")
+    p.add_argument("--until-done", action="store_true",
+                   help="exit 0 once the run's status says done (its summary shown)")
     p.add_argument("--timeout", type=float, metavar="S",
                    help="give up after S seconds (exit 1 with a message)")
     p.add_argument("--every", type=float, default=1.0, metavar="S",
@@ -56,31 +60,47 @@ def main():
     conf.insert_json5("mode", '"client"')
     conf.insert_json5("connect/endpoints", json.dumps([args.connect]))
     conf.insert_json5("scouting/multicast/enabled", "false")
-    try:
-        session = zenoh.open(conf)
-    except zenoh.ZError as e:
-        sys.exit(f"dashboard: cannot connect to {args.connect}: {e}")
+    deadline = None if args.timeout is None else time.monotonic() + args.timeout
+    # Started before `polyc up` (or the router): wait for the endpoint, saying so.
+    said = False
+    while True:
+        try:
+            session = zenoh.open(conf)
+            break
+        except zenoh.ZError as e:
+            if deadline is not None and time.monotonic() >= deadline:
+                sys.exit(f"dashboard: cannot connect to {args.connect} within {args.timeout:g} s: {e}")
+            if not said:
+                print(f"dashboard: waiting for {args.connect} (is polyc up or a router running?)",
+                      file=sys.stderr, flush=True)
+                said = True
+            time.sleep(1.0)
 
     # Subscriber callbacks run on Zenoh's threads: hand samples to the main thread.
     samples = queue.Queue()
     prefix = f"polyc/{args.run}"
     subs = [session.declare_subscriber(f"{prefix}/{topic}/**", samples.put)
             for topic in ("metrics", "certificates")]
-    # A certificate published before we subscribed: the certifier answers `get` with its latest.
-    for reply in session.get(f"{prefix}/certificates/**"):
-        if reply.ok is not None:
-            samples.put(reply.ok)
+    subs.append(session.declare_subscriber(f"{prefix}/status", samples.put))
+    # Published before we subscribed: the certifier answers `get` with its latest
+    # certificate, the learner with the run's status.
+    for what in ("certificates/**", "status"):
+        for reply in session.get(f"{prefix}/{what}"):
+            if reply.ok is not None:
+                samples.put(reply.ok)
 
     actors = {}        # run -> set of worker ids
     last_row = {}      # run, or (run, "eval") -> time of its last learner / eval row
-    deadline = None if args.timeout is None else time.monotonic() + args.timeout
-    print(f"dashboard: watching {prefix}/{{metrics,certificates}}/** via {args.connect}", flush=True)
+    held_eval = {}     # run -> the newest eval row not printed (rate limit), shown at a phase change
+    phases = {}        # run -> the last phase shown
+    print(f"dashboard: watching {prefix}/{{metrics,certificates,status}} via {args.connect}", flush=True)
     print(HEADER, flush=True)
     try:
         while True:
             wait = None if deadline is None else deadline - time.monotonic()
             if wait is not None and wait <= 0:
-                what = ("a sound certificate" if args.until_sound else
+                what = ("the run's end" if args.until_done else
+                        "a sound certificate" if args.until_sound else
                         "a certificate" if args.until_certificate else "the end of --timeout")
                 sys.exit(f"dashboard: timed out after {args.timeout:g} s waiting for {what}")
             try:
@@ -104,12 +124,31 @@ def main():
                     now, run, "learner", msg["policy_version"], msg["env_steps"],
                     num(msg["mean_return"]), len(actors.get(run, ())), "", "", "", ""), flush=True)
             elif topic == "metrics" and key[3] == "eval":
+                row = COLUMNS.format(
+                    now, run, "eval", msg["policy_version"], msg["env_steps"],
+                    num(msg["mean_return"]), "", "", "", "", "")
                 if time.monotonic() - last_row.get((run, "eval"), -1e9) < args.every:
+                    held_eval[run] = row
                     continue
                 last_row[(run, "eval")] = time.monotonic()
+                held_eval.pop(run, None)
+                print(row, flush=True)
+            elif topic == "status":
+                phase = msg.get("phase")
+                if phases.get(run) == phase:
+                    continue
+                phases[run] = phase
+                if run in held_eval:          # the last evaluation before the change
+                    print(held_eval.pop(run), flush=True)
+                summary = msg.get("summary") or {}
                 print(COLUMNS.format(
-                    now, run, "eval", msg["policy_version"], msg["env_steps"],
-                    num(msg["mean_return"]), "", "", "", "", ""), flush=True)
+                    now, run, phase, msg["policy_version"], msg["env_steps"],
+                    num(summary.get("heldout_mean_return", msg.get("eval_mean_return"))), "",
+                    summary.get("verdict") or "", summary.get("soundness") or "",
+                    pct(summary.get("certified_volume_fraction")),
+                    pct(summary.get("empirical_roa_fraction"))), flush=True)
+                if phase == "done" and args.until_done:
+                    return
             elif topic == "certificates":
                 # Schema 2 certificates carry no soundness: they were all heuristic.
                 soundness = msg.get("soundness", "heuristic")

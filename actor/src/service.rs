@@ -5,11 +5,12 @@ use anyhow::{bail, Context, Result};
 use envs::VecEnv;
 use nn::Policy;
 use proto::status::ActorMetrics;
+use proto::status::{RunPhase, RunStatus};
 use proto::{keys, PolicyWeights};
 use rand::rngs::StdRng;
 use rand::SeedableRng;
 use serde::{Deserialize, Serialize};
-use std::collections::VecDeque;
+use std::collections::{BTreeSet, VecDeque};
 use std::time::{Duration, Instant};
 use tokio::sync::watch;
 use zenoh::handlers::RingChannel;
@@ -28,8 +29,9 @@ pub struct ActorConfig {
     /// Steps per environment in one segment.
     pub n_steps: usize,
     pub seed: u64,
-    /// After a segment, wait at most this long for newer weights before collecting
-    /// another segment with the old ones.
+    /// Once this worker has sent its share of a batch (the learner's batch size over
+    /// the live workers) at one policy version, wait at most this long for newer
+    /// weights before collecting another segment with the old ones.
     pub max_wait_ms: u64,
     /// Stop after this many segments (None = until told to stop).
     pub max_segments: Option<u64>,
@@ -43,6 +45,34 @@ pub struct ActorConfig {
     /// Truncate uniform-start episodes after this many steps (0 = the env's limit).
     #[serde(default)]
     pub uniform_start_steps: u32,
+    /// Return once the learner says the run is done (otherwise idle until stopped).
+    #[serde(default)]
+    pub exit_when_done: bool,
+}
+
+/// The run's status from a sample on `status`, if it is this run's and well formed.
+fn parse_status(s: &zenoh::sample::Sample, run: &str) -> Option<RunStatus> {
+    match serde_json::from_slice::<RunStatus>(&s.payload().to_bytes()) {
+        Ok(st) if st.run == run => Some(st),
+        Ok(_) => None,
+        Err(e) => {
+            tracing::debug!("ignoring a status message: {e}");
+            None
+        }
+    }
+}
+
+/// Follows a liveliness sample on `alive/actor/*`: a token appears or goes.
+fn track_alive(alive: &mut BTreeSet<String>, s: &zenoh::sample::Sample) {
+    let key = s.key_expr().as_str().to_string();
+    match s.kind() {
+        zenoh::sample::SampleKind::Put => {
+            alive.insert(key);
+        }
+        zenoh::sample::SampleKind::Delete => {
+            alive.remove(&key);
+        }
+    }
 }
 
 /// What a worker did, when it stops.
@@ -151,6 +181,17 @@ pub async fn run(
         .with(RingChannel::new(1))
         .await
         .map_err(proto::net::zerr)?;
+    let status_sub = session
+        .declare_subscriber(keys::status(&cfg.run))
+        .with(RingChannel::new(1))
+        .await
+        .map_err(proto::net::zerr)?;
+    let alive_sub = session
+        .liveliness()
+        .declare_subscriber(keys::alive_role(&cfg.run, "actor"))
+        .history(true)
+        .await
+        .map_err(proto::net::zerr)?;
     let publisher = session
         .declare_publisher(keys::transitions(&cfg.run, &cfg.worker))
         .congestion_control(CongestionControl::Block)
@@ -177,34 +218,94 @@ pub async fn run(
     let started = Instant::now();
     let mut last_sent_version: Option<u64> = None;
 
+    // What the learner says of the run (its batch size, its phase), and which workers
+    // are alive: together they say how much data one version needs from this worker.
+    let mut status: Option<RunStatus> = None;
+    if let Ok(replies) = session
+        .get(keys::status(&cfg.run))
+        .timeout(Duration::from_secs(1))
+        .await
+    {
+        while let Ok(r) = replies.recv_async().await {
+            if let Some(st) = r.result().ok().and_then(|s| parse_status(s, &cfg.run)) {
+                status = Some(st);
+            }
+        }
+    }
+    let mut actors_alive: BTreeSet<String> = BTreeSet::new();
+    let segment_len = cfg.n_envs * cfg.n_steps;
+    // Transitions sent at `sent_version` (the version of the weights in hand).
+    let mut sent_version: Option<u64> = None;
+    let mut sent_at_version = 0usize;
+
     loop {
         if *stop.borrow() || cfg.max_segments.is_some_and(|m| seq >= m) {
             break;
         }
-        // Wait for weights newer than the last segment's, up to max_wait (forever if
-        // there are none at all yet).
-        let need_new = match (&policy, last_sent_version) {
-            (None, _) => true,
-            (Some(p), Some(v)) => p.version <= v,
-            (Some(_), None) => false,
+        while let Ok(Some(s)) = status_sub.try_recv() {
+            if let Some(st) = parse_status(&s, &cfg.run) {
+                status = Some(st);
+            }
+        }
+        while let Ok(Some(s)) = alive_sub.try_recv() {
+            track_alive(&mut actors_alive, &s);
+        }
+        if let Ok(Some(s)) = weights_sub.try_recv() {
+            match decode_weights(&s.payload().to_bytes(), &cfg, &spec) {
+                Ok(p) => adopt(&mut policy, &mut last_sent_version, p, &cfg.worker),
+                Err(e) => tracing::warn!("ignoring weights: {e:#}"),
+            }
+        }
+        let phase = status.as_ref().map(|s| s.phase);
+        if phase == Some(RunPhase::Done) && cfg.exit_when_done {
+            tracing::info!(worker = %cfg.worker, "the run is done; stopping");
+            break;
+        }
+        // Nothing trains on data while the final checkpoint is certified or after.
+        let paused = matches!(phase, Some(RunPhase::Certifying | RunPhase::Done));
+        // One version needs about batch_size / (live workers) transitions from each
+        // worker: collect that much with the weights in hand, then wait for newer ones
+        // (waiting earlier starves the learner when few workers serve a large batch).
+        let quota = status
+            .as_ref()
+            .map(|s| s.batch_size.div_ceil(actors_alive.len().max(1)))
+            .unwrap_or(segment_len)
+            .max(1);
+        let need_new = match &policy {
+            None => true,
+            Some(p) => sent_version == Some(p.version) && sent_at_version >= quota,
         };
-        if need_new {
-            let deadline = if policy.is_some() {
+        if paused || need_new {
+            let deadline = if policy.is_some() && !paused {
                 Some(tokio::time::Instant::now() + Duration::from_millis(cfg.max_wait_ms))
             } else {
                 None
             };
-            let got = tokio::select! {
-                s = weights_sub.recv_async() => Some(s),
-                _ = async { match deadline { Some(d) => tokio::time::sleep_until(d).await, None => std::future::pending().await } } => None,
-                _ = stop.changed() => continue,
-            };
-            if let Some(s) = got {
-                let s = s.map_err(|e| anyhow::anyhow!("weights subscriber closed: {e}"))?;
-                match decode_weights(&s.payload().to_bytes(), &cfg, &spec) {
-                    Ok(p) => adopt(&mut policy, &mut last_sent_version, p, &cfg.worker),
-                    Err(e) => tracing::warn!("ignoring weights: {e:#}"),
+            let timed_out = tokio::select! {
+                s = weights_sub.recv_async() => {
+                    let s = s.map_err(|e| anyhow::anyhow!("weights subscriber closed: {e}"))?;
+                    match decode_weights(&s.payload().to_bytes(), &cfg, &spec) {
+                        Ok(p) => adopt(&mut policy, &mut last_sent_version, p, &cfg.worker),
+                        Err(e) => tracing::warn!("ignoring weights: {e:#}"),
+                    }
+                    false
                 }
+                s = status_sub.recv_async() => {
+                    if let Some(st) = s.ok().and_then(|s| parse_status(&s, &cfg.run)) {
+                        status = Some(st);
+                    }
+                    false
+                }
+                s = alive_sub.recv_async() => {
+                    if let Ok(s) = s {
+                        track_alive(&mut actors_alive, &s);
+                    }
+                    false
+                }
+                _ = async { match deadline { Some(d) => tokio::time::sleep_until(d).await, None => std::future::pending().await } } => true,
+                _ = stop.changed() => false,
+            };
+            if !timed_out {
                 continue;
             }
             // Nothing new in time. A publication may have been missed (a learner that
@@ -216,11 +317,9 @@ pub async fn run(
                     continue;
                 }
             }
-        } else if let Ok(Some(s)) = weights_sub.try_recv() {
-            match decode_weights(&s.payload().to_bytes(), &cfg, &spec) {
-                Ok(p) => adopt(&mut policy, &mut last_sent_version, p, &cfg.worker),
-                Err(e) => tracing::warn!("ignoring weights: {e:#}"),
-            }
+            // Still none: the learner waits for data (a worker it counted is gone), so
+            // one more segment with the weights in hand.
+            sent_at_version = sent_at_version.saturating_sub(segment_len);
         }
         let p = policy.clone().expect("weights present");
         let (mut ro, mut r) = (rollout.take().expect("rollout"), rng.take().expect("rng"));
@@ -244,6 +343,11 @@ pub async fn run(
             returns.push_back(x);
         }
         last_sent_version = Some(batch.policy_version);
+        if sent_version != Some(batch.policy_version) {
+            sent_version = Some(batch.policy_version);
+            sent_at_version = 0;
+        }
+        sent_at_version += batch.len();
         publisher
             .put(proto::encode(&batch))
             .await

@@ -7,12 +7,13 @@ pub use crate::checkpoint::{
 };
 use crate::config::CertifyConfig;
 use anyhow::{Context, Result};
-use proto::status::{Certificate, CounterexampleSet};
+use proto::net::LatestValue;
+use proto::status::{Certificate, CheckpointPhase, CounterexampleSet, RunPhase};
 use proto::{keys, Checkpoint};
 use serde::{Deserialize, Serialize};
 use std::io::Write;
 use std::path::PathBuf;
-use std::sync::{Arc, Mutex};
+use std::sync::Arc;
 use std::time::Duration;
 use tokio::sync::watch;
 use zenoh::bytes::{Encoding, ZBytes};
@@ -93,52 +94,22 @@ pub async fn run(
         .with(RingChannel::new(1))
         .await
         .map_err(proto::net::zerr)?;
-    let latest: Arc<Mutex<Option<(String, ZBytes)>>> = Arc::new(Mutex::new(None));
-    {
-        let q = session
-            .declare_queryable(keys::certificates_all(&cfg.run))
-            .await
-            .map_err(proto::net::zerr)?;
-        let latest = latest.clone();
-        tokio::spawn(async move {
-            while let Ok(query) = q.recv_async().await {
-                let l = latest.lock().unwrap().clone();
-                if let Some((key, bytes)) = l {
-                    if query
-                        .key_expr()
-                        .intersects(&zenoh::key_expr::KeyExpr::new(key.clone()).expect("valid key"))
-                    {
-                        let _ = query
-                            .reply(key, bytes)
-                            .encoding(Encoding::APPLICATION_JSON)
-                            .await;
-                    }
-                }
-            }
-        });
-    }
-
-    // The latest landscape picture, answered on `get` so a dashboard has one at once.
-    let latest_picture: Arc<Mutex<Option<ZBytes>>> = Arc::new(Mutex::new(None));
-    {
-        let q = session
-            .declare_queryable(keys::pictures_landscape(&cfg.run))
-            .await
-            .map_err(proto::net::zerr)?;
-        let latest = latest_picture.clone();
-        let key = keys::pictures_landscape(&cfg.run);
-        tokio::spawn(async move {
-            while let Ok(query) = q.recv_async().await {
-                let png = latest.lock().unwrap().clone();
-                if let Some(png) = png {
-                    let _ = query
-                        .reply(key.clone(), png)
-                        .encoding(Encoding::IMAGE_PNG)
-                        .await;
-                }
-            }
-        });
-    }
+    // Late joiners get the newest certificate and picture on `get`.
+    let latest = LatestValue::declare(
+        &session,
+        keys::certificates_all(&cfg.run),
+        Encoding::APPLICATION_JSON,
+    )
+    .await?;
+    // The (version, mode is the configured one) of the certificate `latest` holds: a
+    // heuristic certificate never replaces the configured mode's of the same version.
+    let mut latest_rank: Option<(u64, bool)> = None;
+    let latest_picture = LatestValue::declare(
+        &session,
+        keys::pictures_landscape(&cfg.run),
+        Encoding::IMAGE_PNG,
+    )
+    .await?;
 
     // Start from the learner's latest checkpoint if one exists.
     let mut pending: Option<Checkpoint> = None;
@@ -193,11 +164,50 @@ pub async fn run(
             quick.mode = crate::Mode::Almost;
             passes.insert(0, quick);
         }
+        // The run's final checkpoint also gets the paper's other heuristic check, for
+        // the summary's labelled heuristic figures; the configured mode comes last, so
+        // it is the one a `get` returns.
+        let is_final = serde_json::from_str::<CheckpointPhase>(&ckpt.counters_json)
+            .is_ok_and(|p| p.phase == RunPhase::Certifying);
+        if is_final {
+            for mode in [crate::Mode::Almost, crate::Mode::Strict] {
+                if mode != cfg.certify.mode && !passes.iter().any(|p| p.mode == mode) {
+                    let mut extra = cfg.certify.clone();
+                    extra.mode = mode;
+                    passes.insert(passes.len() - 1, extra);
+                }
+            }
+        }
         let ckpt = Arc::new(ckpt);
         for c in passes {
             let ck = ckpt.clone();
+            // The final certificate's pictures (landscape and phase plane) go into the
+            // run directory beside summary.json.
+            let final_pictures =
+                (is_final && c.mode == cfg.certify.mode).then(|| cfg.run_dir.clone());
             let cert = tokio::task::spawn_blocking(move || {
                 let (cert, land) = certify_checkpoint_landscape(&ck, &c)?;
+                if let Some(dir) = final_pictures {
+                    let drawn = crate::plot::checkpoint_pictures_of(
+                        &ck,
+                        &cert,
+                        &land,
+                        &crate::plot::PlotOptions::default(),
+                    )
+                    .and_then(|p| p.write_to(&dir));
+                    match drawn {
+                        Ok(paths) => tracing::info!(
+                            version = ck.version,
+                            "final pictures: {}",
+                            paths
+                                .iter()
+                                .map(|p| p.display().to_string())
+                                .collect::<Vec<_>>()
+                                .join(", ")
+                        ),
+                        Err(e) => tracing::warn!("could not draw the final pictures: {e:#}"),
+                    }
+                }
                 // A picture that fails to render must not cost the certificate.
                 let pictures = crate::plot::landscape_pictures(&land, &cert)
                     .map_err(|e| {
@@ -219,7 +229,11 @@ pub async fn run(
             let json = serde_json::to_string(&cert)?;
             writeln!(log, "{json}").context("appending certificates.jsonl")?;
             let key = keys::certificate(&cfg.run, version);
-            *latest.lock().unwrap() = Some((key.clone(), ZBytes::from(json.clone().into_bytes())));
+            let rank = (version, cert.mode == cfg.certify.mode.name());
+            if latest_rank.is_none_or(|r| rank >= r) {
+                latest.set(key.clone(), json.clone().into_bytes());
+                latest_rank = Some(rank);
+            }
             session
                 .put(&key, json)
                 .encoding(Encoding::APPLICATION_JSON)
@@ -265,7 +279,7 @@ async fn publish_landscape(
     version: u64,
     png: Vec<u8>,
     svg: String,
-    latest: &Mutex<Option<ZBytes>>,
+    latest: &LatestValue,
 ) -> Result<()> {
     for (ext, bytes) in [("png", png.as_slice()), ("svg", svg.as_bytes())] {
         let path = cfg.run_dir.join(format!("landscape-v{version}.{ext}"));
@@ -274,8 +288,8 @@ async fn publish_landscape(
         }
     }
     let bytes = ZBytes::from(png);
-    *latest.lock().unwrap() = Some(bytes.clone());
     let key = keys::pictures_landscape(&cfg.run);
+    latest.set(key.clone(), bytes.clone());
     session
         .put(&key, bytes)
         .encoding(Encoding::IMAGE_PNG)

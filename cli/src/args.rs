@@ -187,3 +187,137 @@ impl AlgoArgs {
         Ok(c)
     }
 }
+
+/// A step budget: a positive number of env steps, or 0 for none.
+pub fn budget(s: &str) -> Result<u64, String> {
+    s.parse::<u64>()
+        .map_err(|_| format!("{s:?} is not a whole number of env steps (0 = no budget)"))
+}
+
+/// The learner's run settings, the same for `polyc up` and `polyc learner` (so a run of
+/// separate processes trains like `up`).
+#[derive(clap::Args, Clone)]
+pub struct RunArgs {
+    /// Random seed (runs are reproducible per seed).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Drop batches collected with a policy more than this many versions old.
+    #[arg(long, default_value_t = 1)]
+    pub max_policy_lag: u64,
+    /// Checkpoint (and so certify) every this many updates.
+    #[arg(long, default_value_t = 5, value_parser = positive_u64)]
+    pub checkpoint_every: u64,
+    /// End training after this many env steps even if not solved (0 = no budget).
+    #[arg(long, default_value_t = 300_000, value_parser = budget)]
+    pub max_env_steps: u64,
+    /// Deterministic evaluation episodes after every update that decide "solved".
+    #[arg(long, default_value_t = 100, value_parser = positive_usize)]
+    pub eval_episodes: usize,
+    /// Held-out evaluation episodes of the final policy (seeds the stop never saw).
+    #[arg(long, default_value_t = 100, value_parser = positive_usize)]
+    pub heldout_episodes: usize,
+    /// Keep training to the step budget even once solved (with `--max-env-steps 0`, for
+    /// ever: a cluster that never stops).
+    #[arg(long)]
+    pub no_early_stop: bool,
+    /// Once training ends, train only the Lyapunov critic for this many more updates on
+    /// the frozen final policy before the final certificate.
+    #[arg(long, default_value_t = 80)]
+    pub critic_polish_updates: u64,
+    /// Anneal the critic's learning rate linearly to 0 over the polish updates.
+    #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
+    pub critic_polish_anneal: bool,
+    /// Seconds to wait for the final checkpoint's certificate (0 = do not wait).
+    #[arg(long, default_value_t = 600)]
+    pub certify_timeout_s: u64,
+    #[command(flatten)]
+    pub algo: AlgoArgs,
+}
+
+impl RunArgs {
+    /// The learner's configuration for run `run` in `run_dir`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn learner_config(
+        &self,
+        run: String,
+        env: String,
+        id: String,
+        batch_size: usize,
+        run_dir: std::path::PathBuf,
+        resume: bool,
+        final_cert_mode: &str,
+    ) -> anyhow::Result<learner::LearnerConfig> {
+        Ok(learner::LearnerConfig {
+            run,
+            env,
+            id,
+            seed: self.seed,
+            batch_size,
+            max_policy_lag: self.max_policy_lag,
+            checkpoint_every: self.checkpoint_every,
+            max_env_steps: (self.max_env_steps > 0).then_some(self.max_env_steps),
+            run_dir,
+            resume,
+            critic_polish_updates: self.critic_polish_updates,
+            critic_polish_anneal: self.critic_polish_anneal,
+            counterexample_buffer: learner::DEFAULT_COUNTEREXAMPLE_BUFFER,
+            plan: learner::RunPlan {
+                eval_episodes: self.eval_episodes,
+                heldout_episodes: self.heldout_episodes,
+                early_stop: !self.no_early_stop,
+                final_cert_mode: final_cert_mode.to_string(),
+                certify_timeout_s: self.certify_timeout_s,
+            },
+            algo: self.algo.config()?,
+        })
+    }
+}
+
+/// A rollout worker's settings, the same for `polyc up`'s workers and `polyc actor`.
+#[derive(clap::Args, Clone)]
+pub struct WorkerArgs {
+    /// Environments simulated by each worker.
+    #[arg(long = "n-envs", visible_alias = "envs-per-actor", default_value_t = 2, value_parser = positive_usize)]
+    pub n_envs: usize,
+    /// Steps per environment in one segment.
+    #[arg(long, default_value_t = 1024, value_parser = positive_usize)]
+    pub n_steps: usize,
+    /// Once a worker has sent its share of a batch at one policy version, wait at most
+    /// this long (ms) for newer weights before collecting with the old ones.
+    #[arg(long, default_value_t = 3000)]
+    pub max_wait_ms: u64,
+    /// Do not send mean-action successors (saves one simulated step per transition).
+    #[arg(long)]
+    pub no_mean_transitions: bool,
+    /// Fraction of episodes started uniformly over the certification domain.
+    #[arg(long, default_value_t = 1.0, value_parser = fraction)]
+    pub uniform_starts: f64,
+    /// Truncate uniform-start episodes after this many steps (0 = the env's limit).
+    #[arg(long, default_value_t = 50)]
+    pub uniform_start_steps: u32,
+}
+
+impl WorkerArgs {
+    pub fn actor_config(
+        &self,
+        run: String,
+        worker: String,
+        env: String,
+        seed: u64,
+    ) -> actor::ActorConfig {
+        actor::ActorConfig {
+            run,
+            worker,
+            env,
+            n_envs: self.n_envs,
+            n_steps: self.n_steps,
+            seed,
+            max_wait_ms: self.max_wait_ms,
+            max_segments: None,
+            mean_transitions: !self.no_mean_transitions,
+            uniform_start_fraction: self.uniform_starts,
+            uniform_start_steps: self.uniform_start_steps,
+            exit_when_done: false,
+        }
+    }
+}

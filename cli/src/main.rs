@@ -51,7 +51,7 @@ enum Cmd {
 
 #[derive(clap::Args)]
 struct ActorArgs {
-    /// Run id (the learner's).
+    /// Run id (the learner's `--run`).
     #[arg(long, value_parser = run_id)]
     run: String,
     /// Environment id.
@@ -61,72 +61,49 @@ struct ActorArgs {
     /// pid is 1, still differ by hostname).
     #[arg(long, value_parser = run_id)]
     worker: Option<String>,
-    /// Environments simulated by this worker.
-    #[arg(long, default_value_t = 2, value_parser = positive_usize)]
-    n_envs: usize,
-    /// Steps per environment in one segment.
-    #[arg(long, default_value_t = 1024, value_parser = positive_usize)]
-    n_steps: usize,
     /// Random seed (default: derived from the worker id, so that workers started
     /// alike, e.g. scaled containers, still collect different data).
     #[arg(long)]
     seed: Option<u64>,
-    /// Wait at most this long (ms) for new weights before collecting with old ones.
-    #[arg(long, default_value_t = 3000)]
-    max_wait_ms: u64,
     /// Stop after this many segments.
     #[arg(long, value_parser = positive_u64)]
     max_segments: Option<u64>,
-    /// Do not send mean-action successors (saves one simulated step per transition).
+    /// Exit once the learner says the run is done (default: idle until stopped).
     #[arg(long)]
-    no_mean_transitions: bool,
-    /// Fraction of episodes started uniformly over the certification domain.
-    #[arg(long, default_value_t = 0.0, value_parser = fraction)]
-    uniform_starts: f64,
-    /// Truncate uniform-start episodes after this many steps (0 = the env's limit).
-    #[arg(long, default_value_t = 0)]
-    uniform_start_steps: u32,
+    exit_when_done: bool,
+    #[command(flatten)]
+    worker_args: WorkerArgs,
     #[command(flatten)]
     net: NetArgs,
 }
 
 #[derive(clap::Args)]
 struct LearnerArgs {
+    /// Run id: the key prefix `polyc/<run>/` and the directory `<runs-dir>/<run>`.
     #[arg(long, value_parser = run_id)]
     run: String,
     /// Environment id.
     #[arg(long, default_value = "pendulum", value_parser = env_id)]
     env: String,
-    /// Random seed.
-    #[arg(long, default_value_t = 0)]
-    seed: u64,
     /// Transitions per update, gathered across workers.
     #[arg(long, default_value_t = 4096, value_parser = positive_usize)]
     batch_size: usize,
-    /// Drop batches collected with a policy more than this many versions old.
-    #[arg(long, default_value_t = 1)]
-    max_policy_lag: u64,
-    /// Checkpoint every this many updates.
-    #[arg(long, default_value_t = 5, value_parser = positive_u64)]
-    checkpoint_every: u64,
-    /// Stop after this many env steps.
-    #[arg(long, value_parser = positive_u64)]
-    max_env_steps: Option<u64>,
     /// Parent of run directories.
     #[arg(long, default_value = "runs")]
     runs_dir: PathBuf,
-    /// Continue from the newest checkpoint of this run (or start it if there is none).
+    /// Continue from the newest checkpoint of this run, in the phase it was in (or start
+    /// it if there is none; a finished run is not trained again).
     #[arg(long)]
     resume: bool,
-    /// Once the step budget is spent, train only the Lyapunov critic for this many more
-    /// updates on the frozen final policy.
-    #[arg(long, default_value_t = 0)]
-    critic_polish_updates: u64,
-    /// Anneal the critic's learning rate linearly to 0 over the polish updates.
-    #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
-    critic_polish_anneal: bool,
+    /// The certificate mode the run waits for at the end (the certifier's `--cert-mode`).
+    #[arg(long, default_value = "sound")]
+    final_cert_mode: certifier::Mode,
+    /// Once done, keep serving the run's status, weights and checkpoint until stopped
+    /// (for clusters, whose dashboards ask for the status).
+    #[arg(long)]
+    linger: bool,
     #[command(flatten)]
-    algo: AlgoArgs,
+    run_args: RunArgs,
     #[command(flatten)]
     net: NetArgs,
 }
@@ -205,12 +182,14 @@ impl CertArgs {
 
 #[derive(clap::Args)]
 struct CertifierArgs {
+    /// Run id (the learner's `--run`).
     #[arg(long, value_parser = run_id)]
     run: String,
     /// Environment of the run (the learner's --env): the certification settings are
     /// checked against its domain at start.
     #[arg(long, default_value = "pendulum", value_parser = env_id)]
     env: String,
+    /// Parent of run directories (certificates.jsonl and pictures go to <runs-dir>/<run>).
     #[arg(long, default_value = "runs")]
     runs_dir: PathBuf,
     #[command(flatten)]
@@ -224,8 +203,11 @@ struct EvalArgs {
     /// Checkpoint file (runs/<run>/checkpoints/ckpt-*.bin).
     #[arg(long)]
     checkpoint: PathBuf,
+    /// Deterministic episodes from the environment's reset distribution.
     #[arg(long, default_value_t = 100, value_parser = positive_usize)]
     episodes: usize,
+    /// Seed of the episodes' start states (1000000 + s is the stop set of a run with
+    /// `--seed s`: the episodes that decided "solved").
     #[arg(long, default_value_t = 1_000_000)]
     seed: u64,
     /// Write one CSV row per step here.
@@ -335,44 +317,43 @@ async fn dispatch(cmd: Cmd) -> Result<()> {
         Cmd::Actor(a) => {
             let session = a.net.endpoints().open().await?;
             let worker = a.worker.unwrap_or_else(default_worker_id);
-            let cfg = actor::ActorConfig {
-                run: a.run,
-                seed: a.seed.unwrap_or_else(|| seed_of(&worker)),
-                worker,
-                env: a.env,
-                n_envs: a.n_envs,
-                n_steps: a.n_steps,
-                max_wait_ms: a.max_wait_ms,
-                max_segments: a.max_segments,
-                mean_transitions: !a.no_mean_transitions,
-                uniform_start_fraction: a.uniform_starts,
-                uniform_start_steps: a.uniform_start_steps,
-            };
+            let seed = a.seed.unwrap_or_else(|| seed_of(&worker));
+            let mut cfg = a.worker_args.actor_config(a.run, worker, a.env, seed);
+            cfg.max_segments = a.max_segments;
+            cfg.exit_when_done = a.exit_when_done;
             let s = actor::run(cfg, session, stop_on_signal()).await?;
             println!("{}", serde_json::to_string(&s)?);
             Ok(())
         }
         Cmd::Learner(a) => {
-            let algo = a.algo.config()?;
-            let session = a.net.endpoints().open().await?;
-            let cfg = learner::LearnerConfig {
-                run_dir: a.runs_dir.join(&a.run),
-                run: a.run,
-                env: a.env,
-                id: format!("learner-{}", std::process::id()),
-                seed: a.seed,
-                batch_size: a.batch_size,
-                max_policy_lag: a.max_policy_lag,
-                checkpoint_every: a.checkpoint_every,
-                max_env_steps: a.max_env_steps,
-                resume: a.resume,
-                critic_polish_updates: a.critic_polish_updates,
-                critic_polish_anneal: a.critic_polish_anneal,
-                counterexample_buffer: learner::DEFAULT_COUNTEREXAMPLE_BUFFER,
-                algo,
-            };
-            let s = learner::run(cfg, session, stop_on_signal(), None).await?;
+            let mut endpoints = a.net.endpoints();
+            endpoints.resolve_listen_ports()?;
+            let session = endpoints.open().await?;
+            if !endpoints.listen.is_empty() {
+                eprintln!("learner listening on {}", endpoints.listen.join(", "));
+            }
+            let cfg = a.run_args.learner_config(
+                a.run.clone(),
+                a.env,
+                format!("learner-{}", std::process::id()),
+                a.batch_size,
+                a.runs_dir.join(&a.run),
+                a.resume,
+                a.final_cert_mode.name(),
+            )?;
+            let mut stop = stop_on_signal();
+            let s =
+                learner::run(cfg, session.clone(), endpoints.listen.clone(), stop.clone()).await?;
             println!("{}", serde_json::to_string(&s)?);
+            if a.linger && s.phase == proto::status::RunPhase::Done {
+                eprintln!("run {} is done; serving its status until stopped", a.run);
+                while !*stop.borrow() {
+                    if stop.changed().await.is_err() {
+                        break;
+                    }
+                }
+            }
+            session.close().await.map_err(proto::net::zerr)?;
             Ok(())
         }
         Cmd::Certifier(a) => {

@@ -109,6 +109,7 @@ mod tests {
             critic_polish_updates: 0,
             critic_polish_anneal: false,
             counterexample_buffer: 0,
+            plan: Default::default(),
             algo: PolycConfig {
                 critic_epochs: 2,
                 ..PolycConfig::default()

@@ -3,7 +3,10 @@
 //! What it is for: consuming transition batches from any number of rollout workers,
 //! training the policy, the reward value net V^r and the Lyapunov critic V_θ
 //! (Algorithm 1 of Chang & Gao, in [`algo`]), and publishing weights after every update
-//! and checkpoints every few updates.
+//! and checkpoints every few updates — and carrying the run's lifecycle wherever it runs
+//! ([`lifecycle`]: evaluate after every update, stop at solved or the budget, polish the
+//! critic on the frozen policy, write the final checkpoint, wait for its certificate,
+//! write `summary.json`, publish each phase on `status`).
 //!
 //! Key design decision: the algorithm ([`algo::Polyc`]) is a plain synchronous struct
 //! that knows nothing of Zenoh; the service ([`service::run`]) owns all I/O and runs each
@@ -16,10 +19,10 @@
 pub mod algo;
 pub mod checkpoint;
 pub mod fit;
+pub mod lifecycle;
 pub mod service;
 
 pub use algo::{Counterexamples, Polyc, PolycConfig, Segment, UpdateStats};
 pub use fit::{fit_critic, FitCriticConfig, FittedCritic};
-pub use service::{
-    run, AfterUpdate, Counters, LearnerConfig, LearnerSummary, DEFAULT_COUNTEREXAMPLE_BUFFER,
-};
+pub use lifecycle::RunPlan;
+pub use service::{run, Counters, LearnerConfig, LearnerSummary, DEFAULT_COUNTEREXAMPLE_BUFFER};

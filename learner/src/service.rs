@@ -4,15 +4,20 @@
 
 use crate::algo::{Counterexamples, Polyc, PolycConfig, Segment, UpdateStats};
 use crate::checkpoint;
+use crate::lifecycle::{self, FinalCertificates, LifecycleState, RunPlan};
 use anyhow::{bail, Context, Result};
 use nn::{mlp_to_wire, norm_to_wire};
-use proto::status::{CounterexampleSet, LearnerMetrics};
+use proto::net::LatestValue;
+use proto::status::{
+    Certificate, CheckpointPhase, CounterexampleSet, EvalMetrics, LearnerMetrics, RunPhase,
+    RunStatus, RunSummary,
+};
 use proto::{keys, DecodeError, PolicyWeights, TransitionBatch};
 use serde::{Deserialize, Serialize};
 use std::collections::{BTreeSet, VecDeque};
 use std::io::Write;
 use std::path::PathBuf;
-use std::sync::{Arc, Mutex};
+use std::sync::Arc;
 use std::time::Instant;
 use tokio::sync::watch;
 use zenoh::bytes::ZBytes;
@@ -53,7 +58,21 @@ pub struct LearnerConfig {
     /// received on `counterexamples/**` (0 = keep none).
     #[serde(default = "default_counterexample_buffer")]
     pub counterexample_buffer: usize,
+    /// Evaluation, early stop, the final certificate and the summary.
+    #[serde(default)]
+    pub plan: RunPlan,
     pub algo: PolycConfig,
+}
+
+impl LearnerConfig {
+    /// `polyc` (β > 0) or `ppo` (β = 0: plain PPO with a co-trained critic).
+    pub fn algo_name(&self) -> &'static str {
+        if self.algo.beta == 0.0 {
+            "ppo"
+        } else {
+            "polyc"
+        }
+    }
 }
 
 /// Default of [`LearnerConfig::counterexample_buffer`].
@@ -79,6 +98,10 @@ pub struct Counters {
     pub dropped_malformed: u64,
     pub episodes: u64,
     pub updates: u64,
+    /// Where the run is in its lifecycle (its phase, polish progress, when it solved):
+    /// stored with every checkpoint so a restart continues in the same phase.
+    #[serde(flatten)]
+    pub lifecycle: LifecycleState,
 }
 
 /// What the learner returns when it stops.
@@ -88,16 +111,11 @@ pub struct LearnerSummary {
     pub counters: Counters,
     pub last_checkpoint: Option<PathBuf>,
     pub wall_s: f64,
-}
-
-/// Called by the learner after every update, before the next one starts, with the
-/// metrics and the weights just published; returning `true` stops training at exactly
-/// these weights (an early-stopping callback, like Stable-Baselines3's `EvalCallback`).
-pub type AfterUpdate = Box<dyn FnMut(&LearnerMetrics, &PolicyWeights) -> bool + Send>;
-
-struct Shared {
-    weights: Mutex<Option<ZBytes>>,
-    checkpoint: Mutex<Option<ZBytes>>,
+    /// The phase the learner stopped in (`done` for a finished run; another phase when
+    /// it was stopped early and can be resumed).
+    pub phase: RunPhase,
+    /// The run's summary, once done.
+    pub summary: Option<RunSummary>,
 }
 
 /// Why an incoming batch was not used.
@@ -383,13 +401,97 @@ impl Learner {
     }
 }
 
-/// Runs the learner until `stop` turns true, the step budget is spent, or `after_update`
-/// asks to stop.
+/// The Zenoh side of the learner: publishers and the latest-value queryables.
+struct Io<'a> {
+    session: &'a Session,
+    weights_pub: zenoh::pubsub::Publisher<'a>,
+    ckpt_pub: zenoh::pubsub::Publisher<'a>,
+    weights: LatestValue,
+    checkpoint: LatestValue,
+    status: LatestValue,
+    endpoints: Vec<String>,
+}
+
+impl Io<'_> {
+    async fn publish_weights(&self, l: &Learner) -> Result<PolicyWeights> {
+        let w = l.weights();
+        let bytes = ZBytes::from(proto::encode(&w));
+        self.weights.set(keys::weights(&l.cfg.run), bytes.clone());
+        self.weights_pub
+            .put(bytes)
+            .await
+            .map_err(proto::net::zerr)?;
+        Ok(w)
+    }
+
+    /// Writes the checkpoint of the current version (temp + fsync + rename) and
+    /// publishes it. A file already at its path is the same version's weights written by
+    /// this run (versions only rise within a run); it is kept, unless the phase it
+    /// records is not the current one, when the finished replacement goes in its place.
+    async fn checkpoint(&self, l: &Learner) -> Result<PathBuf> {
+        let path = checkpoint::checkpoint_path(&l.cfg.run_dir, l.version);
+        let bytes = l.checkpoint_bytes();
+        let current = checkpoint::load(&path).ok().filter(|c| {
+            serde_json::from_str::<CheckpointPhase>(&c.counters_json)
+                .is_ok_and(|p| p.phase == l.counters.lifecycle.phase)
+        });
+        if current.is_none() {
+            checkpoint::write_atomic(&path, &bytes)?;
+        }
+        let z = ZBytes::from(bytes);
+        self.checkpoint
+            .set(keys::checkpoints(&l.cfg.run), z.clone());
+        self.ckpt_pub.put(z).await.map_err(proto::net::zerr)?;
+        Ok(path)
+    }
+
+    async fn status(&self, l: &Learner, wall: f64, summary: Option<RunSummary>) -> Result<()> {
+        let lc = &l.counters.lifecycle;
+        let s = RunStatus {
+            schema_version: proto::status::STATUS_SCHEMA_VERSION,
+            run: l.cfg.run.clone(),
+            env: l.cfg.env.clone(),
+            learner: l.cfg.id.clone(),
+            phase: lc.phase,
+            policy_version: l.version,
+            env_steps: l.counters.env_steps,
+            updates: l.counters.updates,
+            batch_size: l.cfg.batch_size,
+            wall_s: wall,
+            eval_mean_return: lc.last_eval.map(|e| e.0),
+            eval_std_return: lc.last_eval.map(|e| e.1),
+            solved_return: l.env.spec().solved_return,
+            solved_at_env_steps: lc.solved_at_env_steps,
+            polish_updates_left: (lc.phase == RunPhase::Polishing)
+                .then(|| l.cfg.critic_polish_updates.saturating_sub(lc.polish_done)),
+            final_version: matches!(lc.phase, RunPhase::Certifying | RunPhase::Done)
+                .then_some(l.version),
+            endpoints: self.endpoints.clone(),
+            updated: proto::status::rfc3339_now(),
+            summary,
+        };
+        let key = keys::status(&l.cfg.run);
+        let json = serde_json::to_vec(&s)?;
+        self.status.set(key.clone(), json.clone());
+        self.session
+            .put(&key, json)
+            .encoding(zenoh::bytes::Encoding::APPLICATION_JSON)
+            .await
+            .map_err(proto::net::zerr)
+            .with_context(|| format!("publishing {key}"))
+    }
+}
+
+/// Runs the learner through the run's lifecycle — training, polishing, certifying,
+/// done ([`crate::lifecycle`]) — or until `stop` turns true, when it writes a checkpoint
+/// of the phase it is in (so `--resume` continues there) and returns.
+///
+/// `listening` are the endpoints the session listens on, published in the status.
 pub async fn run(
     cfg: LearnerConfig,
     session: Session,
+    listening: Vec<String>,
     mut stop: watch::Receiver<bool>,
-    mut after_update: Option<AfterUpdate>,
 ) -> Result<LearnerSummary> {
     cfg.algo.validate().context("learner configuration")?;
     if cfg.batch_size == 0 {
@@ -415,7 +517,12 @@ pub async fn run(
             checkpoint::restore(&mut agent, &c)?;
             version = c.version;
             counters = serde_json::from_str(&c.counters_json).unwrap_or_default();
-            tracing::info!("resumed from {} (version {version}, {} env steps)", path.display(), counters.env_steps);
+            tracing::info!(
+                "resumed from {} (version {version}, {} env steps, phase {})",
+                path.display(),
+                counters.env_steps,
+                counters.lifecycle.phase.name()
+            );
         }
         (true, None) => tracing::info!("--resume: no checkpoint in {} yet, starting a new run", cfg.run_dir.display()),
         (false, Some((path, _))) => bail!(
@@ -456,12 +563,12 @@ pub async fn run(
         cex_sets: 0,
         cfg,
     };
+    if l.counters.lifecycle.phase != RunPhase::Training {
+        // Polishing (or certifying) a policy that is already final.
+        l.agent.policy_frozen = true;
+    }
     let run = l.cfg.run.clone();
-    let shared = Arc::new(Shared {
-        weights: Mutex::new(None),
-        checkpoint: Mutex::new(None),
-    });
-
+    let json = zenoh::bytes::Encoding::APPLICATION_JSON;
     let subscriber = session
         .declare_subscriber(keys::transitions_all(&run))
         .await
@@ -470,83 +577,79 @@ pub async fn run(
         .declare_subscriber(keys::counterexamples_all(&run))
         .await
         .map_err(proto::net::zerr)?;
+    // Declared now so that no certificate of the final version can slip past.
+    let cert_subscriber = session
+        .declare_subscriber(keys::certificates_all(&run))
+        .await
+        .map_err(proto::net::zerr)?;
     let _token = session
         .liveliness()
         .declare_token(keys::alive(&run, "learner", &l.cfg.id))
         .await
         .map_err(proto::net::zerr)?;
-    let weights_pub = session
-        .declare_publisher(keys::weights(&run))
-        .congestion_control(CongestionControl::Block)
-        .await
-        .map_err(proto::net::zerr)?;
-    let ckpt_pub = session
-        .declare_publisher(keys::checkpoints(&run))
-        .congestion_control(CongestionControl::Block)
-        .await
-        .map_err(proto::net::zerr)?;
-    let metrics_key = keys::metrics(&run, "learner", &l.cfg.id);
-    spawn_queryable(&session, keys::weights(&run), shared.clone(), |s| {
-        &s.weights
-    })
-    .await?;
-    spawn_queryable(&session, keys::checkpoints(&run), shared.clone(), |s| {
-        &s.checkpoint
-    })
-    .await?;
-
-    let publish_weights = |l: &Learner| -> (ZBytes, Arc<PolicyWeights>) {
-        let w = l.weights();
-        (ZBytes::from(proto::encode(&w)), Arc::new(w))
+    let io = Io {
+        session: &session,
+        weights_pub: session
+            .declare_publisher(keys::weights(&run))
+            .congestion_control(CongestionControl::Block)
+            .await
+            .map_err(proto::net::zerr)?,
+        ckpt_pub: session
+            .declare_publisher(keys::checkpoints(&run))
+            .congestion_control(CongestionControl::Block)
+            .await
+            .map_err(proto::net::zerr)?,
+        weights: LatestValue::declare(&session, keys::weights(&run), Default::default()).await?,
+        checkpoint: LatestValue::declare(&session, keys::checkpoints(&run), Default::default())
+            .await?,
+        status: LatestValue::declare(&session, keys::status(&run), json.clone()).await?,
+        endpoints: listening,
     };
-    let (wb, _) = publish_weights(&l);
-    *shared.weights.lock().unwrap() = Some(wb.clone());
-    weights_pub.put(wb).await.map_err(proto::net::zerr)?;
+    // A finished run is not trained again: say so, and serve its final status.
+    if l.counters.lifecycle.phase == RunPhase::Certifying {
+        if let Some(summary) = lifecycle::finished_summary(&l.cfg.run_dir, l.version) {
+            tracing::info!(
+                "run {run} is finished (version {}, {}); nothing to do",
+                l.version,
+                lifecycle::summary_path(&l.cfg.run_dir).display()
+            );
+            l.counters.lifecycle.phase = RunPhase::Done;
+            io.status(&l, summary.wall_s, Some(summary.clone())).await?;
+            return Ok(LearnerSummary {
+                version: l.version,
+                counters: l.counters.clone(),
+                last_checkpoint: Some(checkpoint::checkpoint_path(&l.cfg.run_dir, l.version)),
+                wall_s: summary.wall_s,
+                phase: RunPhase::Done,
+                summary: Some(summary),
+            });
+        }
+    }
+    let metrics_key = keys::metrics(&run, "learner", &l.cfg.id);
+    let eval_key = keys::metrics(&run, "eval", &l.cfg.id);
+    let mut weights = io.publish_weights(&l).await?;
 
     let started = Instant::now();
+    let wall = |l: &Learner| l.counters.lifecycle.wall_s_before + started.elapsed().as_secs_f64();
     let start_steps = l.counters.env_steps;
     let mut last_checkpoint = None;
     let mut updating: Option<tokio::task::JoinHandle<(Polyc, Result<UpdateStats>, f64)>> = None;
     let mut stopping = false;
-    // Critic-only updates left once training has ended (None: still training).
-    let mut polish_left: Option<u64> = None;
-    let polish = |l: &mut Learner, left: &mut Option<u64>| -> bool {
-        if left.is_none() && l.cfg.critic_polish_updates > 0 {
-            tracing::info!(
-                version = l.version,
-                updates = l.cfg.critic_polish_updates,
-                "policy final; training the critic only"
-            );
-            l.agent.policy_frozen = true;
-            *left = Some(l.cfg.critic_polish_updates);
-            true
-        } else {
-            false
-        }
-    };
-    tracing::info!(run = %run, version = l.version, "learner up; waiting for transitions");
+    io.status(&l, wall(&l), None).await?;
+    tracing::info!(run = %run, version = l.version, phase = l.counters.lifecycle.phase.name(), "learner up; waiting for transitions");
 
-    loop {
+    // Training and polishing: one update per batch.
+    while matches!(
+        l.counters.lifecycle.phase,
+        RunPhase::Training | RunPhase::Polishing
+    ) {
         // A stop request wins over an update in flight: its result is discarded (the
         // task finishes in the background), so the last published and checkpointed
-        // policy is the one the supervisor saw.
+        // policy is the newest one anyone saw.
         if stopping {
             break;
         }
         if updating.is_none() {
-            // The budget is a hard stop under a supervisor's hook (`polyc up` polishes
-            // only once solved); a standalone learner polishes when its budget is spent.
-            if polish_left.is_none()
-                && l.cfg
-                    .max_env_steps
-                    .is_some_and(|m| l.counters.env_steps >= m)
-                && (after_update.is_some() || !polish(&mut l, &mut polish_left))
-            {
-                break;
-            }
-            if polish_left == Some(0) {
-                break;
-            }
             l.prune_stale();
             if l.pending_len >= l.cfg.batch_size {
                 let mut batches = std::mem::take(&mut l.pending);
@@ -557,7 +660,8 @@ pub async fn run(
                 let mut agent = l.agent.clone();
                 agent.counterexamples = l.counterexamples();
                 agent.anneal(l.counters.env_steps);
-                if let (Some(left), true) = (polish_left, l.cfg.critic_polish_anneal) {
+                if l.counters.lifecycle.phase == RunPhase::Polishing && l.cfg.critic_polish_anneal {
+                    let left = l.cfg.critic_polish_updates - l.counters.lifecycle.polish_done;
                     agent.anneal_critic(left as f32 / l.cfg.critic_polish_updates as f32);
                 }
                 updating = Some(tokio::task::spawn_blocking(move || {
@@ -589,27 +693,87 @@ pub async fn run(
                 l.version += 1;
                 l.counters.updates += 1;
                 l.counters.transitions_trained += stats.transitions as u64;
-                let (wb, wa) = publish_weights(&l);
-                *shared.weights.lock().unwrap() = Some(wb.clone());
-                weights_pub.put(wb).await.map_err(proto::net::zerr)?;
-                let wall = started.elapsed().as_secs_f64();
-                let mut m = l.metrics(&stats, wall, update_s);
-                m.steps_per_s = (l.counters.env_steps - start_steps) as f64 / wall.max(1e-9);
+                weights = io.publish_weights(&l).await?;
+                let w = wall(&l);
+                let mut m = l.metrics(&stats, w, update_s);
+                m.steps_per_s =
+                    (l.counters.env_steps - start_steps) as f64 / started.elapsed().as_secs_f64().max(1e-9);
                 writeln!(metrics_log, "{}", serde_json::to_string(&m)?).ok();
                 proto::net::put_json(&session, &metrics_key, &m).await?;
                 tracing::debug!(version = l.version, ?m.mean_return, risk = stats.lyapunov_risk, "update");
-                if l.version.is_multiple_of(l.cfg.checkpoint_every.max(1)) {
-                    last_checkpoint = Some(save_and_publish(&l, &shared, &ckpt_pub).await?);
-                }
-                if let Some(left) = polish_left.as_mut() {
-                    *left = left.saturating_sub(1);
-                } else if let Some(hook) = after_update.as_mut() {
-                    if tokio::task::block_in_place(|| hook(&m, &wa))
-                        && !polish(&mut l, &mut polish_left)
-                    {
-                        stopping = true;
+
+                let before = l.counters.lifecycle.phase;
+                match before {
+                    RunPhase::Training => {
+                        let eval = tokio::task::block_in_place(|| {
+                            lifecycle::evaluate(
+                                &l.env,
+                                &weights,
+                                l.cfg.plan.eval_episodes,
+                                lifecycle::stop_set_seed(l.cfg.seed),
+                            )
+                        });
+                        let solved = match eval {
+                            Ok((mean, std)) => {
+                                l.counters.lifecycle.last_eval = Some((mean, std));
+                                mean >= spec.solved_return
+                            }
+                            Err(e) => {
+                                tracing::warn!("evaluation of version {} failed: {e:#}", l.version);
+                                false
+                            }
+                        };
+                        let lc = &mut l.counters.lifecycle;
+                        if solved && lc.solved_at_env_steps.is_none() {
+                            lc.solved_at_env_steps = Some(l.counters.env_steps);
+                            lc.solved_at_wall_s = Some(w);
+                            tracing::info!(version = l.version, env_steps = l.counters.env_steps, "solved");
+                        }
+                        let budget_spent = l.cfg.max_env_steps.is_some_and(|m| l.counters.env_steps >= m);
+                        if (solved && l.cfg.plan.early_stop) || budget_spent {
+                            lc.phase = if l.cfg.critic_polish_updates > 0 {
+                                RunPhase::Polishing
+                            } else {
+                                RunPhase::Certifying
+                            };
+                            l.agent.policy_frozen = true;
+                            tracing::info!(
+                                version = l.version,
+                                why = if solved { "solved" } else { "step budget spent" },
+                                polish_updates = l.cfg.critic_polish_updates,
+                                "policy final"
+                            );
+                        }
                     }
+                    RunPhase::Polishing => {
+                        let lc = &mut l.counters.lifecycle;
+                        lc.polish_done += 1;
+                        if lc.polish_done >= l.cfg.critic_polish_updates {
+                            lc.phase = RunPhase::Certifying;
+                        }
+                    }
+                    RunPhase::Certifying | RunPhase::Done => unreachable!("the loop trains only"),
                 }
+                // The evaluation after every update; while polishing the policy is
+                // frozen, so its evaluation is the one it was frozen with.
+                if let Some((mean, std)) = l.counters.lifecycle.last_eval {
+                    let e = EvalMetrics {
+                        run: run.clone(),
+                        policy_version: l.version,
+                        env_steps: l.counters.env_steps,
+                        mean_return: mean,
+                        std_return: std,
+                        episodes: l.cfg.plan.eval_episodes as u64,
+                    };
+                    proto::net::put_json(&session, &eval_key, &e).await?;
+                }
+                // A phase change is always checkpointed, so a restart continues in it.
+                if l.version.is_multiple_of(l.cfg.checkpoint_every.max(1))
+                    || l.counters.lifecycle.phase != before
+                {
+                    last_checkpoint = Some(save_now(&io, &mut l, w).await?);
+                }
+                io.status(&l, w, None).await?;
             }
             _ = stop.changed() => {
                 if *stop.borrow() {
@@ -618,55 +782,156 @@ pub async fn run(
             }
         }
     }
-    // A final checkpoint, unless the last update just wrote one.
-    let path = checkpoint::checkpoint_path(&l.cfg.run_dir, l.version);
-    if !path.exists() {
-        last_checkpoint = Some(save_and_publish(&l, &shared, &ckpt_pub).await?);
-    } else {
-        last_checkpoint = last_checkpoint.or(Some(path));
+    if l.counters.lifecycle.phase != RunPhase::Certifying {
+        // Stopped early: a checkpoint of where we are, for `--resume`.
+        let path = checkpoint::checkpoint_path(&l.cfg.run_dir, l.version);
+        if !path.exists() {
+            let w = wall(&l);
+            last_checkpoint = Some(save_now(&io, &mut l, w).await?);
+        }
+        tracing::info!(
+            version = l.version,
+            phase = l.counters.lifecycle.phase.name(),
+            "learner stopped; --resume continues the run"
+        );
+        return Ok(LearnerSummary {
+            version: l.version,
+            counters: l.counters.clone(),
+            last_checkpoint: last_checkpoint.or(Some(path)),
+            wall_s: wall(&l),
+            phase: l.counters.lifecycle.phase,
+            summary: None,
+        });
     }
-    Ok(LearnerSummary {
-        version: l.version,
-        counters: l.counters.clone(),
-        last_checkpoint,
-        wall_s: started.elapsed().as_secs_f64(),
-    })
-}
 
-async fn save_and_publish(
-    l: &Learner,
-    shared: &Shared,
-    publisher: &zenoh::pubsub::Publisher<'_>,
-) -> Result<PathBuf> {
-    let bytes = l.checkpoint_bytes();
-    let path = checkpoint::checkpoint_path(&l.cfg.run_dir, l.version);
-    checkpoint::write_atomic(&path, &bytes)?;
-    let z = ZBytes::from(bytes);
-    *shared.checkpoint.lock().unwrap() = Some(z.clone());
-    publisher.put(z).await.map_err(proto::net::zerr)?;
-    Ok(path)
-}
-
-/// Answers `get` on `key` with the latest bytes held in `shared`.
-async fn spawn_queryable(
-    session: &Session,
-    key: String,
-    shared: Arc<Shared>,
-    pick: fn(&Shared) -> &Mutex<Option<ZBytes>>,
-) -> Result<()> {
-    let q = session
-        .declare_queryable(key.clone())
+    // Certifying: the final checkpoint is on disk; wait for its certificate.
+    let final_path = checkpoint::checkpoint_path(&l.cfg.run_dir, l.version);
+    if !final_path.exists() || last_checkpoint.as_ref() != Some(&final_path) {
+        // Resumed in this phase (or never written): publish it again for the certifier.
+        let w = wall(&l);
+        save_now(&io, &mut l, w).await?;
+    }
+    io.status(&l, wall(&l), None).await?;
+    let mut finals = FinalCertificates::new(l.version, &l.cfg.plan.final_cert_mode);
+    tracing::info!(version = l.version, mode = %finals.final_mode, "final checkpoint written; waiting for its certificate");
+    // A certifier that certified it before we subscribed (a resumed run) answers a get.
+    if let Ok(replies) = session
+        .get(keys::certificate(&run, l.version))
+        .timeout(std::time::Duration::from_secs(2))
         .await
-        .map_err(proto::net::zerr)?;
-    tokio::spawn(async move {
-        while let Ok(query) = q.recv_async().await {
-            let latest = pick(&shared).lock().unwrap().clone();
-            if let Some(bytes) = latest {
-                if let Err(e) = query.reply(key.clone(), bytes).await {
-                    tracing::warn!("replying to get on {key}: {e}");
+    {
+        while let Ok(r) = replies.recv_async().await {
+            if let Ok(s) = r.result() {
+                if let Ok(c) = serde_json::from_slice::<Certificate>(&s.payload().to_bytes()) {
+                    finals.offer(c);
                 }
             }
         }
-    });
-    Ok(())
+    }
+    let deadline =
+        tokio::time::Instant::now() + std::time::Duration::from_secs(l.cfg.plan.certify_timeout_s);
+    while finals.final_cert.is_none() && l.cfg.plan.certify_timeout_s > 0 {
+        tokio::select! {
+            s = cert_subscriber.recv_async() => {
+                let s = s.map_err(|e| anyhow::anyhow!("certificate subscriber closed: {e}"))?;
+                match serde_json::from_slice::<Certificate>(&s.payload().to_bytes()) {
+                    Ok(c) if c.run == run => { finals.offer(c); }
+                    Ok(_) => {}
+                    Err(e) => tracing::warn!("ignoring a certificate message: {e}"),
+                }
+            }
+            // Actors may still send; nothing trains on it now.
+            _ = subscriber.recv_async() => {}
+            _ = tokio::time::sleep_until(deadline) => {
+                tracing::warn!(version = l.version, "no {} certificate within {} s", finals.final_mode, l.cfg.plan.certify_timeout_s);
+                break;
+            }
+            _ = stop.changed() => {
+                if *stop.borrow() {
+                    tracing::info!(version = l.version, "stopped while waiting for the certificate; --resume waits again");
+                    return Ok(LearnerSummary {
+                        version: l.version,
+                        counters: l.counters.clone(),
+                        last_checkpoint: Some(final_path),
+                        wall_s: wall(&l),
+                        phase: RunPhase::Certifying,
+                        summary: None,
+                    });
+                }
+            }
+        }
+    }
+
+    // Done: the summary evaluates the final policy itself, on the stop set and held out.
+    let plan = l.cfg.plan.clone();
+    let (env2, w2, seed) = (l.env.clone(), weights.clone(), l.cfg.seed);
+    let (stop_eval, heldout) = tokio::task::spawn_blocking(move || {
+        let a = lifecycle::evaluate(
+            &env2,
+            &w2,
+            plan.eval_episodes,
+            lifecycle::stop_set_seed(seed),
+        );
+        let b = lifecycle::evaluate(
+            &env2,
+            &w2,
+            plan.heldout_episodes,
+            lifecycle::heldout_seed(seed),
+        );
+        (a, b)
+    })
+    .await
+    .context("evaluation task panicked")?;
+    let (eval_mean, eval_std) = stop_eval.context("evaluating the final policy")?;
+    let (heldout_mean, heldout_std) = heldout.context("held-out evaluation of the final policy")?;
+    let lc = &l.counters.lifecycle;
+    let mut summary = RunSummary {
+        run: run.clone(),
+        env: l.cfg.env.clone(),
+        algo: l.cfg.algo_name().into(),
+        seed: l.cfg.seed,
+        solved: heldout_mean >= spec.solved_return,
+        eval_mean_return: eval_mean,
+        eval_std_return: eval_std,
+        eval_episodes: l.cfg.plan.eval_episodes,
+        heldout_mean_return: heldout_mean,
+        heldout_std_return: heldout_std,
+        heldout_episodes: l.cfg.plan.heldout_episodes,
+        env_steps: l.counters.env_steps,
+        solved_at_env_steps: lc.solved_at_env_steps,
+        wall_s: wall(&l),
+        solved_at_wall_s: lc.solved_at_wall_s,
+        policy_version: l.version,
+        updates: l.counters.updates,
+        dropped_stale: l.counters.dropped_stale,
+        dropped_malformed: l.counters.dropped_malformed,
+        checkpoint: Some(final_path.display().to_string()),
+        ..Default::default()
+    };
+    summary.set_certificates(
+        finals.final_cert.as_ref(),
+        finals.almost.as_ref(),
+        finals.strict.as_ref(),
+    );
+    let path = lifecycle::write_summary(&l.cfg.run_dir, &summary)?;
+    l.counters.lifecycle.phase = RunPhase::Done;
+    io.status(&l, wall(&l), Some(summary.clone())).await?;
+    tracing::info!(version = l.version, summary = %path.display(), "run done");
+    Ok(LearnerSummary {
+        version: l.version,
+        counters: l.counters.clone(),
+        last_checkpoint: Some(final_path),
+        wall_s: wall(&l),
+        phase: RunPhase::Done,
+        summary: Some(summary),
+    })
+}
+
+/// Checkpoints the current version with the run's wall time so far.
+async fn save_now(io: &Io<'_>, l: &mut Learner, wall: f64) -> Result<PathBuf> {
+    let before = l.counters.lifecycle.wall_s_before;
+    l.counters.lifecycle.wall_s_before = wall;
+    let r = io.checkpoint(l).await;
+    l.counters.lifecycle.wall_s_before = before;
+    r
 }

@@ -9,6 +9,7 @@
 //! | `metrics/<role>/<id>` | metrics JSON |
 //! | `counterexamples/<version>` | [`crate::status::CounterexampleSet`] JSON: states where the certifier found the decrease condition false |
 //! | `pictures/landscape` | the latest certificate's landscape picture, PNG (`image/png`); a `get` returns it |
+//! | `status` | [`crate::status::RunStatus`] JSON: the run's phase (and, when done, its summary); a `get` returns the latest |
 //! | `alive/<role>/<id>` | liveliness token |
 
 /// Root of every polyc key.
@@ -63,11 +64,17 @@ pub fn metrics(run: &str, role: &str, id: &str) -> String {
 pub fn metrics_all(run: &str) -> String {
     format!("{ROOT}/{run}/metrics/**")
 }
+pub fn status(run: &str) -> String {
+    format!("{ROOT}/{run}/status")
+}
 pub fn alive(run: &str, role: &str, id: &str) -> String {
     format!("{ROOT}/{run}/alive/{role}/{id}")
 }
 pub fn alive_all(run: &str) -> String {
     format!("{ROOT}/{run}/alive/**")
+}
+pub fn alive_role(run: &str, role: &str) -> String {
+    format!("{ROOT}/{run}/alive/{role}/*")
 }
 
 /// The last chunk of a key (`polyc/r/transitions/w3` → `w3`).

@@ -91,6 +91,38 @@ impl Endpoints {
         Ok(c)
     }
 
+    /// Replaces port 0 in `tcp/` and `tls/` listen endpoints with a free port picked now,
+    /// so the process can say (and publish) where it listens: Zenoh binds port 0 but
+    /// reports no loopback locator back. The port is free when picked; another process
+    /// could take it before Zenoh binds, in which case opening fails and names it.
+    pub fn resolve_listen_ports(&mut self) -> Result<()> {
+        for ep in &mut self.listen {
+            let Some((proto, rest)) = ep.split_once('/') else {
+                continue;
+            };
+            if !matches!(proto, "tcp" | "tls") {
+                continue;
+            }
+            let (addr, meta) = match rest.split_once('#') {
+                Some((a, m)) => (a, Some(m)),
+                None => (rest, None),
+            };
+            let Some((host, "0")) = addr.rsplit_once(':') else {
+                continue;
+            };
+            let bind_host = host.trim_start_matches('[').trim_end_matches(']');
+            let port = std::net::TcpListener::bind((bind_host, 0))
+                .and_then(|l| l.local_addr())
+                .with_context(|| format!("picking a free port for {ep}"))?
+                .port();
+            *ep = match meta {
+                Some(m) => format!("{proto}/{host}:{port}#{m}"),
+                None => format!("{proto}/{host}:{port}"),
+            };
+        }
+        Ok(())
+    }
+
     /// Opens a session, naming the endpoints in the error if it fails.
     pub async fn open(&self) -> Result<zenoh::Session> {
         let c = self.config()?;
@@ -159,6 +191,65 @@ pub async fn put_json<T: Serialize>(session: &zenoh::Session, key: &str, value: 
         .await
         .map_err(|e| anyhow::anyhow!("{e}"))
         .with_context(|| format!("publishing {key}"))
+}
+
+/// The latest value published under a key, answered to every `get` whose key expression
+/// meets it — how a late joiner gets the current weights, checkpoint, status or
+/// certificate at once. One queryable per instance, served by a task that ends with
+/// the session.
+#[derive(Clone)]
+pub struct LatestValue {
+    latest: std::sync::Arc<std::sync::Mutex<Option<(String, zenoh::bytes::ZBytes)>>>,
+}
+
+impl LatestValue {
+    /// Declares a queryable on `key_expr` (which may hold wildcards, e.g.
+    /// `polyc/r/certificates/**`); replies carry `encoding`.
+    pub async fn declare(
+        session: &zenoh::Session,
+        key_expr: String,
+        encoding: Encoding,
+    ) -> Result<Self> {
+        let q = session
+            .declare_queryable(key_expr.clone())
+            .await
+            .map_err(zerr)
+            .with_context(|| format!("declaring a queryable on {key_expr}"))?;
+        let this = LatestValue {
+            latest: Default::default(),
+        };
+        let latest = this.latest.clone();
+        tokio::spawn(async move {
+            while let Ok(query) = q.recv_async().await {
+                let Some((key, bytes)) = latest.lock().unwrap().clone() else {
+                    continue;
+                };
+                let meets = zenoh::key_expr::KeyExpr::new(key.clone())
+                    .map(|k| query.key_expr().intersects(&k))
+                    .unwrap_or(false);
+                if meets {
+                    if let Err(e) = query
+                        .reply(key.clone(), bytes)
+                        .encoding(encoding.clone())
+                        .await
+                    {
+                        tracing::warn!("replying to get on {key}: {e}");
+                    }
+                }
+            }
+        });
+        Ok(this)
+    }
+
+    /// Makes `bytes`, published under `key`, the value every later `get` receives.
+    pub fn set(&self, key: impl Into<String>, bytes: impl Into<zenoh::bytes::ZBytes>) {
+        *self.latest.lock().unwrap() = Some((key.into(), bytes.into()));
+    }
+
+    /// The key and bytes held now.
+    pub fn get(&self) -> Option<(String, zenoh::bytes::ZBytes)> {
+        self.latest.lock().unwrap().clone()
+    }
 }
 
 /// Turns a zenoh error (a boxed trait object) into anyhow with context.

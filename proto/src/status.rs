@@ -7,6 +7,12 @@ use serde::{Deserialize, Serialize};
 
 pub const CERTIFICATE_SCHEMA_VERSION: u32 = 3;
 
+/// The current UTC time as RFC 3339 with whole seconds (`2026-12-17T08:09:32Z`), the
+/// form every time stamp in certificates, metrics and status takes.
+pub fn rfc3339_now() -> String {
+    humantime::format_rfc3339_seconds(std::time::SystemTime::now()).to_string()
+}
+
 /// One axis of a box in state coordinates.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Interval {
@@ -264,9 +270,10 @@ impl Certificate {
     }
 }
 
-/// A supervisor's deterministic evaluation of a policy version, published by `polyc up`
-/// after every update on `metrics/eval/<id>`: the learning curve when training episodes
-/// report no return (every episode started uniformly over the domain).
+/// The learner's deterministic evaluation of a policy version, published after every
+/// update on `metrics/eval/<learner id>` (while polishing, the frozen policy's): the
+/// learning curve when training episodes report no return (every episode started
+/// uniformly over the domain), and the figure that decides "solved".
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct EvalMetrics {
     pub run: String,
@@ -329,6 +336,200 @@ pub struct LearnerMetrics {
     #[serde(default)]
     pub fixed_point_risk: Option<f64>,
 }
+
+/// Where a run is in its lifecycle (train → polish → certify → done), as the learner
+/// publishes it on `status` and records it in every checkpoint, so a resumed learner
+/// continues in the phase it was killed in.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum RunPhase {
+    /// Policy, value net and critic train on the actors' transitions; the policy is
+    /// evaluated after every update.
+    #[default]
+    Training,
+    /// The policy is final (solved or the step budget spent); only the Lyapunov critic
+    /// trains, on transitions of that frozen policy.
+    Polishing,
+    /// The final checkpoint is written; the learner waits for its certificate.
+    Certifying,
+    /// `summary.json` is written; nothing more happens in this run.
+    Done,
+}
+
+impl RunPhase {
+    pub fn name(self) -> &'static str {
+        match self {
+            RunPhase::Training => "training",
+            RunPhase::Polishing => "polishing",
+            RunPhase::Certifying => "certifying",
+            RunPhase::Done => "done",
+        }
+    }
+}
+
+/// What a checkpoint says of the run it belongs to, beyond the weights: read from its
+/// `counters_json` by anyone (the certifier certifies a `certifying` checkpoint with the
+/// heuristic modes too, for the summary). Unknown fields are ignored.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct CheckpointPhase {
+    #[serde(default)]
+    pub phase: RunPhase,
+}
+
+/// The run's state, published by the learner on `polyc/<run>/status` (JSON) at every
+/// phase change and after every update; a `get` returns the latest. Dashboards and
+/// scripts wait for `phase == "done"`, whose message carries the summary.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct RunStatus {
+    pub schema_version: u32,
+    pub run: String,
+    pub env: String,
+    /// The learner's id.
+    pub learner: String,
+    pub phase: RunPhase,
+    pub policy_version: u64,
+    pub env_steps: u64,
+    pub updates: u64,
+    /// Transitions per update: an actor collects about batch_size / (live actors) at one
+    /// policy version before it waits for newer weights.
+    pub batch_size: usize,
+    /// Seconds since this learner started (a resumed run counts from its restart).
+    pub wall_s: f64,
+    /// The newest deterministic evaluation (the stop set): mean and std of the return.
+    pub eval_mean_return: Option<f64>,
+    pub eval_std_return: Option<f64>,
+    /// The return at or above which the environment counts as solved.
+    pub solved_return: f64,
+    /// Env steps at the first solved evaluation, if any.
+    pub solved_at_env_steps: Option<u64>,
+    /// Critic-only updates left while polishing.
+    pub polish_updates_left: Option<u64>,
+    /// The version whose certificate the run waits for (certifying, done).
+    pub final_version: Option<u64>,
+    /// The learner's Zenoh endpoints (what it listens on), so a client knows where to
+    /// connect; empty for a learner that only connects out.
+    pub endpoints: Vec<String>,
+    /// RFC 3339 UTC.
+    pub updated: String,
+    /// The run's summary (`summary.json`), once done.
+    pub summary: Option<RunSummary>,
+}
+
+/// `runs/<run>/summary.json`, also carried by the `done` status.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct RunSummary {
+    pub run: String,
+    pub env: String,
+    pub algo: String,
+    pub seed: u64,
+    /// The held-out evaluation of the final policy reaches the solved return.
+    pub solved: bool,
+    /// The stop set: the deterministic evaluation episodes that decided "solved" after
+    /// every update (the same seeds each time, so it favours the luckiest update).
+    pub eval_mean_return: f64,
+    pub eval_std_return: f64,
+    pub eval_episodes: usize,
+    /// Held-out: episodes from seeds never used for the stop decision.
+    pub heldout_mean_return: f64,
+    pub heldout_std_return: f64,
+    pub heldout_episodes: usize,
+    pub env_steps: u64,
+    /// Env steps at the first update whose evaluation was solved.
+    pub solved_at_env_steps: Option<u64>,
+    pub wall_s: f64,
+    pub solved_at_wall_s: Option<f64>,
+    pub policy_version: u64,
+    pub updates: u64,
+    pub dropped_stale: u64,
+    pub dropped_malformed: u64,
+    pub checkpoint: Option<String>,
+    /// The final certificate (the mode the learner waits for, sound by default): its
+    /// verdict, whether it is a proof (`sound`) or `heuristic`, its levels and the
+    /// proven volume.
+    pub verdict: Option<String>,
+    pub soundness: Option<String>,
+    pub c1: Option<f64>,
+    pub c2: Option<f64>,
+    pub certified_volume_fraction: Option<f64>,
+    pub empirical_roa_fraction: Option<f64>,
+    /// certified_volume_fraction / empirical_roa_fraction.
+    pub certified_over_empirical: Option<f64>,
+    pub mc_success_fraction: Option<f64>,
+    pub mc_success_lower_bound: Option<f64>,
+    pub certificate_elapsed_s: Option<f64>,
+    /// Sound mode: boxes evaluated and the closed loop's fixed points (kind and V).
+    pub boxes_evaluated: Option<u64>,
+    pub fixed_points: Vec<SummaryFixedPoint>,
+    /// The paper's heuristic validation of the same checkpoint, labelled: almost mode
+    /// (cell centres, violation components ≤ ε tolerated) and strict mode (cell
+    /// centres with an assumed local-slope margin). Neither is a proof.
+    pub heuristic_almost_verdict: Option<String>,
+    pub heuristic_almost_certified_volume_fraction: Option<f64>,
+    pub heuristic_strict_verdict: Option<String>,
+    pub heuristic_strict_certified_volume_fraction: Option<f64>,
+}
+
+/// A fixed point of the final closed loop, as the summary lists it.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct SummaryFixedPoint {
+    pub kind: String,
+    pub state: Vec<f64>,
+    #[serde(deserialize_with = "nan_if_null")]
+    pub v_low: f64,
+    #[serde(deserialize_with = "nan_if_null")]
+    pub v_high: f64,
+    pub in_certified_set: bool,
+}
+
+impl RunSummary {
+    /// Fills the certificate fields from the final certificate and the heuristic ones
+    /// from the heuristic certificates of the same version.
+    pub fn set_certificates(
+        &mut self,
+        cert: Option<&Certificate>,
+        almost: Option<&Certificate>,
+        strict: Option<&Certificate>,
+    ) {
+        self.verdict = cert.map(|c| c.verdict.clone());
+        self.soundness = cert.map(|c| c.soundness.clone());
+        self.c1 = cert.and_then(|c| c.c1);
+        self.c2 = cert.and_then(|c| c.c2);
+        self.certified_volume_fraction = cert.map(|c| c.certified_volume_fraction);
+        self.empirical_roa_fraction = cert.map(|c| c.empirical_roa_fraction);
+        self.certified_over_empirical = cert
+            .filter(|c| c.empirical_roa_fraction > 0.0)
+            .map(|c| c.certified_volume_fraction / c.empirical_roa_fraction);
+        self.mc_success_fraction = cert.map(|c| c.mc_success_fraction);
+        self.mc_success_lower_bound = cert.and_then(|c| c.mc_success_lower_bound);
+        self.certificate_elapsed_s = cert.map(|c| c.elapsed_s);
+        self.boxes_evaluated = cert
+            .and_then(|c| c.sound.as_ref())
+            .map(|s| s.boxes_evaluated);
+        self.fixed_points = cert
+            .map(|c| {
+                c.fixed_points
+                    .iter()
+                    .map(|f| SummaryFixedPoint {
+                        kind: f.kind.clone(),
+                        state: f.state.clone(),
+                        v_low: f.v_low,
+                        v_high: f.v_high,
+                        in_certified_set: f.in_certified_set,
+                    })
+                    .collect()
+            })
+            .unwrap_or_default();
+        self.heuristic_almost_verdict = almost.map(|c| c.verdict.clone());
+        self.heuristic_almost_certified_volume_fraction =
+            almost.map(|c| c.certified_volume_fraction);
+        self.heuristic_strict_verdict = strict.map(|c| c.verdict.clone());
+        self.heuristic_strict_certified_volume_fraction =
+            strict.map(|c| c.certified_volume_fraction);
+    }
+}
+
+/// The schema version of [`RunStatus`] (and the summary it carries).
+pub const STATUS_SCHEMA_VERSION: u32 = 1;
 
 /// A rollout worker's metrics.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]

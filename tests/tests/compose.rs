@@ -1,10 +1,12 @@
-//! The docker-compose cluster of `deploy/docker-compose.yml`, for real: the image built
-//! by `deploy/build-images.sh`, a router, a learner, a certifier and actors in
-//! containers on a private network. Through the router's REST plugin (plain HTTP from
-//! this test, as a dashboard would) a certificate arrives; scaling actors from 1 to 3
-//! brings the third actor's transitions into training; `down` keeps the runs volume
-//! and `up` again resumes the learner where it stopped; `down -v` cleans up (always,
-//! also when the test fails).
+//! The docker-compose cluster of `deploy/docker-compose.yml`, for real, with the quick
+//! start's defaults: the image built by `deploy/build-images.sh`, a router, a learner, a
+//! certifier and two actors in containers on a private network. Through the router's
+//! REST plugin (plain HTTP from this test, as a dashboard would) a certificate arrives;
+//! scaling actors from 2 to 3 brings the third actor's transitions into training;
+//! `down` keeps the runs volume and `up` again resumes the learner where it stopped;
+//! the run then ends by itself — `GET /polyc/<run>/status` says `done` — and the
+//! summary on the volume shows it solved with a validated sound certificate;
+//! `down -v` cleans up (always, also when the test fails).
 //!
 //! Needs Docker and docker-compose: outside CI a machine without them skips with a
 //! message; under `CI=true` the test fails instead.
@@ -12,7 +14,7 @@
 use polyc_tests::compose::{build_image, docker_or_skip, in_ci, repo_root, Compose};
 use polyc_tests::http::{self, next_put, open_sse};
 use polyc_tests::*;
-use proto::status::{Certificate, LearnerMetrics};
+use proto::status::{Certificate, LearnerMetrics, RunPhase, RunStatus, RunSummary};
 use std::collections::BTreeSet;
 use std::time::{Duration, Instant};
 
@@ -52,8 +54,7 @@ fn compose_cluster_trains_scales_and_resumes() {
     let run = unique_run("compose");
     let (zport, hport) = (free_port(), free_port());
     let rest = format!("127.0.0.1:{hport}");
-    // Small updates, a coarse certifier grid and frequent checkpoints keep the test at
-    // a few minutes; the file's defaults are the full-size ones.
+    // The quick start's settings: only the run id and the host ports differ.
     let cluster = Compose::new(
         &run,
         &repo_root().join("deploy/docker-compose.yml"),
@@ -61,16 +62,12 @@ fn compose_cluster_trains_scales_and_resumes() {
             ("POLYC_RUN", run.clone()),
             ("POLYC_ZENOH_PORT", zport.to_string()),
             ("POLYC_REST_PORT", hport.to_string()),
-            ("POLYC_BATCH_SIZE", "1024".into()),
-            ("POLYC_N_STEPS", "256".into()),
-            ("POLYC_CHECKPOINT_EVERY", "2".into()),
-            ("POLYC_CERT_GRID", "51x51".into()),
-            ("POLYC_MC_TRIALS", "100".into()),
         ],
     );
-    let long = Duration::from_secs(180);
+    let long = Duration::from_secs(300);
+    let started = Instant::now();
     cluster
-        .run(&["up", "-d", "--scale", "actor=1"], long)
+        .run(&["up", "-d", "--scale", "actor=2"], long)
         .unwrap();
 
     // A certificate, through the router's REST plugin.
@@ -80,7 +77,6 @@ fn compose_cluster_trains_scales_and_resumes() {
     let cert: Certificate = serde_json::from_value(sample["value"].clone())
         .unwrap_or_else(|e| panic!("certificate JSON ({e}): {sample}"));
     assert_eq!(cert.run, run);
-    assert_eq!(cert.grid, [51, 51]);
     assert!(matches!(
         cert.verdict.as_str(),
         "validated" | "not_validated"
@@ -89,12 +85,11 @@ fn compose_cluster_trains_scales_and_resumes() {
     // The Python dashboard (examples/dashboard.py, eclipse-zenoh) sees it too.
     dashboard_sees_certificate(&run, zport);
 
-    // Scale 1 → 3: the learner's metrics name all three workers, i.e. it trained on
-    // the transitions of the two new ones. Worker ids are `<hostname>-1` and a
-    // container's hostname is its short id.
+    // Scale 2 → 3: the learner's metrics name all three workers, i.e. it trained on
+    // the transitions of the new one. Worker ids are `<hostname>-1` and a container's
+    // hostname is its short id.
     let sse = open_sse(&rest, &format!("/polyc/{run}/metrics/learner/**"), long).unwrap();
     let first = wait_learner(&sse, &run, long, "learner metrics", |_| true);
-    assert_eq!(first.workers_seen.len(), 1, "{first:?}");
     cluster
         .run(&["up", "-d", "--no-recreate", "--scale", "actor=3"], long)
         .unwrap();
@@ -107,9 +102,10 @@ fn compose_cluster_trains_scales_and_resumes() {
     let seen: BTreeSet<String> = scaled.workers_seen.iter().cloned().collect();
     assert_eq!(seen, expected, "{scaled:?}");
     assert_eq!(scaled.dropped_malformed, 0, "{scaled:?}");
+    assert!(scaled.policy_version > first.policy_version);
     drop(sse);
 
-    // `down` keeps the volume; the learner's final checkpoint is on it.
+    // `down` keeps the volume; the learner's checkpoint is on it.
     let before = scaled.policy_version;
     cluster.run(&["down", "-t", "30"], long).unwrap();
     assert!(
@@ -120,7 +116,7 @@ fn compose_cluster_trains_scales_and_resumes() {
     // `up` again: the learner resumes from that checkpoint — its versions continue
     // above the last one seen before `down` instead of starting again at 1.
     cluster
-        .run(&["up", "-d", "--scale", "actor=1"], long)
+        .run(&["up", "-d", "--scale", "actor=2"], long)
         .unwrap();
     let sse = open_sse(&rest, &format!("/polyc/{run}/metrics/learner/**"), long).unwrap();
     let resumed = wait_learner(&sse, &run, long, "the resumed learner's metrics", |_| true);
@@ -138,6 +134,60 @@ fn compose_cluster_trains_scales_and_resumes() {
         "the learner's logs do not say it resumed:\n{logs}"
     );
     drop(sse);
+
+    // The run ends by itself: solved, polished, certified. Its status, asked through
+    // the REST plugin, says done and carries the summary.
+    let status_path = format!("/polyc/{run}/status");
+    let deadline = Instant::now() + Duration::from_secs(900);
+    let status: RunStatus = loop {
+        let last = http::get_json(&rest, &status_path, Duration::from_secs(15));
+        if let Ok(serde_json::Value::Array(a)) = &last {
+            if let Some(st) = a
+                .first()
+                .and_then(|s| serde_json::from_value::<RunStatus>(s["value"].clone()).ok())
+            {
+                if st.phase == RunPhase::Done {
+                    break st;
+                }
+            }
+        }
+        assert!(
+            Instant::now() < deadline,
+            "no `done` status within 900 s; last answer {last:?}\n{}",
+            cluster.logs(Some("learner"))
+        );
+        std::thread::sleep(Duration::from_secs(2));
+    };
+    eprintln!(
+        "the cluster's run was done {:.0} s after `up` (with a down/up in between)",
+        started.elapsed().as_secs_f64()
+    );
+    let summary = status
+        .summary
+        .clone()
+        .expect("a done status carries the summary");
+    assert!(summary.solved, "{summary:#?}");
+    assert_eq!(
+        summary.verdict.as_deref(),
+        Some("validated"),
+        "{summary:#?}"
+    );
+    assert_eq!(summary.soundness.as_deref(), Some("sound"), "{summary:#?}");
+    // The same summary is on the volume (`docker cp` needs no tools in the image).
+    let learner = cluster.containers("learner").unwrap();
+    let copy = std::env::temp_dir().join(format!("{run}-summary.json"));
+    let mut cp = std::process::Command::new("docker");
+    cp.args(["cp", &format!("{}:/runs/{run}/summary.json", learner[0])])
+        .arg(&copy);
+    polyc_tests::compose::check(
+        polyc_tests::compose::run_timeout(cp, Duration::from_secs(60)).unwrap(),
+        "docker cp summary.json",
+    )
+    .unwrap();
+    let on_volume: RunSummary =
+        serde_json::from_str(&std::fs::read_to_string(&copy).unwrap()).unwrap();
+    let _ = std::fs::remove_file(&copy);
+    assert_eq!(on_volume, summary);
 
     // `down -v` removes everything, volume included.
     cluster.run(&["down", "-v", "-t", "30"], long).unwrap();

@@ -21,6 +21,8 @@ async fn up_then_eval_writes_a_consistent_csv() {
             &run,
             "--runs-dir",
             runs.to_str().unwrap(),
+            "--critic-polish-updates",
+            "0",
             "--max-env-steps",
             "8192",
             "--listen",

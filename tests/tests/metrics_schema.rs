@@ -8,6 +8,7 @@ use serde_json::Value;
 use std::time::Duration;
 
 const SCHEMA: &str = include_str!("../../docs/metrics.schema.json");
+const STATUS_SCHEMA: &str = include_str!("../../docs/status.schema.json");
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn learner_and_actor_metrics_validate_against_the_documented_schema() {
@@ -73,7 +74,7 @@ async fn learner_and_actor_metrics_validate_against_the_documented_schema() {
 }
 
 /// `polyc up` publishes its deterministic evaluation after every update on
-/// `metrics/eval/up` (the learning curve when every training episode starts uniformly
+/// `metrics/eval/learner-0` (the learning curve when every training episode starts uniformly
 /// over the domain, as by default); each message validates as `$defs/eval` only, and
 /// the last one is the evaluation of the final policy version.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -96,6 +97,8 @@ async fn up_evaluations_validate_against_the_documented_schema() {
             "--listen",
             &ep,
             "--no-progress",
+            "--critic-polish-updates",
+            "0",
             "--max-env-steps",
             "16384",
             "--eval-episodes",
@@ -113,17 +116,33 @@ async fn up_evaluations_validate_against_the_documented_schema() {
     let sub = subscribe(&session, &format!("polyc/{run}/metrics/eval/**"))
         .await
         .unwrap();
+    let status_sub = subscribe(&session, &format!("polyc/{run}/status"))
+        .await
+        .unwrap();
+    let status_schema: Value = serde_json::from_str(STATUS_SCHEMA).unwrap();
+    let mut phases: Vec<String> = Vec::new();
     let mut seen: Vec<Value> = Vec::new();
     let deadline = std::time::Instant::now() + Duration::from_secs(120);
     while up.exited().is_none() {
         assert!(std::time::Instant::now() < deadline, "{}", up.report());
+        // Every status message validates against docs/status.schema.json.
+        while let Ok(Some(st)) = status_sub.try_recv() {
+            assert_eq!(st.encoding().to_string(), "application/json");
+            let v: Value = serde_json::from_slice(&st.payload().to_bytes()).unwrap();
+            let errors = validate(&status_schema, &v);
+            assert!(errors.is_empty(), "status: {errors:#?}\n{v:#}");
+            let phase = v["phase"].as_str().unwrap().to_string();
+            if phases.last() != Some(&phase) {
+                phases.push(phase);
+            }
+        }
         let Ok(Ok(sample)) =
             tokio::time::timeout(Duration::from_millis(200), sub.recv_async()).await
         else {
             continue;
         };
         let key = sample.key_expr().as_str().to_string();
-        assert_eq!(key, format!("polyc/{run}/metrics/eval/up"));
+        assert_eq!(key, format!("polyc/{run}/metrics/eval/learner-0"));
         assert_eq!(sample.encoding().to_string(), "application/json", "{key}");
         let v: Value = serde_json::from_slice(&sample.payload().to_bytes()).unwrap();
         let errors = validate_def(&schema, "eval", &v);
@@ -140,6 +159,21 @@ async fn up_evaluations_validate_against_the_documented_schema() {
         seen.push(v);
     }
     assert!(up.exited().is_some_and(|s| s.success()), "{}", up.report());
+    while let Ok(Some(st)) = status_sub.try_recv() {
+        let v: Value = serde_json::from_slice(&st.payload().to_bytes()).unwrap();
+        assert!(validate(&status_schema, &v).is_empty(), "{v:#}");
+        let phase = v["phase"].as_str().unwrap().to_string();
+        if phases.last() != Some(&phase) {
+            phases.push(phase);
+        }
+    }
+    // No polish (--critic-polish-updates 0): training, then certifying, then done.
+    assert_eq!(
+        phases,
+        ["training", "certifying", "done"],
+        "{}",
+        up.report()
+    );
     // Some of the early messages may have gone out before we subscribed; the rest are
     // one per update, in order, ending with the final version.
     assert!(
