@@ -56,6 +56,9 @@ async fn learner_and_actor_metrics_validate_against_the_documented_schema() {
             } else if key == format!("polyc/{run}/metrics/actor/w0") {
                 actor_ok = true;
                 ("actor", "learner")
+            } else if key == format!("polyc/{run}/metrics/eval/learner-{}", learner.pid()) {
+                // The learner's evaluation after every update.
+                ("eval", "learner")
             } else {
                 panic!("unexpected metrics key {key}: {v}");
             };
