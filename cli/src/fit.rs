@@ -76,10 +76,10 @@ pub async fn run(a: FitCriticArgs) -> Result<()> {
          Lie-violation fraction {:.3} → {:.3}",
         fitted.stats.len(),
         fitted.stats.iter().map(|s| s.transitions).sum::<usize>(),
-        first.lyapunov_risk,
-        last.lyapunov_risk,
-        first.lie_violation_fraction,
-        last.lie_violation_fraction,
+        first.metrics.lyapunov_risk,
+        last.metrics.lyapunov_risk,
+        first.metrics.lie_violation_fraction,
+        last.metrics.lie_violation_fraction,
     );
     println!("{}", a.out.display());
     Ok(())

@@ -13,6 +13,7 @@
 use anyhow::{bail, Result};
 use nalgebra::DMatrix;
 use nn::{clip_global_norm, Adam, DiagGaussian, Mat, Mlp, RunningNorm, Vector};
+use proto::status::UpdateMetrics;
 use rand::rngs::StdRng;
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
@@ -210,32 +211,16 @@ impl<'a> Segment<'a> {
     }
 }
 
-/// What one update reports.
-#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+/// What one update reports: the published figures ([`UpdateMetrics`], embedded as they
+/// are in the learner's metrics) and the learner's own counters.
+#[derive(Clone, Debug, Default)]
 pub struct UpdateStats {
+    pub metrics: UpdateMetrics,
     pub transitions: usize,
-    pub policy_loss: f64,
-    pub value_loss: f64,
-    pub entropy: f64,
-    pub approx_kl: f64,
-    pub clip_fraction: f64,
-    pub lyapunov_risk: f64,
-    pub lie_violation_fraction: f64,
-    pub critic_min: f64,
-    pub critic_max: f64,
-    pub critic_at_equilibrium: f64,
-    pub beta: f64,
     pub skipped_nonfinite_steps: u64,
     /// Counterexample states and fixed points that entered this update's critic risk.
     pub counterexamples: usize,
     pub fixed_points: usize,
-    /// Mean per-transition risk of the counterexample pairs (unweighted), over the last
-    /// critic epoch; None when no counterexample entered the risk.
-    pub counterexample_risk: Option<f64>,
-    /// Fraction of counterexample pairs with `L V + a·V ≥ 0` under the updated critic.
-    pub counterexample_violation_fraction: Option<f64>,
-    /// Mean fixed-point hinge `max(0, q − V(p))` (unweighted), over the last critic epoch.
-    pub fixed_point_risk: Option<f64>,
 }
 
 /// States the certifier reported, in state coordinates, with the environment that
@@ -456,19 +441,20 @@ impl Polyc {
         };
 
         // Lines 10–12: train V_θ on the discretised Lyapunov risk over the buffer.
-        stats.lyapunov_risk = self.train_critic(&obs, &critic_next, &eq, &probes, &mut stats);
+        stats.metrics.lyapunov_risk =
+            self.train_critic(&obs, &critic_next, &eq, &probes, &mut stats);
         if probes.cex.ncols() > 0 {
             let lie = self.lie_derivative(&probes.cex, &probes.cex_next);
             let v = self.critic.forward(&probes.cex);
             let a = self.cfg.risk_rate;
             let bad = lie.iter().zip(v.iter()).filter(|(&l, &v)| l + a * v >= 0.0);
-            stats.counterexample_violation_fraction =
+            stats.metrics.counterexample_violation_fraction =
                 Some(bad.count() as f64 / probes.cex.ncols() as f64);
         }
         if self.policy_frozen {
             let lie = self.lie_derivative(&obs, &critic_next);
             self.critic_stats(&obs, &eq, &lie, &mut stats);
-            stats.beta = self.beta as f64;
+            stats.metrics.beta = self.beta as f64;
             return Ok(stats);
         }
 
@@ -492,7 +478,7 @@ impl Polyc {
             let mean_lie = lie.iter().map(|&l| l as f64).sum::<f64>() / n as f64;
             self.beta = (self.beta + self.cfg.beta_lr * mean_lie as f32).clamp(0.0, 1.0);
         }
-        stats.beta = self.beta as f64;
+        stats.metrics.beta = self.beta as f64;
 
         // Lines 18–21: PPO-clip on the policy, regression of V^r on the returns.
         self.train_policy_and_value(&obs, &actions, &old_logp, &adv_l, &returns, &mut stats);
@@ -501,10 +487,10 @@ impl Polyc {
 
     fn critic_stats(&self, obs: &Mat, eq: &Mat, lie: &[f32], stats: &mut UpdateStats) {
         let crit_obs = self.critic.forward(obs);
-        stats.critic_min = crit_obs.min() as f64;
-        stats.critic_max = crit_obs.max() as f64;
-        stats.critic_at_equilibrium = self.critic.forward(eq)[0] as f64;
-        stats.lie_violation_fraction =
+        stats.metrics.critic_min = crit_obs.min() as f64;
+        stats.metrics.critic_max = crit_obs.max() as f64;
+        stats.metrics.critic_at_equilibrium = self.critic.forward(eq)[0] as f64;
+        stats.metrics.lie_violation_fraction =
             lie.iter().filter(|&&l| l >= 0.0).count() as f64 / lie.len().max(1) as f64;
     }
 
@@ -689,8 +675,8 @@ impl Polyc {
                 last_fp = (kf > 0).then(|| epoch_fp / steps as f64);
             }
         }
-        stats.counterexample_risk = last_cex;
-        stats.fixed_point_risk = last_fp;
+        stats.metrics.counterexample_risk = last_cex;
+        stats.metrics.fixed_point_risk = last_fp;
         last_epoch_risk
     }
 
@@ -885,11 +871,11 @@ impl Polyc {
             }
         }
         let total = (self.cfg.epochs * n) as f64;
-        stats.policy_loss = pl / steps as f64;
-        stats.value_loss = vl / steps as f64;
-        stats.approx_kl = kl / total;
-        stats.clip_fraction = cf / total;
-        stats.entropy = self.dist.entropy() as f64;
+        stats.metrics.policy_loss = pl / steps as f64;
+        stats.metrics.value_loss = vl / steps as f64;
+        stats.metrics.approx_kl = kl / total;
+        stats.metrics.clip_fraction = cf / total;
+        stats.metrics.entropy = self.dist.entropy() as f64;
     }
 }
 
@@ -1255,8 +1241,8 @@ mod tests {
             "weight 0 is not off"
         );
         assert_eq!(s_off.counterexamples, 0);
-        assert_eq!(s_off.counterexample_risk, None);
-        assert_eq!(s_none.counterexample_violation_fraction, None);
+        assert_eq!(s_off.metrics.counterexample_risk, None);
+        assert_eq!(s_none.metrics.counterexample_violation_fraction, None);
         let (_, s_on) = train(5.0, true);
         assert_eq!(s_on.counterexamples, bad.len());
         // The untrained-on critic's violation fraction at the same states, for comparison.
@@ -1277,12 +1263,12 @@ mod tests {
                 .count() as f64
                 / bad.len() as f64
         };
-        let frac_on = s_on.counterexample_violation_fraction.unwrap();
+        let frac_on = s_on.metrics.counterexample_violation_fraction.unwrap();
         assert!(
             frac_on < frac_off,
             "violating fraction at the counterexamples: {frac_on} trained on them, \
              {frac_off} without"
         );
-        assert!(s_on.counterexample_risk.unwrap().is_finite());
+        assert!(s_on.metrics.counterexample_risk.unwrap().is_finite());
     }
 }

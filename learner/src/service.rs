@@ -361,24 +361,11 @@ impl Learner {
                 0.0
             },
             wall_s: wall,
-            policy_loss: s.policy_loss,
-            value_loss: s.value_loss,
-            entropy: s.entropy,
-            approx_kl: s.approx_kl,
-            clip_fraction: s.clip_fraction,
-            lyapunov_risk: s.lyapunov_risk,
-            lie_violation_fraction: s.lie_violation_fraction,
-            critic_min: s.critic_min,
-            critic_max: s.critic_max,
-            critic_at_equilibrium: s.critic_at_equilibrium,
-            beta: s.beta,
             update_s,
             counterexample_sets: self.cex_sets,
             counterexamples_buffered: self.cex.len() as u64,
             fixed_points_buffered: self.fixed_points.len() as u64,
-            counterexample_risk: s.counterexample_risk,
-            counterexample_violation_fraction: s.counterexample_violation_fraction,
-            fixed_point_risk: s.fixed_point_risk,
+            update: s.metrics.clone(),
         }
     }
 }
@@ -597,7 +584,7 @@ pub async fn run(
                 m.steps_per_s = (l.counters.env_steps - start_steps) as f64 / wall.max(1e-9);
                 writeln!(metrics_log, "{}", serde_json::to_string(&m)?).ok();
                 proto::net::put_json(&session, &metrics_key, &m).await?;
-                tracing::debug!(version = l.version, ?m.mean_return, risk = stats.lyapunov_risk, "update");
+                tracing::debug!(version = l.version, ?m.mean_return, risk = stats.metrics.lyapunov_risk, "update");
                 if l.version.is_multiple_of(l.cfg.checkpoint_every.max(1)) {
                     last_checkpoint = Some(save_and_publish(&l, &shared, &ckpt_pub).await?);
                 }

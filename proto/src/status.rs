@@ -296,6 +296,27 @@ pub struct LearnerMetrics {
     pub episodes: u64,
     pub steps_per_s: f64,
     pub wall_s: f64,
+    pub update_s: f64,
+    /// Counterexample sets accepted from the certifier on `counterexamples/<version>`.
+    #[serde(default)]
+    pub counterexample_sets: u64,
+    /// Counterexample states in the learner's buffer (the most recent ones, bounded).
+    #[serde(default)]
+    pub counterexamples_buffered: u64,
+    /// Non-equilibrium fixed points of the newest set, held for the critic's risk.
+    #[serde(default)]
+    pub fixed_points_buffered: u64,
+    /// What the update itself reports (flattened: its fields sit at the top level).
+    #[serde(flatten)]
+    pub update: UpdateMetrics,
+}
+
+/// The figures one update of the learner's algorithm reports, published as part of
+/// [`LearnerMetrics`]: the learner's update returns this type and the metrics embed it,
+/// so a statistic cannot be computed and then left out of (or mis-copied into) the
+/// metrics.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct UpdateMetrics {
     pub policy_loss: f64,
     pub value_loss: f64,
     pub entropy: f64,
@@ -308,16 +329,6 @@ pub struct LearnerMetrics {
     pub critic_max: f64,
     pub critic_at_equilibrium: f64,
     pub beta: f64,
-    pub update_s: f64,
-    /// Counterexample sets accepted from the certifier on `counterexamples/<version>`.
-    #[serde(default)]
-    pub counterexample_sets: u64,
-    /// Counterexample states in the learner's buffer (the most recent ones, bounded).
-    #[serde(default)]
-    pub counterexamples_buffered: u64,
-    /// Non-equilibrium fixed points of the newest set, held for the critic's risk.
-    #[serde(default)]
-    pub fixed_points_buffered: u64,
     /// Mean per-transition risk of the counterexample pairs in this update's last critic
     /// epoch (unweighted); null when none entered the risk.
     #[serde(default)]

@@ -117,7 +117,7 @@ async fn counterexamples_reach_the_critics_risk_and_garbage_is_counted() {
         Duration::from_secs(60),
         &mut [&mut learner, &mut actor],
         "an update that trained on the counterexamples",
-        |_, m| m.counterexample_risk.is_some(),
+        |_, m| m.update.counterexample_risk.is_some(),
     )
     .await
     .unwrap_or_else(|e| panic!("{e:#}\n{}", reports(&[&learner, &actor])));
@@ -131,14 +131,14 @@ async fn counterexamples_reach_the_critics_risk_and_garbage_is_counted() {
         "each of {labels:?} must be dropped as malformed: {m:?}"
     );
     let (risk, frac, fixed) = (
-        m.counterexample_risk.unwrap(),
-        m.counterexample_violation_fraction,
-        m.fixed_point_risk,
+        m.update.counterexample_risk.unwrap(),
+        m.update.counterexample_violation_fraction,
+        m.update.fixed_point_risk,
     );
     assert!(risk.is_finite() && risk >= 0.0, "{m:?}");
     assert!(frac.is_some_and(|f| (0.0..=1.0).contains(&f)), "{m:?}");
     assert!(fixed.is_some_and(|f| f.is_finite() && f >= 0.0), "{m:?}");
-    assert!(m.lyapunov_risk.is_finite(), "{m:?}");
+    assert!(m.update.lyapunov_risk.is_finite(), "{m:?}");
 
     // The next update trains on them again (the buffer persists), and the learner stays up.
     let v = m.policy_version;
@@ -151,7 +151,7 @@ async fn counterexamples_reach_the_critics_risk_and_garbage_is_counted() {
     )
     .await
     .unwrap();
-    assert!(m2.counterexample_risk.is_some(), "{m2:?}");
+    assert!(m2.update.counterexample_risk.is_some(), "{m2:?}");
     assert_eq!(m2.counterexamples_buffered, set.states.len() as u64);
     let stderr = learner.stderr();
     assert!(

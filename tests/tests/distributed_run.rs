@@ -102,7 +102,7 @@ async fn learner_certifier_and_two_actors() {
     assert_eq!(last.dropped_malformed, 0, "{last:?}");
     assert!(last.transitions_trained > 0 && last.env_steps >= last.transitions_trained);
     assert!(
-        last.policy_loss.is_finite() && last.value_loss.is_finite(),
+        last.update.policy_loss.is_finite() && last.update.value_loss.is_finite(),
         "{last:?}"
     );
 

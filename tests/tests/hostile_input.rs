@@ -222,7 +222,9 @@ async fn hostile_transitions_are_dropped_and_counted() {
     assert_eq!(m.workers_seen, ["good"], "{m:?}");
     assert_eq!(m.episodes, valid.episode_returns.len() as u64, "{m:?}");
     assert!(
-        m.policy_loss.is_finite() && m.value_loss.is_finite() && m.lyapunov_risk.is_finite(),
+        m.update.policy_loss.is_finite()
+            && m.update.value_loss.is_finite()
+            && m.update.lyapunov_risk.is_finite(),
         "the update produced non-finite losses: {m:?}"
     );
 
