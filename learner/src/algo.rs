@@ -10,9 +10,10 @@
 //! [`Counterexamples`] and enter every later critic update's risk (see
 //! [`PolycConfig::counterexample_weight`] and [`PolycConfig::fixed_point_weight`]).
 
+use crate::ppo::{gae, policy_gradient, shaped_advantage, value_gradient, PolicyBatch};
 use anyhow::{bail, Result};
 use nalgebra::DMatrix;
-use nn::{clip_global_norm, Adam, DiagGaussian, Mat, Mlp, RunningNorm, Vector};
+use nn::{clip_global_norm, Adam, DiagGaussian, Mat, Mlp, MlpGrads, RunningNorm, Vector};
 use proto::status::UpdateMetrics;
 use rand::rngs::StdRng;
 use rand::seq::SliceRandom;
@@ -254,50 +255,56 @@ impl Probes {
 }
 
 /// Column layout of one critic step's forward pass:
-/// `[s (m) | s' (m) | s* | c (kc) | c' (kc) | p (kf)]`.
+/// `[s (m) | s' (m) | s* | c (kc) | c' (kc) | p (kf)]`: `m` transitions of the batch,
+/// the equilibrium, `kc` counterexample pairs and `kf` fixed points.
 #[derive(Clone, Copy, Debug)]
-struct Columns {
-    m: usize,
-    kc: usize,
-    kf: usize,
+pub struct Columns {
+    pub m: usize,
+    pub kc: usize,
+    pub kf: usize,
 }
 
 impl Columns {
-    fn eq(&self) -> usize {
+    /// The column of s*.
+    pub fn eq(&self) -> usize {
         2 * self.m
     }
-    fn cex(&self, j: usize) -> usize {
+    /// The column of counterexample state c_j.
+    pub fn cex(&self, j: usize) -> usize {
         2 * self.m + 1 + j
     }
-    fn cex_next(&self, j: usize) -> usize {
+    /// The column of c_j's successor c'_j.
+    pub fn cex_next(&self, j: usize) -> usize {
         2 * self.m + 1 + self.kc + j
     }
-    fn fixed(&self, j: usize) -> usize {
+    /// The column of fixed point p_j.
+    pub fn fixed(&self, j: usize) -> usize {
         2 * self.m + 1 + 2 * self.kc + j
     }
-    fn total(&self) -> usize {
+    /// Columns in all.
+    pub fn total(&self) -> usize {
         2 * self.m + 1 + 2 * self.kc + self.kf
     }
 }
 
 /// The risk of one critic step and its gradient with respect to the critic's outputs.
-struct StepRisk {
+#[derive(Clone, Debug)]
+pub struct StepRisk {
     /// The batch's risk: mean per-transition risk plus V(s*)² (what `lyapunov_risk`
     /// reports, comparable with and without counterexamples).
-    batch: f64,
+    pub batch: f64,
     /// Mean per-transition risk of the counterexample pairs (unweighted; 0 if none).
-    counterexample: f64,
+    pub counterexample: f64,
     /// Mean fixed-point hinge (unweighted; 0 if none).
-    fixed_point: f64,
+    pub fixed_point: f64,
     /// `batch + counterexample_weight·counterexample + fixed_point_weight·fixed_point`.
-    #[cfg_attr(not(test), allow(dead_code))]
-    total: f64,
-    /// ∂total/∂V at every column.
-    grad: Mat,
+    pub total: f64,
+    /// ∂total/∂V at every column (`1 × cols.total()`).
+    pub grad: Mat,
 }
 
 /// The `p` quantile (nearest rank) of `v`; NaN sorts last.
-fn quantile(v: &[f32], p: f32) -> f32 {
+pub fn quantile(v: &[f32], p: f32) -> f32 {
     if v.is_empty() {
         return 0.0;
     }
@@ -461,17 +468,18 @@ impl Polyc {
         // Line 14–16: GAE(λ) advantages and returns under the value net V^r.
         let v_obs = self.value.forward(&obs);
         let v_next = self.value.forward(&next);
-        let (adv, returns) = self.gae(segments, v_obs.as_slice(), v_next.as_slice());
+        let (adv, returns) = gae(
+            segments,
+            v_obs.as_slice(),
+            v_next.as_slice(),
+            self.cfg.gamma,
+            self.cfg.gae_lambda,
+        );
 
         // Line 17: A_L = (1 − β)·Â + β·min(0, −L V_θ), with L V_θ under the updated critic.
         let lie = self.lie_derivative(&obs, &next);
         self.critic_stats(&obs, &eq, &lie, &mut stats);
-        let beta = self.beta;
-        let adv_l: Vec<f32> = adv
-            .iter()
-            .zip(&lie)
-            .map(|(&a, &l)| (1.0 - beta) * a + beta * (-l).min(0.0))
-            .collect();
+        let adv_l = shaped_advantage(&adv, &lie, self.beta);
 
         // Optional Lagrangian step on β (paper, end of Section IV.B): β ← β + α·E[L V].
         if self.cfg.beta_lr > 0.0 {
@@ -502,36 +510,6 @@ impl Polyc {
             .zip(vn.iter())
             .map(|(&a, &b)| (b - a) / self.dt)
             .collect()
-    }
-
-    /// GAE(λ) per environment column of each segment; cut at episode ends, bootstrapped
-    /// from V(s') unless the episode terminated.
-    fn gae(&self, segments: &[Segment], v: &[f32], vn: &[f32]) -> (Vec<f32>, Vec<f32>) {
-        let (g, lam) = (self.cfg.gamma, self.cfg.gae_lambda);
-        let n = v.len();
-        let mut adv = vec![0.0f32; n];
-        let mut offset = 0;
-        for s in segments {
-            for e in 0..s.n_envs {
-                let mut last = 0.0f32;
-                for t in (0..s.n_steps).rev() {
-                    let i = t * s.n_envs + e;
-                    let j = offset + i;
-                    let not_term = if s.terminated[i] { 0.0 } else { 1.0 };
-                    let not_done = if s.terminated[i] || s.truncated[i] {
-                        0.0
-                    } else {
-                        1.0
-                    };
-                    let delta = s.rewards[i] + g * not_term * vn[j] - v[j];
-                    last = delta + g * lam * not_done * last;
-                    adv[j] = last;
-                }
-            }
-            offset += s.n_envs * s.n_steps;
-        }
-        let returns = adv.iter().zip(v).map(|(a, v)| a + v).collect();
-        (adv, returns)
     }
 
     /// Counterexample pairs (s, s' = F(s) with F one step of the current policy mean)
@@ -652,11 +630,7 @@ impl Polyc {
                     x.column_mut(cols.fixed(j))
                         .copy_from(&probes.fixed.column(j));
                 }
-                let (out, tape) = self.critic.forward_train(&x);
-                let q = quantile(&out.as_slice()[..m], FIXED_POINT_QUANTILE);
-                let r = self.step_risk(&x, &out, cols, q);
-                grads.fill_zero();
-                self.critic.backward(&tape, &r.grad, &mut grads);
+                let r = self.critic_gradient(&x, cols, &mut grads);
                 let norm = clip_global_norm(&mut grads.slices_mut(), self.cfg.max_grad_norm);
                 if !norm.is_finite() {
                     stats.skipped_nonfinite_steps += 1;
@@ -680,6 +654,18 @@ impl Polyc {
         last_epoch_risk
     }
 
+    /// [`Polyc::step_risk`] of the critic on the columns `cols` of `x`, `q` the
+    /// [`FIXED_POINT_QUANTILE`] of V over the minibatch's states, with the critic's
+    /// parameter gradient of its total written into `grads` (overwritten).
+    pub fn critic_gradient(&self, x: &Mat, cols: Columns, grads: &mut MlpGrads) -> StepRisk {
+        let (out, tape) = self.critic.forward_train(x);
+        let q = quantile(&out.as_slice()[..cols.m], FIXED_POINT_QUANTILE);
+        let r = self.step_risk(x, &out, cols, q);
+        grads.fill_zero();
+        self.critic.backward(&tape, &r.grad, grads);
+        r
+    }
+
     /// The risk of one critic step, given the critic's outputs `out` on the columns
     /// `cols` of `x` (normalised observations), and its gradient with respect to `out`:
     ///
@@ -690,7 +676,7 @@ impl Polyc {
     ///
     /// where `ℓ(s, s') = max(−V(s), 0) + max(0, (V(s') − V(s))/Δt + a·V(s)) + λ·V(s)
     /// + max(0, μ‖s − s*‖² − V(s))`.
-    fn step_risk(&self, x: &Mat, out: &Mat, cols: Columns, q: f32) -> StepRisk {
+    pub fn step_risk(&self, x: &Mat, out: &Mat, cols: Columns, q: f32) -> StepRisk {
         let mut g = Mat::zeros(1, cols.total());
         let (m, e) = (cols.m, cols.eq());
         let inv = 1.0 / m as f32;
@@ -813,28 +799,25 @@ impl Polyc {
                 }
 
                 // Policy: L = −mean(min(r·A, clip(r)·A)) − c_ent·H.
-                let (mean, tape) = self.policy.forward_train(&x);
-                let logp = self.dist.log_prob(&mean, &a);
-                let mut w = Vector::zeros(m);
-                let mut loss = 0.0f64;
-                for k in 0..m {
-                    let log_ratio = logp[k] - old_logp[chunk[k]];
-                    let r = log_ratio.exp();
-                    let (u, c) = (r * adv_mb[k], r.clamp(1.0 - clip, 1.0 + clip) * adv_mb[k]);
-                    loss -= u.min(c) as f64;
-                    if u <= c {
-                        w[k] = -adv_mb[k] * r / m as f32;
-                    }
-                    kl += ((r - 1.0) - log_ratio) as f64;
-                    if (r - 1.0).abs() > clip {
-                        cf += 1.0;
-                    }
-                }
-                pl += loss / m as f64;
-                let (g_mean, mut g_logstd) = self.dist.log_prob_grads(&mean, &a, &w);
-                g_logstd.add_scalar_mut(-self.cfg.ent_coef);
-                pgrads.fill_zero();
-                self.policy.backward(&tape, &g_mean, &mut pgrads);
+                let old_lp: Vec<f32> = chunk.iter().map(|&i| old_logp[i]).collect();
+                let batch = PolicyBatch {
+                    obs: &x,
+                    actions: &a,
+                    old_log_probs: &old_lp,
+                    advantages: &adv_mb,
+                };
+                let loss = policy_gradient(
+                    &self.policy,
+                    &self.dist,
+                    &batch,
+                    clip,
+                    self.cfg.ent_coef,
+                    &mut pgrads,
+                );
+                pl += loss.surrogate;
+                kl += loss.kl_sum;
+                cf += loss.clipped as f64;
+                let mut g_logstd = loss.d_log_std;
                 {
                     let mut gs = pgrads.slices_mut();
                     gs.push(g_logstd.as_mut_slice());
@@ -851,15 +834,8 @@ impl Polyc {
                 }
 
                 // Value: L = ½·mean((V^r(s) − G)²).
-                let (v, vtape) = self.value.forward_train(&x);
-                let mut gv = Mat::zeros(1, m);
-                for k in 0..m {
-                    let e = v[k] - returns[chunk[k]];
-                    vl += 0.5 * (e * e) as f64 / m as f64;
-                    gv[k] = e / m as f32;
-                }
-                vgrads.fill_zero();
-                self.value.backward(&vtape, &gv, &mut vgrads);
+                let ret: Vec<f32> = chunk.iter().map(|&i| returns[i]).collect();
+                vl += value_gradient(&self.value, &x, &ret, &mut vgrads);
                 let norm = clip_global_norm(&mut vgrads.slices_mut(), self.cfg.max_grad_norm);
                 if norm.is_finite() {
                     self.value_opt

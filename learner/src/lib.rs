@@ -8,6 +8,9 @@
 //! Key design decision: the algorithm ([`algo::Polyc`]) is a plain synchronous struct
 //! that knows nothing of Zenoh; the service ([`service::run`]) owns all I/O and runs each
 //! update on a blocking thread while it keeps receiving (and validating) the next batch.
+//! The losses with hand-derived gradients are pure functions ([`ppo`] for GAE, the shaped
+//! advantage, PPO-clip and the value loss; [`algo::Polyc::step_risk`] for the Lyapunov
+//! risk) that the update calls and `tests/gradients.rs` checks against finite differences.
 //! The learner trains on transitions — never the environment's equations; from the
 //! environment it takes dimensions, Δt and the equilibrium observation, and it steps the
 //! certifier's counterexample states once under its current policy mean (a counterexample
@@ -16,6 +19,7 @@
 pub mod algo;
 pub mod checkpoint;
 pub mod fit;
+pub mod ppo;
 pub mod service;
 
 pub use algo::{Counterexamples, Polyc, PolycConfig, Segment, UpdateStats};
