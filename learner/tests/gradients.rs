@@ -140,7 +140,7 @@ impl PpoCase {
             .collect();
         let adv = (0..m)
             .map(|k| {
-                let sign = if (k / RATIOS.len()) % 2 == 0 {
+                let sign = if (k / RATIOS.len()).is_multiple_of(2) {
                     1.0
                 } else {
                     -1.0
