@@ -152,10 +152,32 @@ pub struct AlgoArgs {
     /// Weight of the hinge that pushes V up at non-equilibrium fixed points (0 = off).
     #[arg(long, value_parser = nonneg_f32, allow_negative_numbers = true)]
     pub fixed_point_weight: Option<f32>,
+    /// Weight of the successor's gradient in the decrease hinge away from s*
+    /// (1 = the true gradient; below 1 lifts V where the closed loop stalls).
+    #[arg(long, value_parser = unit_f32, allow_negative_numbers = true)]
+    pub risk_successor_weight: Option<f32>,
+    /// Radius around s* (normalised observations) inside which that weight blends to 1.
+    #[arg(long, value_parser = positive_f32, allow_negative_numbers = true)]
+    pub risk_lift_radius: Option<f32>,
+    /// Height of the floor V is raised to where the closed loop stalls away from s* (0 = off).
+    #[arg(long, value_parser = nonneg_f32, allow_negative_numbers = true)]
+    pub risk_stall_floor: Option<f32>,
+    /// Speed (normalised observation units per second) below which a transition is stalled.
+    #[arg(long, value_parser = positive_f32, allow_negative_numbers = true)]
+    pub risk_stall_speed: Option<f32>,
+    /// Anchor the critic-only updates at the closed loop's own fixed point, read off the
+    /// transitions, instead of the nominal equilibrium.
+    #[arg(long, action = clap::ArgAction::Set)]
+    pub equilibrium_from_data: Option<bool>,
 }
 
 impl AlgoArgs {
     pub fn config(&self) -> anyhow::Result<PolycConfig> {
+        self.config_over(PolycConfig::default())
+    }
+
+    /// `--algo-config` (if given, else `base`) with the flags given applied on top.
+    pub fn config_over(&self, base: PolycConfig) -> anyhow::Result<PolycConfig> {
         use anyhow::Context;
         let mut c = match &self.algo_config {
             Some(p) => {
@@ -164,7 +186,7 @@ impl AlgoArgs {
                 serde_json::from_str(&text)
                     .with_context(|| format!("parsing POLYC config {}", p.display()))?
             }
-            None => PolycConfig::default(),
+            None => base,
         };
         macro_rules! set {
             ($($f:ident),*) => { $( if let Some(v) = self.$f { c.$f = v; } )* };
@@ -181,7 +203,12 @@ impl AlgoArgs {
             risk_pd_weight,
             beta_lr,
             counterexample_weight,
-            fixed_point_weight
+            fixed_point_weight,
+            risk_successor_weight,
+            risk_lift_radius,
+            risk_stall_floor,
+            risk_stall_speed,
+            equilibrium_from_data
         );
         c.validate()?;
         Ok(c)

@@ -1,7 +1,7 @@
 //! `polyc fit-critic`: fit a fresh Lyapunov critic to a trained, frozen policy (the
 //! paper's Fig. 1 "PPO, critic fitted afterwards" candidate), then `polyc certify` it.
 
-use crate::args::{fraction, positive_u64, positive_usize};
+use crate::args::{fraction, positive_u64, positive_usize, AlgoArgs};
 use anyhow::{bail, Context, Result};
 use rand::SeedableRng;
 use std::path::PathBuf;
@@ -36,6 +36,10 @@ pub struct FitCriticArgs {
     /// Seed of the rollouts and of the fresh critic.
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Critic hyper-parameters to fit with instead of the checkpoint's (only the flags
+    /// given; the rest stay the checkpoint's).
+    #[command(flatten)]
+    algo: AlgoArgs,
 }
 
 pub async fn run(a: FitCriticArgs) -> Result<()> {
@@ -56,10 +60,14 @@ pub async fn run(a: FitCriticArgs) -> Result<()> {
     // Mean-action successors too: the critic trains on the deterministic closed loop.
     let mut rollout = actor::Rollout::new(envs, true);
     let mut rng = rand::rngs::StdRng::seed_from_u64(a.seed);
+    let stored: learner::LearnerConfig = serde_json::from_str(&ckpt.config_json)
+        .context("reading the learner configuration stored in the checkpoint")?;
+    let algo = a.algo.config_over(stored.algo.clone())?;
     let cfg = learner::FitCriticConfig {
         updates: a.updates,
         seed: a.seed,
         anneal_lr: a.anneal,
+        algo: (algo != stored.algo).then_some(algo),
     };
     let (n_steps, path) = (a.n_steps, a.checkpoint.clone());
     let fitted = tokio::task::spawn_blocking(move || {

@@ -87,6 +87,27 @@ pub struct PolycConfig {
     /// decrease, so V there is pushed above most of the domain, out of the sublevel set
     /// (0 = off, the default).
     pub fixed_point_weight: f32,
+    /// Weight ρ of the successor's gradient in the decrease hinge, away from s* (1 = the
+    /// risk's true gradient). At a stalled state (s' ≈ s) the true gradient lowers V by
+    /// a per unit, so the closed loop's saddles sink to the level of the bulk; with
+    /// ρ < 1 − a·Δt the hinge lifts V there instead, and the lift spreads back along the
+    /// saddles' stable manifolds as the ridge a large sublevel set needs.
+    pub risk_successor_weight: f32,
+    /// Radius r (normalised observation space) inside which ρ and the stall floor blend
+    /// out towards s* as ‖s − s*‖²/r², so the closed loop's own equilibrium is never lifted.
+    pub risk_lift_radius: f32,
+    /// Height κ of a floor `max(0, κ·exp(−‖s′ − s‖²/(σΔt)²)·min(1, ‖s − s*‖²/r²) − V(s))`
+    /// where the closed loop stalls away from s* (its other fixed points and their
+    /// neighbourhoods), read off the transitions; the decrease hinge carries the lift back
+    /// along the stable manifolds (0 = off).
+    pub risk_stall_floor: f32,
+    /// Speed σ (normalised observation units per second) below which a transition counts
+    /// as stalled for [`PolycConfig::risk_stall_floor`].
+    pub risk_stall_speed: f32,
+    /// In critic-only updates, anchor V(·)² and centre the positive-definiteness floor
+    /// at the closed loop's own fixed point, read off the transitions (the state near
+    /// s* that its mean-action successor moves least), instead of the nominal s*.
+    pub equilibrium_from_data: bool,
 }
 
 impl Default for PolycConfig {
@@ -116,6 +137,11 @@ impl Default for PolycConfig {
             critic_mean_transitions: true,
             counterexample_weight: 0.0,
             fixed_point_weight: 0.0,
+            risk_successor_weight: 1.0,
+            risk_lift_radius: 0.5,
+            risk_stall_floor: 0.0,
+            risk_stall_speed: 0.5,
+            equilibrium_from_data: true,
         }
     }
 }
@@ -132,6 +158,15 @@ impl PolycConfig {
         unit("gamma", self.gamma)?;
         unit("gae_lambda", self.gae_lambda)?;
         unit("beta", self.beta)?;
+        unit("risk_successor_weight", self.risk_successor_weight)?;
+        for (name, v) in [
+            ("risk_lift_radius", self.risk_lift_radius),
+            ("risk_stall_speed", self.risk_stall_speed),
+        ] {
+            if !(v.is_finite() && v > 0.0) {
+                bail!("{name} = {v} must be a positive number");
+            }
+        }
         for (name, v) in [
             ("clip", self.clip),
             ("lr", self.lr),
@@ -150,6 +185,7 @@ impl PolycConfig {
             ("risk_shrink_weight", self.risk_shrink_weight),
             ("counterexample_weight", self.counterexample_weight),
             ("fixed_point_weight", self.fixed_point_weight),
+            ("risk_stall_floor", self.risk_stall_floor),
         ] {
             if !(v.is_finite() && v >= 0.0) {
                 bail!("{name} = {v} must be a non-negative number");
@@ -307,7 +343,8 @@ struct StepRisk {
     /// `batch + counterexample_weight·counterexample + fixed_point_weight·fixed_point`.
     #[cfg_attr(not(test), allow(dead_code))]
     total: f64,
-    /// ∂total/∂V at every column.
+    /// ∂total/∂V at every column, the decrease hinge's successor columns scaled by
+    /// [`PolycConfig::risk_successor_weight`] (exact when it is 1).
     grad: Mat,
 }
 
@@ -448,6 +485,12 @@ impl Polyc {
         let critic_next = self.norm.normalized(&Mat::from_vec(od, n, critic_next));
         let mut eq = Mat::from_column_slice(od, 1, &self.equilibrium_obs);
         self.norm.apply(&mut eq);
+        let nominal_eq = eq.clone();
+        if self.policy_frozen && self.cfg.equilibrium_from_data {
+            if let Some(k) = closed_loop_fixed_point(&obs, &critic_next, &eq) {
+                eq = Mat::from_column_slice(od, 1, obs.column(k).as_slice());
+            }
+        }
         let probes = probes.normalized(&self.norm);
 
         let mut stats = UpdateStats {
@@ -467,7 +510,7 @@ impl Polyc {
         }
         if self.policy_frozen {
             let lie = self.lie_derivative(&obs, &critic_next);
-            self.critic_stats(&obs, &eq, &lie, &mut stats);
+            self.critic_stats(&obs, &nominal_eq, &lie, &mut stats);
             stats.beta = self.beta as f64;
             return Ok(stats);
         }
@@ -703,7 +746,8 @@ impl Polyc {
     ///   held constant (the caller passes the minibatch's quantile),
     ///
     /// where `ℓ(s, s') = max(−V(s), 0) + max(0, (V(s') − V(s))/Δt + a·V(s)) + λ·V(s)
-    /// + max(0, μ‖s − s*‖² − V(s))`.
+    /// + max(0, μ‖s − s*‖² − V(s)) + max(0, stall(s, s′) − V(s))`, the stall floor of
+    /// [`PolycConfig::risk_stall_floor`].
     fn step_risk(&self, x: &Mat, out: &Mat, cols: Columns, q: f32) -> StepRisk {
         let mut g = Mat::zeros(1, cols.total());
         let (m, e) = (cols.m, cols.eq());
@@ -766,6 +810,9 @@ impl Polyc {
         let (dt, a, mu) = (self.dt, self.cfg.risk_rate, self.cfg.risk_pd_weight);
         let shrink = self.cfg.risk_shrink_weight;
         let (v, vn) = (out[i], out[j]);
+        let d2: f32 = (0..self.obs_dim)
+            .map(|r| (x[(r, i)] - x[(r, eq)]).powi(2))
+            .sum();
         let mut risk = 0.0f64;
         if v < 0.0 {
             risk += -v as f64;
@@ -774,17 +821,27 @@ impl Polyc {
         let lie = (vn - v) / dt + a * v;
         if lie > 0.0 {
             risk += lie as f64;
-            g[j] += scale / dt;
+            g[j] += scale * self.successor_weight(d2) / dt;
             g[i] += scale * (a - 1.0 / dt);
         }
         if shrink > 0.0 {
             risk += (shrink * v) as f64;
             g[i] += scale * shrink;
         }
+        let kappa = self.cfg.risk_stall_floor;
+        if kappa > 0.0 {
+            let speed2: f32 = (0..self.obs_dim)
+                .map(|r| (x[(r, j)] - x[(r, i)]).powi(2))
+                .sum::<f32>()
+                / (dt * dt);
+            let sigma = self.cfg.risk_stall_speed;
+            let floor = kappa * (-speed2 / (sigma * sigma)).exp() * self.lift_gate(d2);
+            if floor > v {
+                risk += (floor - v) as f64;
+                g[i] -= scale;
+            }
+        }
         if mu > 0.0 {
-            let d2: f32 = (0..self.obs_dim)
-                .map(|r| (x[(r, i)] - x[(r, eq)]).powi(2))
-                .sum();
             let pd = mu * d2 - v;
             if pd > 0.0 {
                 risk += pd as f64;
@@ -792,6 +849,22 @@ impl Polyc {
             }
         }
         risk
+    }
+
+    /// ρ of [`PolycConfig::risk_successor_weight`] at squared distance `d2` from s*:
+    /// 1 at s*, blending to ρ at `risk_lift_radius`.
+    fn successor_weight(&self, d2: f32) -> f32 {
+        let rho = self.cfg.risk_successor_weight;
+        if rho >= 1.0 {
+            return 1.0;
+        }
+        1.0 - (1.0 - rho) * self.lift_gate(d2)
+    }
+
+    /// `min(1, d2/r²)`, r = `risk_lift_radius`: 0 at s*, 1 from the radius on.
+    fn lift_gate(&self, d2: f32) -> f32 {
+        let r = self.cfg.risk_lift_radius;
+        (d2 / (r * r)).min(1.0)
     }
 
     fn train_policy_and_value(
@@ -893,6 +966,29 @@ impl Polyc {
     }
 }
 
+/// Squared distance (normalised observation space) within which a transition's state
+/// can stand for the closed loop's own equilibrium.
+pub const FIXED_POINT_SEARCH_RADIUS2: f32 = 0.25;
+
+/// The column of `obs` within [`FIXED_POINT_SEARCH_RADIUS2`] of `eq` whose successor
+/// moves least: episodes that have converged sit on the closed loop's fixed point, so
+/// this is that fixed point to the data's precision (None if no state is that close).
+fn closed_loop_fixed_point(obs: &Mat, next: &Mat, eq: &Mat) -> Option<usize> {
+    let dist2 = |a: &Mat, i: usize, b: &Mat, j: usize| -> f32 {
+        a.column(i)
+            .iter()
+            .zip(b.column(j).iter())
+            .map(|(x, y)| (x - y).powi(2))
+            .sum()
+    };
+    (0..obs.ncols())
+        .filter(|&k| dist2(obs, k, eq, 0) < FIXED_POINT_SEARCH_RADIUS2)
+        .map(|k| (k, dist2(obs, k, next, k)))
+        .filter(|(_, m)| m.is_finite())
+        .min_by(|a, b| a.1.total_cmp(&b.1))
+        .map(|(k, _)| k)
+}
+
 /// Copies the chosen columns of `m` (each `rows` long) into a new matrix.
 fn gather(m: &Mat, cols: &[usize], rows: usize) -> Mat {
     let src = m.as_slice();
@@ -925,6 +1021,9 @@ mod tests {
             risk_rate: 0.3,
             risk_pd_weight: 0.2,
             risk_shrink_weight: 0.05,
+            risk_stall_floor: 1.5,
+            risk_stall_speed: 30.0,
+            risk_lift_radius: 1.0,
             counterexample_weight,
             fixed_point_weight,
             ..PolycConfig::default()
@@ -1034,6 +1133,125 @@ mod tests {
                 "directional derivative: analytic {analytic}, finite difference {fd}"
             );
         }
+    }
+
+    /// With ρ < 1 the decrease hinge's gradient is the true one at every state column
+    /// and ρ(‖s − s*‖²) times the true one at its successor's column; ρ is 1 at s* and
+    /// the configured weight from the radius on.
+    #[test]
+    fn successor_weight_scales_only_the_successors_gradient() {
+        let mut rng = StdRng::seed_from_u64(13);
+        let cols = Columns {
+            m: 12,
+            kc: 4,
+            kf: 0,
+        };
+        let mut a = agent(1.0, 0.0);
+        a.cfg.risk_successor_weight = 0.4;
+        a.cfg.risk_lift_radius = 1.5;
+        assert_eq!(a.successor_weight(0.0), 1.0);
+        assert_eq!(a.successor_weight(1.5 * 1.5), 0.4);
+        assert_eq!(a.successor_weight(9.0), 0.4);
+        assert!((a.successor_weight(1.125) - 0.7).abs() < 1e-6);
+        let x = random_columns(cols, &mut rng);
+        let out = Mat::from_fn(1, cols.total(), |_, _| rng.gen_range(-1.0..2.0));
+        let r = a.step_risk(&x, &out, cols, 0.0);
+        let d2 = |i: usize| -> f32 {
+            (0..3)
+                .map(|k| (x[(k, i)] - x[(k, cols.eq())]).powi(2))
+                .sum()
+        };
+        let pairs: Vec<(usize, usize)> = (0..cols.m)
+            .map(|k| (k, cols.m + k))
+            .chain((0..cols.kc).map(|j| (cols.cex(j), cols.cex_next(j))))
+            .collect();
+        let mut unscaled = r.grad.clone();
+        let mut scaled = 0;
+        for &(i, j) in &pairs {
+            let rho = a.successor_weight(d2(i));
+            if r.grad[j] != 0.0 && rho < 0.99 {
+                scaled += 1;
+            }
+            unscaled[j] /= rho;
+        }
+        assert!(scaled >= 4, "only {scaled} successor gradients were scaled");
+        let kinks = check_gradient(
+            &unscaled,
+            &out,
+            |o| a.step_risk(&x, o, cols, 0.0).total,
+            "successor weight",
+        );
+        assert!(kinks <= 2, "{kinks} kinks, the check says little");
+    }
+
+    /// At a stalled state away from s* (s' = s) a step on the true gradient lowers V, and
+    /// a step with ρ below 1 − a·Δt raises it; at s* itself ρ is 1 and V is lowered.
+    #[test]
+    fn a_stalled_state_is_lifted_only_away_from_the_equilibrium() {
+        let cols = Columns { m: 2, kc: 0, kf: 0 };
+        let mut x = Mat::zeros(3, cols.total());
+        let stalled = [1.2f32, -0.8, 0.5];
+        for r in 0..3 {
+            x[(r, 0)] = stalled[r];
+            x[(r, cols.m)] = stalled[r];
+            // The second transition sits at s* (column eq is 0).
+            x[(r, 1)] = 0.0;
+            x[(r, cols.m + 1)] = 0.0;
+        }
+        let step_v = |rho: f32, at: usize| -> f32 {
+            let mut a = agent(0.0, 0.0);
+            a.cfg.risk_shrink_weight = 0.0;
+            a.cfg.risk_pd_weight = 0.0;
+            a.cfg.risk_successor_weight = rho;
+            a.cfg.risk_lift_radius = 0.5;
+            let (out, tape) = a.critic.forward_train(&x);
+            // Only the chosen transition's terms enter the step.
+            let mut r = a.step_risk(&x, &out, cols, 0.0);
+            for k in 0..cols.total() {
+                if k != at && k != cols.m + at {
+                    r.grad[k] = 0.0;
+                }
+            }
+            let mut grads = a.critic.zero_grads();
+            a.critic.backward(&tape, &r.grad, &mut grads);
+            let net = stepped(&a.critic, &grads.to_flat(), 1e-3);
+            net.forward(&x)[at] - out[at]
+        };
+        let v = agent(0.0, 0.0).critic.forward(&x);
+        assert!(
+            v[0] > 0.0,
+            "the stalled state's V must be positive for the hinge"
+        );
+        assert!(
+            step_v(1.0, 0) < 0.0,
+            "the true gradient lowers V at a stall"
+        );
+        assert!(step_v(0.5, 0) > 0.0, "ρ = 0.5 lifts V at a stall");
+        if v[1] > 0.0 {
+            assert!(step_v(0.5, 1) < 0.0, "V is lowered at s* whatever ρ");
+        }
+    }
+
+    /// The state of the batch nearest to standing still within reach of s* is taken as
+    /// the closed loop's fixed point; none when no state is near s*.
+    #[test]
+    fn the_closed_loops_fixed_point_is_read_off_the_transitions() {
+        let eq = Mat::from_column_slice(3, 1, &[0.0, 0.0, 0.0]);
+        let obs = Mat::from_column_slice(
+            3,
+            4,
+            &[0.1, 0.0, 0.0, 0.05, 0.02, 0.0, 2.0, 2.0, 2.0, 0.2, 0.1, 0.0],
+        );
+        let mut next = obs.clone();
+        next[(0, 0)] += 0.01;
+        next[(2, 1)] += 1e-4;
+        next[(2, 3)] += 0.02;
+        // Column 2 does not move at all, but it is far from s*.
+        assert_eq!(closed_loop_fixed_point(&obs, &next, &eq), Some(1));
+        let far = Mat::from_column_slice(3, 1, &[2.0, 2.0, 2.0]);
+        assert_eq!(closed_loop_fixed_point(&obs, &next, &far), Some(2));
+        let nowhere = Mat::from_column_slice(3, 1, &[9.0, 9.0, 9.0]);
+        assert_eq!(closed_loop_fixed_point(&obs, &next, &nowhere), None);
     }
 
     /// Mean of `max(0, L V + a·V)` over the counterexample columns, under `net`.

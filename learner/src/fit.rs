@@ -24,6 +24,9 @@ pub struct FitCriticConfig {
     /// Anneal the critic's learning rate linearly to zero over the updates (as the
     /// learner's polish phase does with `critic_polish_anneal`).
     pub anneal_lr: bool,
+    /// Hyper-parameters to fit with instead of the checkpoint's (recorded in the fitted
+    /// checkpoint's configuration); None: the checkpoint's own.
+    pub algo: Option<crate::PolycConfig>,
 }
 
 /// The checkpoint with its critic replaced by the fitted one, and each update's stats.
@@ -43,8 +46,16 @@ pub fn fit_critic(
     if cfg.updates == 0 {
         bail!("fitting a critic needs at least one update");
     }
-    let learner: LearnerConfig = serde_json::from_str(&ckpt.config_json)
+    let mut learner: LearnerConfig = serde_json::from_str(&ckpt.config_json)
         .context("reading the learner configuration stored in the checkpoint")?;
+    let config_json = match &cfg.algo {
+        Some(algo) => {
+            algo.validate()?;
+            learner.algo = algo.clone();
+            serde_json::to_string(&learner).context("encoding the fitted configuration")?
+        }
+        None => ckpt.config_json.clone(),
+    };
     let env = envs::make(&ckpt.env)?;
     let spec = env.spec().clone();
     let mut eq_obs = vec![0.0f32; spec.obs_dim];
@@ -77,7 +88,7 @@ pub fn fit_critic(
         &ckpt.env,
         ckpt.version,
         ckpt.env_steps,
-        ckpt.config_json.clone(),
+        config_json,
         ckpt.counters_json.clone(),
     );
     Ok(FittedCritic { checkpoint, stats })
@@ -143,6 +154,7 @@ mod tests {
             updates: 6,
             seed: 11,
             anneal_lr: true,
+            algo: None,
         };
         let fitted = fit_critic(&ckpt, &cfg, rollouts()).unwrap();
         let c = &fitted.checkpoint;
@@ -166,6 +178,7 @@ mod tests {
             updates,
             seed: 0,
             anneal_lr: false,
+            algo: None,
         };
         let e = fit_critic(&ckpt, &cfg(0), rollouts()).err().unwrap();
         assert!(e.to_string().contains("at least one update"), "{e:#}");
