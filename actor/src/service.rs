@@ -104,7 +104,7 @@ fn decode_weights(bytes: &[u8], cfg: &ActorConfig, spec: &envs::EnvSpec) -> Resu
             spec.act_dim
         );
     }
-    Policy::from_weights(&w)
+    runfiles::policy_from_weights(&w)
 }
 
 /// The newest weights any learner answers with, if one answers within `timeout`.

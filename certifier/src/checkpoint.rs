@@ -7,7 +7,6 @@ use crate::config::CertifyConfig;
 use crate::grid::certify;
 use crate::landscape::Landscape;
 use anyhow::Result;
-use nn::{Critic, Policy};
 use proto::status::Certificate;
 use proto::Checkpoint;
 
@@ -32,10 +31,10 @@ pub fn certify_checkpoint_with(
     candidate: &str,
 ) -> Result<(Certificate, Landscape)> {
     let env = envs::make(&ckpt.env)?;
-    let policy = Policy::from_checkpoint(ckpt)?;
+    let policy = runfiles::policy_from_checkpoint(ckpt)?;
     match candidate {
         "critic" => {
-            let critic = CriticCandidate(Critic::from_checkpoint(ckpt)?);
+            let critic = CriticCandidate(runfiles::critic_from_checkpoint(ckpt)?);
             certify(&env, &policy, &critic, cfg, &ckpt.run, ckpt.version)
         }
         "lqr" => {

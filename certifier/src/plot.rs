@@ -1211,7 +1211,7 @@ impl Pictures {
         let mut paths = Vec::new();
         for (name, bytes) in files {
             let p = dir.join(name);
-            write_atomic(&p, bytes)?;
+            runfiles::write_atomic(&p, bytes)?;
             paths.push(p);
         }
         Ok(paths)
@@ -1240,34 +1240,8 @@ pub fn checkpoint_pictures_of(
     opts: &PlotOptions,
 ) -> Result<Pictures> {
     let env = envs::make(&ckpt.env)?;
-    let policy = Policy::from_checkpoint(ckpt)?;
+    let policy = runfiles::policy_from_checkpoint(ckpt)?;
     Pictures::render(env.as_ref(), &policy, land, &Caption::of(cert), opts)
-}
-
-/// Writes `bytes` to `path` through a temp file in the same directory and a rename, so
-/// a reader never sees half a picture.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    use std::io::Write;
-    let dir = path
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(Path::new("."));
-    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    let tmp = dir.join(format!(
-        ".{}.tmp-{}",
-        path.file_name()
-            .and_then(|s| s.to_str())
-            .unwrap_or("picture"),
-        std::process::id()
-    ));
-    {
-        let mut f =
-            std::fs::File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
-        f.write_all(bytes)
-            .with_context(|| format!("writing {}", tmp.display()))?;
-    }
-    std::fs::rename(&tmp, path)
-        .with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))
 }
 
 #[cfg(test)]

@@ -283,7 +283,7 @@ async fn publish_landscape(
 ) -> Result<()> {
     for (ext, bytes) in [("png", png.as_slice()), ("svg", svg.as_bytes())] {
         let path = cfg.run_dir.join(format!("landscape-v{version}.{ext}"));
-        if let Err(e) = crate::plot::write_atomic(&path, bytes) {
+        if let Err(e) = runfiles::write_atomic(&path, bytes) {
             tracing::warn!("{e:#}");
         }
     }
@@ -397,7 +397,13 @@ mod tests {
         // What goes on the wire is what docs/metrics.schema.json documents.
         let schema: serde_json::Value = serde_json::from_str(METRICS_SCHEMA).unwrap();
         let v = serde_json::to_value(&set).unwrap();
-        let errors = proto::schema::validate_def(&schema, "counterexamples", &v);
+        let def = serde_json::json!({
+            "$schema": schema["$schema"],
+            "$defs": schema["$defs"],
+            "$ref": "#/$defs/counterexamples",
+        });
+        let validator = jsonschema::validator_for(&def).expect("the schema compiles");
+        let errors: Vec<String> = validator.iter_errors(&v).map(|e| e.to_string()).collect();
         assert!(errors.is_empty(), "{errors:#?}");
         assert!(serde_json::to_vec(&set).unwrap().len() < 64 << 10);
     }

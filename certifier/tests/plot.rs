@@ -99,7 +99,7 @@ fn decode(bytes: &[u8]) -> (u32, u32, Vec<u8>) {
 /// With `POLYC_PLOT_DUMP=DIR`, the pictures tests draw are also written there to look at.
 fn dump(name: &str, bytes: &[u8]) {
     if let Some(dir) = std::env::var_os("POLYC_PLOT_DUMP") {
-        plot::write_atomic(&std::path::Path::new(&dir).join(name), bytes).unwrap();
+        runfiles::write_atomic(&std::path::Path::new(&dir).join(name), bytes).unwrap();
     }
 }
 

@@ -764,8 +764,8 @@ fn pendulum_fixture_certificate_lists_its_saddles() {
     );
     let ckpt = proto::decode::<proto::Checkpoint>(&std::fs::read(path).unwrap()).unwrap();
     let env = envs::make(&ckpt.env).unwrap();
-    let policy = Policy::from_checkpoint(&ckpt).unwrap();
-    let cand = CriticCandidate(nn::Critic::from_checkpoint(&ckpt).unwrap());
+    let policy = runfiles::policy_from_checkpoint(&ckpt).unwrap();
+    let cand = CriticCandidate(runfiles::critic_from_checkpoint(&ckpt).unwrap());
     let cfg = CertifyConfig {
         roa_samples: 500,
         ..CertifyConfig::default()

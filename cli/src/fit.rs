@@ -49,7 +49,7 @@ pub async fn run(a: FitCriticArgs) -> Result<()> {
             a.out.display()
         );
     }
-    let ckpt = learner::checkpoint::load(&a.checkpoint)?;
+    let ckpt = runfiles::load(&a.checkpoint)?;
     let env = envs::make(&ckpt.env)?;
     let envs = envs::VecEnv::new(env, a.n_envs, a.seed)
         .with_uniform_starts(a.uniform_starts, a.uniform_start_steps);
@@ -69,7 +69,7 @@ pub async fn run(a: FitCriticArgs) -> Result<()> {
     })
     .await?
     .with_context(|| format!("fitting a critic to the policy of {}", path.display()))?;
-    learner::checkpoint::write_atomic(&a.out, &proto::encode(&fitted.checkpoint))?;
+    runfiles::write_atomic(&a.out, &proto::encode(&fitted.checkpoint))?;
     let (first, last) = (&fitted.stats[0], &fitted.stats[fitted.stats.len() - 1]);
     eprintln!(
         "fitted a fresh critic in {} updates ({} transitions): Lyapunov risk {:.4} → {:.4}, \

@@ -375,9 +375,9 @@ async fn dispatch(cmd: Cmd) -> Result<()> {
             Ok(())
         }
         Cmd::Eval(a) => {
-            let ckpt = learner::checkpoint::load(&a.checkpoint)?;
+            let ckpt = runfiles::load(&a.checkpoint)?;
             let env = envs::make(&ckpt.env)?;
-            let policy = nn::Policy::from_checkpoint(&ckpt)?;
+            let policy = runfiles::policy_from_checkpoint(&ckpt)?;
             let report = match &a.out {
                 Some(path) => {
                     let f = std::fs::File::create(path)
@@ -398,7 +398,7 @@ async fn dispatch(cmd: Cmd) -> Result<()> {
             Ok(())
         }
         Cmd::Certify(a) => {
-            let ckpt = learner::checkpoint::load(&a.checkpoint)?;
+            let ckpt = runfiles::load(&a.checkpoint)?;
             let cfg = a.cert.config();
             let candidate = a.candidate.clone();
             let opts = a.picture_opts.options();

@@ -94,8 +94,8 @@ pub async fn write_pictures(
 
 pub async fn run(a: PlotArgs) -> Result<()> {
     let (ckpt, default_out) = match (&a.checkpoint, &a.run) {
-        (Some(p), _) => (learner::checkpoint::load(p)?, PathBuf::from(".")),
-        (None, Some(dir)) => match learner::checkpoint::load_latest(dir)? {
+        (Some(p), _) => (runfiles::load(p)?, PathBuf::from(".")),
+        (None, Some(dir)) => match runfiles::load_latest(dir)? {
             Some((_, c)) => (c, dir.clone()),
             None => bail!(
                 "run directory {} has no checkpoints (looked in {})",

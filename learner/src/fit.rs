@@ -59,7 +59,7 @@ pub fn fit_critic(
     agent.rng = fresh.rng;
     agent.policy_frozen = true;
 
-    let policy = nn::Policy::from_checkpoint(ckpt)?;
+    let policy = runfiles::policy_from_checkpoint(ckpt)?;
     let mut stats = Vec::with_capacity(cfg.updates as usize);
     for u in 0..cfg.updates {
         let batch = collect(&policy).with_context(|| format!("collecting batch {u}"))?;

@@ -94,7 +94,7 @@ pub fn evaluate(
     episodes: usize,
     seed: u64,
 ) -> Result<(f64, f64)> {
-    let policy = nn::Policy::from_weights(weights)?;
+    let policy = runfiles::policy_from_weights(weights)?;
     let r = actor::evaluate(env, &policy, episodes, seed, None)?;
     Ok((r.mean_return, r.std_return))
 }
@@ -149,7 +149,7 @@ pub fn finished_summary(run_dir: &Path, version: u64) -> Option<RunSummary> {
 pub fn write_summary(run_dir: &Path, s: &RunSummary) -> Result<PathBuf> {
     let path = summary_path(run_dir);
     let json = serde_json::to_string_pretty(s)?;
-    crate::checkpoint::write_atomic(&path, json.as_bytes())
+    runfiles::write_atomic(&path, json.as_bytes())
         .with_context(|| format!("writing {}", path.display()))?;
     Ok(path)
 }

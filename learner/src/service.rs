@@ -6,13 +6,13 @@ use crate::algo::{Counterexamples, Polyc, PolycConfig, Segment, UpdateStats};
 use crate::checkpoint;
 use crate::lifecycle::{self, FinalCertificates, LifecycleState, RunPlan};
 use anyhow::{bail, Context, Result};
-use nn::{mlp_to_wire, norm_to_wire};
 use proto::net::LatestValue;
 use proto::status::{
     Certificate, CheckpointPhase, CounterexampleSet, EvalMetrics, LearnerMetrics, RunPhase,
     RunStatus, RunSummary,
 };
 use proto::{keys, DecodeError, PolicyWeights, TransitionBatch};
+use runfiles::{mlp_to_wire, norm_to_wire};
 use serde::{Deserialize, Serialize};
 use std::collections::{BTreeSet, VecDeque};
 use std::io::Write;
@@ -429,14 +429,14 @@ impl Io<'_> {
     /// this run (versions only rise within a run); it is kept, unless the phase it
     /// records is not the current one, when the finished replacement goes in its place.
     async fn checkpoint(&self, l: &Learner) -> Result<PathBuf> {
-        let path = checkpoint::checkpoint_path(&l.cfg.run_dir, l.version);
+        let path = runfiles::checkpoint_path(&l.cfg.run_dir, l.version);
         let bytes = l.checkpoint_bytes();
-        let current = checkpoint::load(&path).ok().filter(|c| {
+        let current = runfiles::load(&path).ok().filter(|c| {
             serde_json::from_str::<CheckpointPhase>(&c.counters_json)
                 .is_ok_and(|p| p.phase == l.counters.lifecycle.phase)
         });
         if current.is_none() {
-            checkpoint::write_atomic(&path, &bytes)?;
+            runfiles::write_atomic(&path, &bytes)?;
         }
         let z = ZBytes::from(bytes);
         self.checkpoint
@@ -508,7 +508,7 @@ pub async fn run(
     let mut agent = Polyc::new(cfg.algo.clone(), &spec, eq_obs, cfg.seed);
     let mut version = 0;
     let mut counters = Counters::default();
-    let existing = checkpoint::load_latest(&cfg.run_dir)?;
+    let existing = runfiles::load_latest(&cfg.run_dir)?;
     match (cfg.resume, existing) {
         (true, Some((path, c))) => {
             if c.env != cfg.env {
@@ -532,10 +532,10 @@ pub async fn run(
         ),
         (false, None) => {}
     }
-    for p in checkpoint::remove_temp_files(&cfg.run_dir) {
+    for p in runfiles::remove_temp_files(&cfg.run_dir) {
         tracing::info!("removed {}, left by a writer that was killed", p.display());
     }
-    checkpoint::write_atomic(
+    runfiles::write_atomic(
         &cfg.run_dir.join("config.json"),
         serde_json::to_string_pretty(&cfg)?.as_bytes(),
     )?;
@@ -618,7 +618,7 @@ pub async fn run(
             return Ok(LearnerSummary {
                 version: l.version,
                 counters: l.counters.clone(),
-                last_checkpoint: Some(checkpoint::checkpoint_path(&l.cfg.run_dir, l.version)),
+                last_checkpoint: Some(runfiles::checkpoint_path(&l.cfg.run_dir, l.version)),
                 wall_s: summary.wall_s,
                 phase: RunPhase::Done,
                 summary: Some(summary),
@@ -784,7 +784,7 @@ pub async fn run(
     }
     if l.counters.lifecycle.phase != RunPhase::Certifying {
         // Stopped early: a checkpoint of where we are, for `--resume`.
-        let path = checkpoint::checkpoint_path(&l.cfg.run_dir, l.version);
+        let path = runfiles::checkpoint_path(&l.cfg.run_dir, l.version);
         if !path.exists() {
             let w = wall(&l);
             last_checkpoint = Some(save_now(&io, &mut l, w).await?);
@@ -805,7 +805,7 @@ pub async fn run(
     }
 
     // Certifying: the final checkpoint is on disk; wait for its certificate.
-    let final_path = checkpoint::checkpoint_path(&l.cfg.run_dir, l.version);
+    let final_path = runfiles::checkpoint_path(&l.cfg.run_dir, l.version);
     if !final_path.exists() || last_checkpoint.as_ref() != Some(&final_path) {
         // Resumed in this phase (or never written): publish it again for the certifier.
         let w = wall(&l);

@@ -14,8 +14,10 @@
 //! Parameters are plain `f32` matrices; optimisers see them as a list of flat slices so
 //! the same `Adam` drives an MLP, a log-std vector, or both at once.
 //!
-//! What it deliberately is not: a general autodiff library. Gradients are written by
-//! hand for exactly the layers we use and checked against finite differences in tests.
+//! What it deliberately is not: a general autodiff library (gradients are written by
+//! hand for exactly the layers we use and checked against finite differences in tests),
+//! nor a wire or file format: turning nets into `proto` messages and back is
+//! `polyc-runfiles`' job, so the maths builds and tests without the protocol.
 
 mod adam;
 mod gaussian;
@@ -32,7 +34,7 @@ pub type Mat = nalgebra::DMatrix<f32>;
 pub type Vector = nalgebra::DVector<f32>;
 
 mod norm;
-mod wire;
+mod policy;
 
 pub use norm::RunningNorm;
-pub use wire::{mlp_from_wire, mlp_to_wire, norm_from_wire, norm_to_wire, Critic, Policy};
+pub use policy::{Critic, Policy};
