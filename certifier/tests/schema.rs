@@ -1,5 +1,5 @@
-//! The certifier's JSON validates against `docs/certificate.schema.json`, with the small
-//! validator in `proto::schema` (the subset of JSON Schema the documented schemas use):
+//! The certifier's JSON validates against `docs/certificate.schema.json`, with the
+//! maintained `jsonschema` validator (draft 2020-12, as the schema declares):
 //! heuristic certificates (`almost`, `strict`, grid and sampling), a sound one that does not
 //! validate (an untrained network) and a real sound one, of the committed checkpoint
 //! `tests/data/pendulum-seed0-v93.bin` (version 93 of `polyc up --env pendulum --seed 0`).
@@ -8,7 +8,6 @@ use nn::{Critic, DiagGaussian, Mlp, Policy, RunningNorm};
 use polyc_certifier::checkpoint::certify_checkpoint;
 use polyc_certifier::grid::certify;
 use polyc_certifier::CriticCandidate;
-use proto::schema::{validate, validate_def};
 use proto::status::Certificate;
 use proto::Checkpoint;
 use rand::rngs::StdRng;
@@ -17,6 +16,26 @@ use serde_json::Value;
 
 const SCHEMA: &str = include_str!("../../docs/certificate.schema.json");
 const FIXTURE: &[u8] = include_bytes!("data/pendulum-seed0-v93.bin");
+
+/// Every way `value` breaks `schema`, as `<instance path>: <what>`; empty means valid.
+fn validate(schema: &Value, value: &Value) -> Vec<String> {
+    let validator = jsonschema::validator_for(schema).expect("the schema compiles");
+    validator
+        .iter_errors(value)
+        .map(|e| format!("{}: {e}", e.instance_path()))
+        .collect()
+}
+
+/// [`validate`] against `#/$defs/<name>` of `schema`, its other definitions in reach.
+fn validate_def(schema: &Value, name: &str, value: &Value) -> Vec<String> {
+    assert!(schema["$defs"].get(name).is_some(), "no $defs/{name}");
+    let def = serde_json::json!({
+        "$schema": schema["$schema"],
+        "$defs": schema["$defs"],
+        "$ref": format!("#/$defs/{name}"),
+    });
+    validate(&def, value)
+}
 
 fn certificate_json() -> Value {
     certificate_json_with(Default::default(), Default::default())

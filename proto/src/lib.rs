@@ -22,7 +22,6 @@ pub mod keys;
 pub mod messages;
 #[cfg(feature = "net")]
 pub mod net;
-pub mod schema;
 pub mod status;
 
 pub use codec::{
