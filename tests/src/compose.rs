@@ -1,7 +1,8 @@
 //! Helpers for the tests that run the docker-compose clusters of `deploy/`: whether
 //! Docker is usable (skip outside CI, fail in CI), building the image with
-//! `deploy/build-images.sh`, and a compose project that is always brought down with
-//! its volumes, also when a test fails.
+//! `deploy/build-images.sh`, a compose project that is always brought down with its
+//! volumes, also when a test fails, and [`ComposeRun`], the one preset every compose
+//! test starts from.
 
 use anyhow::{bail, Context, Result};
 use std::path::{Path, PathBuf};
@@ -226,5 +227,43 @@ impl Drop for Compose {
             ),
             Err(e) => eprintln!("docker-compose -p {} down -v: {e:#}", self.project),
         }
+    }
+}
+
+/// The preset of the compose tests: Docker checked, the image built, a unique run id
+/// (also the compose project, so networks and volumes are the test's own) and free host
+/// ports for Zenoh and the REST plugin, handed to the file as `POLYC_RUN`,
+/// `POLYC_ZENOH_PORT` and `POLYC_REST_PORT`; `env` adds the file's other settings.
+pub struct ComposeRun {
+    pub run: String,
+    pub zport: u16,
+    /// The REST plugin on the host, `127.0.0.1:<port>`.
+    pub rest: String,
+    pub cluster: Compose,
+}
+
+impl ComposeRun {
+    /// `None` (after saying why) where Docker is not usable outside CI; see
+    /// [`docker_or_skip`]. `file` is relative to the repository root.
+    pub fn prepare(test: &str, prefix: &str, file: &str, env: &[(&str, String)]) -> Option<Self> {
+        if !docker_or_skip(test) {
+            return None;
+        }
+        build_image().expect("building the image");
+        let run = crate::unique_run(prefix);
+        let (zport, hport) = (crate::free_port(), crate::free_port());
+        let mut all = vec![
+            ("POLYC_RUN", run.clone()),
+            ("POLYC_ZENOH_PORT", zport.to_string()),
+            ("POLYC_REST_PORT", hport.to_string()),
+        ];
+        all.extend(env.iter().cloned());
+        let cluster = Compose::new(&run, &repo_root().join(file), &all);
+        Some(Self {
+            run,
+            zport,
+            rest: format!("127.0.0.1:{hport}"),
+            cluster,
+        })
     }
 }

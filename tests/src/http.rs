@@ -292,3 +292,32 @@ pub fn next_put(sse: &Sse, timeout: Duration) -> Result<(String, serde_json::Val
         return Ok((key, sample["value"].clone()));
     }
 }
+
+/// Learner metrics from an SSE stream of `/polyc/<run>/metrics/learner/**` until one
+/// satisfies `pred`, within `timeout` in total; panics naming `what` and the last
+/// metrics seen.
+pub fn wait_learner(
+    sse: &Sse,
+    run: &str,
+    timeout: Duration,
+    what: &str,
+    mut pred: impl FnMut(&proto::status::LearnerMetrics) -> bool,
+) -> proto::status::LearnerMetrics {
+    let started = std::time::Instant::now();
+    let mut last = None;
+    loop {
+        let left = timeout.saturating_sub(started.elapsed());
+        let (key, value) = next_put(sse, left)
+            .unwrap_or_else(|e| panic!("waiting for {what}: {e:#}; last learner metrics {last:?}"));
+        assert!(
+            key.starts_with(&format!("polyc/{run}/metrics/learner/")),
+            "{key}"
+        );
+        let m: proto::status::LearnerMetrics = serde_json::from_value(value.clone())
+            .unwrap_or_else(|e| panic!("learner metrics on {key} ({e}): {value}"));
+        if pred(&m) {
+            return m;
+        }
+        last = Some(m);
+    }
+}

@@ -10,8 +10,12 @@
 //! [`polyc_bin`] refuses a missing or out-of-date binary rather than testing old code.
 
 pub mod cdp;
+pub mod cluster;
 pub mod compose;
 pub mod http;
+pub mod schema;
+
+pub use cluster::{Cluster, Role};
 
 use anyhow::{anyhow, bail, Context, Result};
 use serde::de::DeserializeOwned;
@@ -145,11 +149,11 @@ pub struct Proc {
 
 impl Proc {
     /// Spawns `polyc <args>` with `dir` as working directory; `name` labels its logs.
-    pub fn spawn(name: &str, dir: &Path, args: &[&str]) -> Self {
+    pub fn spawn<S: AsRef<str> + std::fmt::Debug>(name: &str, dir: &Path, args: &[S]) -> Self {
         let stdout = dir.join(format!("{name}.stdout"));
         let stderr = dir.join(format!("{name}.stderr"));
         let child = Command::new(polyc_bin())
-            .args(args)
+            .args(args.iter().map(AsRef::<str>::as_ref))
             .current_dir(dir)
             .env("NO_COLOR", "1")
             .env("RUST_BACKTRACE", "1")
@@ -260,10 +264,32 @@ pub fn reports(procs: &[&Proc]) -> String {
 }
 
 /// Runs `polyc <args>` to completion (killed after `timeout`), in `dir`.
-pub fn run_polyc(dir: &Path, args: &[&str], timeout: Duration) -> Output {
+pub fn run_polyc<S: AsRef<str>>(dir: &Path, args: &[S], timeout: Duration) -> Output {
     let mut cmd = Command::new(polyc_bin());
-    cmd.args(args).current_dir(dir).env("NO_COLOR", "1");
+    cmd.args(args.iter().map(AsRef::<str>::as_ref))
+        .current_dir(dir)
+        .env("NO_COLOR", "1");
     run_command(cmd, timeout)
+}
+
+/// [`run_polyc`] that must succeed and must not panic; returns (stdout, stderr).
+pub fn run_polyc_ok<S: AsRef<str> + std::fmt::Debug>(
+    dir: &Path,
+    args: &[S],
+    timeout: Duration,
+) -> (String, String) {
+    let out = run_polyc(dir, args, timeout);
+    let (stdout, stderr) = (
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    );
+    assert!(
+        out.status.success(),
+        "polyc {args:?} failed ({:?}):\n{stdout}\n{stderr}",
+        out.status
+    );
+    assert!(!stderr.contains("panicked"), "polyc {args:?}:\n{stderr}");
+    (stdout, stderr)
 }
 
 /// Runs `cmd` to completion with stdin closed and stdout/stderr captured; kills it and
@@ -328,30 +354,12 @@ pub async fn wait_listening(port: u16, timeout: Duration, procs: &mut [&mut Proc
     }
 }
 
-/// `polyc learner --run <run> --listen tcp/127.0.0.1:<port> --runs-dir <runs> <extra…>`
-/// in `dir`, returned once it listens (panics if it dies or does not within 20 s).
-pub async fn start_learner(dir: &Path, run: &str, port: u16, runs: &Path, extra: &[&str]) -> Proc {
-    let ep = endpoint(port);
-    let runs = runs.to_str().expect("runs dir is UTF-8");
-    let mut args = vec!["learner", "--run", run, "--listen", &ep, "--runs-dir", runs];
-    args.extend_from_slice(extra);
-    let mut learner = Proc::spawn("learner", dir, &args);
-    wait_listening(port, Duration::from_secs(20), &mut [&mut learner])
-        .await
-        .unwrap_or_else(|e| panic!("{e:#}\n{}", learner.report()));
-    learner
-}
-
 /// Small, quick segments for an actor in a test: 2 envs × 1024 steps, and at most
 /// 500 ms of waiting for new weights.
 pub const QUICK_ACTOR: [&str; 6] = ["--n-envs", "2", "--n-steps", "1024", "--max-wait-ms", "500"];
 
-/// `polyc actor --run <run> --worker <worker> --connect <ep> <extra…>` in `dir`.
-pub fn start_actor(dir: &Path, run: &str, worker: &str, ep: &str, extra: &[&str]) -> Proc {
-    let mut args = vec!["actor", "--run", run, "--worker", worker, "--connect", ep];
-    args.extend_from_slice(extra);
-    Proc::spawn("actor", dir, &args)
-}
+/// A quick certifier for a test: a 51×51 grid and 100 Monte-Carlo trials.
+pub const QUICK_CERTIFIER: [&str; 4] = ["--grid", "51x51", "--mc-trials", "100"];
 
 /// A Zenoh client session connected to `tcp/127.0.0.1:<port>`, not listening, with
 /// multicast scouting off (so concurrent tests never meet).
@@ -506,10 +514,7 @@ pub fn list_dir(dir: &Path) -> Vec<String> {
 
 /// The version in a checkpoint file name `ckpt-<10 digits>.bin`.
 pub fn checkpoint_version(name: &str) -> Option<u64> {
-    name.strip_prefix("ckpt-")?
-        .strip_suffix(".bin")?
-        .parse()
-        .ok()
+    runfiles::checkpoint_version(name)
 }
 
 /// The newest checkpoint version in `<run_dir>/checkpoints`.
@@ -518,4 +523,14 @@ pub fn newest_checkpoint(run_dir: &Path) -> Option<u64> {
         .iter()
         .filter_map(|n| checkpoint_version(n))
         .max()
+}
+
+/// (width, height) of a PNG that decodes completely; panics on anything else.
+pub fn png_size(bytes: &[u8]) -> (u32, u32) {
+    let mut reader = png::Decoder::new(std::io::Cursor::new(bytes))
+        .read_info()
+        .expect("a PNG header");
+    let mut buf = vec![0; reader.output_buffer_size().expect("sized")];
+    let info = reader.next_frame(&mut buf).expect("PNG image data");
+    (info.width, info.height)
 }

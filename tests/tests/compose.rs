@@ -11,59 +11,30 @@
 //! Needs Docker and docker-compose: outside CI a machine without them skips with a
 //! message; under `CI=true` the test fails instead.
 
-use polyc_tests::compose::{build_image, docker_or_skip, in_ci, repo_root, Compose};
-use polyc_tests::http::{self, next_put, open_sse};
+use polyc_tests::compose::{in_ci, repo_root, ComposeRun};
+use polyc_tests::http::{self, open_sse, wait_learner};
 use polyc_tests::*;
-use proto::status::{Certificate, LearnerMetrics, RunPhase, RunStatus, RunSummary};
+use proto::status::{Certificate, RunPhase, RunStatus, RunSummary};
 use std::collections::BTreeSet;
 use std::time::{Duration, Instant};
 
-/// Waits for learner metrics on `sse` satisfying `pred`.
-fn wait_learner(
-    sse: &http::Sse,
-    run: &str,
-    timeout: Duration,
-    what: &str,
-    mut pred: impl FnMut(&LearnerMetrics) -> bool,
-) -> LearnerMetrics {
-    let started = Instant::now();
-    let mut last = None;
-    loop {
-        let left = timeout.saturating_sub(started.elapsed());
-        let (key, value) = next_put(sse, left)
-            .unwrap_or_else(|e| panic!("waiting for {what}: {e:#}; last learner metrics {last:?}"));
-        assert!(
-            key.starts_with(&format!("polyc/{run}/metrics/learner/")),
-            "{key}"
-        );
-        let m: LearnerMetrics = serde_json::from_value(value.clone())
-            .unwrap_or_else(|e| panic!("learner metrics on {key} ({e}): {value}"));
-        if pred(&m) {
-            return m;
-        }
-        last = Some(m);
-    }
-}
-
 #[test]
 fn compose_cluster_trains_scales_and_resumes() {
-    if !docker_or_skip("compose_cluster_trains_scales_and_resumes") {
-        return;
-    }
-    build_image().unwrap();
-    let run = unique_run("compose");
-    let (zport, hport) = (free_port(), free_port());
-    let rest = format!("127.0.0.1:{hport}");
     // The quick start's settings: only the run id and the host ports differ.
-    let cluster = Compose::new(
-        &run,
-        &repo_root().join("deploy/docker-compose.yml"),
-        &[
-            ("POLYC_RUN", run.clone()),
-            ("POLYC_ZENOH_PORT", zport.to_string()),
-            ("POLYC_REST_PORT", hport.to_string()),
-        ],
-    );
+    let Some(ComposeRun {
+        run,
+        zport,
+        rest,
+        cluster,
+    }) = ComposeRun::prepare(
+        "compose_cluster_trains_scales_and_resumes",
+        "compose",
+        "deploy/docker-compose.yml",
+        &[],
+    )
+    else {
+        return;
+    };
     let long = Duration::from_secs(300);
     let started = Instant::now();
     cluster

@@ -3,8 +3,8 @@
 //! certifier publishes it), adds it to the critic's risk of its next updates, and drops
 //! and counts the malformed ones.
 
+use polyc_tests::schema::validate_def;
 use polyc_tests::*;
-use proto::schema::validate_def;
 use proto::status::{CounterexampleSet, LearnerMetrics};
 use std::time::Duration;
 use zenoh::bytes::Encoding;
@@ -13,41 +13,22 @@ const SCHEMA: &str = include_str!("../../docs/metrics.schema.json");
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn counterexamples_reach_the_critics_risk_and_garbage_is_counted() {
-    let dir = TestDir::new("counterexamples");
-    let run = unique_run("cex");
-    let port = free_port();
-    let ep = endpoint(port);
-    let runs = dir.path().join("runs");
-    let mut learner = start_learner(
-        dir.path(),
-        &run,
-        port,
-        &runs,
-        &[
+    let mut c = Cluster::builder("counterexamples")
+        .learner(&[
             "--batch-size",
             "2048",
             "--counterexample-weight",
             "2",
             "--fixed-point-weight",
             "0.5",
-        ],
-    )
-    .await;
-    let session = client_session(port).await.unwrap();
-    let metrics = subscribe(&session, &format!("polyc/{run}/metrics/learner/*"))
-        .await
-        .unwrap();
+        ])
+        .start()
+        .await;
+    let run = c.run.clone();
+    let session = c.client().await;
+    let metrics = c.subscribe(&session, "metrics/learner/*").await;
     // The learner declares its subscribers before its liveliness token.
-    wait_tokens(
-        &session,
-        &format!("polyc/{run}/alive/learner/**"),
-        Duration::from_secs(20),
-        &mut [&mut learner],
-        "the learner's liveliness token",
-        |t| t.len() == 1,
-    )
-    .await
-    .unwrap();
+    c.wait_alive(&session, "learner", 1).await;
 
     let set = CounterexampleSet {
         run: run.clone(),
@@ -111,16 +92,16 @@ async fn counterexamples_reach_the_critics_risk_and_garbage_is_counted() {
         .await
         .unwrap();
 
-    let mut actor = start_actor(dir.path(), &run, "w0", &ep, &QUICK_ACTOR);
+    c.start_actor("w0", &QUICK_ACTOR);
     let (_, m) = wait_json::<LearnerMetrics>(
         &metrics,
         Duration::from_secs(60),
-        &mut [&mut learner, &mut actor],
+        &mut c.all(),
         "an update that trained on the counterexamples",
         |_, m| m.counterexample_risk.is_some(),
     )
     .await
-    .unwrap_or_else(|e| panic!("{e:#}\n{}", reports(&[&learner, &actor])));
+    .unwrap_or_else(|e| panic!("{e:#}"));
     let labels: Vec<&str> = bad.iter().map(|(l, _)| *l).collect();
     assert_eq!(m.counterexample_sets, 1, "{m:?}");
     assert_eq!(m.counterexamples_buffered, set.states.len() as u64, "{m:?}");
@@ -145,7 +126,7 @@ async fn counterexamples_reach_the_critics_risk_and_garbage_is_counted() {
     let (_, m2) = wait_json::<LearnerMetrics>(
         &metrics,
         Duration::from_secs(60),
-        &mut [&mut learner, &mut actor],
+        &mut c.all(),
         "the next update",
         |_, m| m.policy_version > v,
     )
@@ -153,9 +134,11 @@ async fn counterexamples_reach_the_critics_risk_and_garbage_is_counted() {
     .unwrap();
     assert!(m2.counterexample_risk.is_some(), "{m2:?}");
     assert_eq!(m2.counterexamples_buffered, set.states.len() as u64);
-    let stderr = learner.stderr();
+    let learner = c.proc("learner");
     assert!(
-        stderr.contains("dropped a counterexample message"),
+        learner
+            .stderr()
+            .contains("dropped a counterexample message"),
         "the drops are not logged:\n{}",
         learner.report()
     );

@@ -105,97 +105,75 @@ fn check_panel(state: &Value, published: &Certificate) {
     assert_eq!(state["mc"].as_str().unwrap(), mc, "{state:#}");
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn browser_dashboard_shows_the_learning_curve_and_the_certificate() {
-    if let Err(e) = chromium_available() {
-        let help = "install Debian's `chromium` package or set POLYC_CHROMIUM";
-        assert!(
-            !in_ci(),
-            "CI=true and headless Chromium cannot run: {e:#}; {help}"
-        );
-        eprintln!("SKIPPED dashboard_browser: {e:#}; {help}");
-        return;
-    }
-    let dir = TestDir::new("dashboard-browser");
-    let run = unique_run("dashweb");
-    let (zport, hport) = (free_port(), free_port());
-    let ep = endpoint(zport);
-    let rest = format!("127.0.0.1:{hport}");
-    let runs = dir.path().join("runs");
-    let runs = runs.to_str().unwrap();
-
-    let mut router = Proc::spawn(
-        "router",
-        dir.path(),
-        &["router", "--listen", &ep, "--rest-http-port", &rest],
+/// Whether headless Chromium runs; outside CI a machine without it skips (false, after
+/// saying why), under `CI=true` this fails instead.
+fn chromium_or_skip() -> bool {
+    let Err(e) = chromium_available() else {
+        return true;
+    };
+    let help = "install Debian's `chromium` package or set POLYC_CHROMIUM";
+    assert!(
+        !in_ci(),
+        "CI=true and headless Chromium cannot run: {e:#}; {help}"
     );
-    wait_listening(zport, Duration::from_secs(20), &mut [&mut router])
-        .await
-        .unwrap();
-    wait_listening(hport, Duration::from_secs(20), &mut [&mut router])
-        .await
-        .unwrap();
-    let session = client_session(zport).await.unwrap();
-    let certs = subscribe(&session, &format!("polyc/{run}/certificates/*"))
-        .await
-        .unwrap();
+    eprintln!("SKIPPED dashboard_browser: {e:#}; {help}");
+    false
+}
 
-    let client = ["--mode", "client", "--connect", &ep];
-    let mut learner = Proc::spawn(
-        "learner",
-        dir.path(),
-        &[
-            &["learner", "--run", &run, "--runs-dir", runs][..],
-            &["--batch-size", "2048", "--checkpoint-every", "3"],
-            &client,
-        ]
-        .concat(),
-    );
-    wait_tokens(
-        &session,
-        &format!("polyc/{run}/alive/learner/*"),
-        Duration::from_secs(30),
-        &mut [&mut router, &mut learner],
-        "the learner's liveliness token",
-        |t| !t.is_empty(),
-    )
-    .await
-    .unwrap();
-
-    // The page first, so that everything it shows comes by Server-Sent Events.
+/// `deploy/dashboard/index.html` in a fresh headless Chromium, pointed at the cluster's
+/// router and run.
+fn open_dashboard(c: &Cluster) -> Browser {
     let page = Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("../deploy/dashboard/index.html")
         .canonicalize()
         .expect("deploy/dashboard/index.html exists");
-    let url = format!("file://{}?router=http://{rest}&run={run}", page.display());
-    let mut browser = Browser::launch(&dir.path().join("chromium"), 1280, 1000).unwrap();
+    let url = format!(
+        "file://{}?router=http://{}&run={}",
+        page.display(),
+        c.rest(),
+        c.run
+    );
+    let mut browser = Browser::launch(&c.dir.path().join("chromium"), 1280, 1000).unwrap();
     browser.navigate(&url).unwrap();
+    browser
+}
 
-    let mut actor = Proc::spawn(
-        "actor",
-        dir.path(),
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn browser_dashboard_shows_the_learning_curve_and_the_certificate() {
+    if !chromium_or_skip() {
+        return;
+    }
+    let mut c = Cluster::builder("dashboard-browser").router().start().await;
+    let run = c.run.clone();
+    let session = c.client().await;
+    let certs = c.subscribe(&session, "certificates/*").await;
+
+    let client = ["--mode", "client"];
+    c.start_learner(
+        "learner",
         &[
-            &["actor", "--run", &run, "--worker", "w0", "--seed", "1"][..],
-            &["--n-envs", "2", "--n-steps", "1024", "--max-wait-ms", "500"],
-            &client,
+            &client[..],
+            &["--batch-size", "2048", "--checkpoint-every", "3"],
         ]
         .concat(),
+    )
+    .await;
+    c.wait_alive(&session, "learner", 1).await;
+
+    // The page first, so that everything it shows comes by Server-Sent Events.
+    let mut browser = open_dashboard(&c);
+
+    c.start_actor(
+        "w0",
+        &[&client[..], &["--seed", "1"], &QUICK_ACTOR].concat(),
     );
-    let mut certifier = Proc::spawn(
-        "certifier",
-        dir.path(),
-        &[
-            &["certifier", "--run", &run, "--runs-dir", runs][..],
-            &["--grid", "101x101", "--mc-trials", "200"],
-            &client,
-        ]
-        .concat(),
-    );
+    c.start_certifier(&[&client[..], &["--grid", "101x101", "--mc-trials", "200"]].concat())
+        .await;
 
     // Until the page shows a certificate and a curve of several updates.
     let deadline = Instant::now() + Duration::from_secs(150);
     let state: Value = loop {
-        for p in [&mut router, &mut learner, &mut actor, &mut certifier] {
+        for p in c.all() {
             p.check_alive().unwrap();
         }
         let s = browser.eval(STATE_JS).unwrap();
@@ -206,7 +184,7 @@ async fn browser_dashboard_shows_the_learning_curve_and_the_certificate() {
         assert!(
             Instant::now() < deadline,
             "the page shows no certificate, curve and picture after 150 s: {s:#}\n{}",
-            reports(&[&router, &learner, &actor, &certifier])
+            c.reports()
         );
         tokio::time::sleep(Duration::from_millis(500)).await;
     };
@@ -215,7 +193,7 @@ async fn browser_dashboard_shows_the_learning_curve_and_the_certificate() {
         png.starts_with(b"\x89PNG\r\n\x1a\n"),
         "screenshot is not a PNG"
     );
-    std::fs::write(dir.path().join("dashboard.png"), &png).unwrap();
+    std::fs::write(c.dir.path().join("dashboard.png"), &png).unwrap();
 
     assert_eq!(state["status"], "live", "{state:#}");
     assert_eq!(state["run"], run.as_str(), "{state:#}");
@@ -243,9 +221,9 @@ async fn browser_dashboard_shows_the_learning_curve_and_the_certificate() {
     let (_, published) = wait_json::<Certificate>(
         &certs,
         Duration::from_secs(30),
-        &mut [&mut router, &mut learner, &mut actor, &mut certifier],
+        &mut c.all(),
         "the certificate the page shows",
-        |_, c| c.checkpoint_version == version && c.soundness == soundness,
+        |_, cert| cert.checkpoint_version == version && cert.soundness == soundness,
     )
     .await
     .unwrap();
@@ -291,71 +269,28 @@ async fn browser_dashboard_shows_the_learning_curve_and_the_certificate() {
 /// could not replace.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn browser_dashboard_shows_a_sound_certificate() {
-    if let Err(e) = chromium_available() {
-        let help = "install Debian's `chromium` package or set POLYC_CHROMIUM";
-        assert!(
-            !in_ci(),
-            "CI=true and headless Chromium cannot run: {e:#}; {help}"
-        );
-        eprintln!("SKIPPED dashboard_browser: {e:#}; {help}");
+    if !chromium_or_skip() {
         return;
     }
-    let dir = TestDir::new("dashboard-browser-sound");
-    let run = unique_run("dashwebs");
-    let (zport, hport) = (free_port(), free_port());
-    let ep = endpoint(zport);
-    let rest = format!("127.0.0.1:{hport}");
-    let runs = dir.path().join("runs");
+    let mut c = Cluster::builder("dashboard-browser-sound")
+        .router()
+        .start()
+        .await;
+    let run = c.run.clone();
+    let session = c.client().await;
+    let certs = c.subscribe(&session, "certificates/*").await;
+    c.start_certifier(&[
+        "--mode",
+        "client",
+        "--grid",
+        "101x101",
+        "--mc-trials",
+        "200",
+    ])
+    .await;
+    c.wait_alive(&session, "certifier", 1).await;
 
-    let mut router = Proc::spawn(
-        "router",
-        dir.path(),
-        &["router", "--listen", &ep, "--rest-http-port", &rest],
-    );
-    wait_listening(zport, Duration::from_secs(20), &mut [&mut router])
-        .await
-        .unwrap();
-    wait_listening(hport, Duration::from_secs(20), &mut [&mut router])
-        .await
-        .unwrap();
-    let session = client_session(zport).await.unwrap();
-    let certs = subscribe(&session, &format!("polyc/{run}/certificates/*"))
-        .await
-        .unwrap();
-    let mut certifier = Proc::spawn(
-        "certifier",
-        dir.path(),
-        &[
-            &[
-                "certifier",
-                "--run",
-                &run,
-                "--runs-dir",
-                runs.to_str().unwrap(),
-            ][..],
-            &["--grid", "101x101", "--mc-trials", "200"],
-            &["--mode", "client", "--connect", &ep],
-        ]
-        .concat(),
-    );
-    wait_tokens(
-        &session,
-        &format!("polyc/{run}/alive/certifier/*"),
-        Duration::from_secs(30),
-        &mut [&mut router, &mut certifier],
-        "the certifier's liveliness token",
-        |t| !t.is_empty(),
-    )
-    .await
-    .unwrap();
-
-    let page = Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../deploy/dashboard/index.html")
-        .canonicalize()
-        .expect("deploy/dashboard/index.html exists");
-    let url = format!("file://{}?router=http://{rest}&run={run}", page.display());
-    let mut browser = Browser::launch(&dir.path().join("chromium"), 1280, 1000).unwrap();
-    browser.navigate(&url).unwrap();
+    let mut browser = open_dashboard(&c);
 
     // The checkpoint, until the certifier has taken it in (it certifies a version once).
     let mut ckpt: Checkpoint = proto::decode(FIXTURE).expect("the fixture decodes");
@@ -368,26 +303,26 @@ async fn browser_dashboard_shows_a_sound_certificate() {
         match wait_json::<Certificate>(
             &certs,
             Duration::from_secs(3),
-            &mut [&mut router, &mut certifier],
+            &mut c.all(),
             "a certificate of the checkpoint",
             |_, _| true,
         )
         .await
         {
-            Ok((_, c)) => {
-                published.push(c);
+            Ok((_, cert)) => {
+                published.push(cert);
                 break;
             }
-            Err(e) if attempt >= 20 => panic!("{e:#}\n{}", certifier.report()),
+            Err(e) if attempt >= 20 => panic!("{e:#}\n{}", c.reports()),
             Err(_) => {}
         }
     }
     let (_, sound) = wait_json::<Certificate>(
         &certs,
         Duration::from_secs(120),
-        &mut [&mut router, &mut certifier],
+        &mut c.all(),
         "the sound certificate",
-        |_, c| c.soundness == "sound",
+        |_, cert| cert.soundness == "sound",
     )
     .await
     .unwrap();
@@ -408,7 +343,7 @@ async fn browser_dashboard_shows_a_sound_certificate() {
         assert!(
             Instant::now() < deadline,
             "the page shows no sound certificate 30 s after it was published: {s:#}\n{}",
-            reports(&[&router, &certifier])
+            c.reports()
         );
         tokio::time::sleep(Duration::from_millis(250)).await;
     };
@@ -422,7 +357,7 @@ async fn browser_dashboard_shows_a_sound_certificate() {
         "the Monte-Carlo lower bound: {state:#}"
     );
     std::fs::write(
-        dir.path().join("dashboard.png"),
+        c.dir.path().join("dashboard.png"),
         browser.screenshot().unwrap(),
     )
     .unwrap();

@@ -84,33 +84,19 @@ async fn python_dashboard_shows_training_and_the_published_certificate() {
     let Some(python) = python_with_zenoh() else {
         return;
     };
-    let dir = TestDir::new("dashboard-py");
-    let run = unique_run("dashpy");
-    let port = free_port();
-    let ep = endpoint(port);
-    let runs = dir.path().join("runs");
-    let runs = runs.to_str().unwrap();
-
-    let mut learner = start_learner(
-        dir.path(),
-        &run,
-        port,
-        std::path::Path::new(runs),
-        &["--batch-size", "2048", "--checkpoint-every", "2"],
-    )
-    .await;
-    let mut actor = start_actor(dir.path(), &run, "w0", &ep, &QUICK_ACTOR);
-    let session = client_session(port).await.unwrap();
-    let metrics = subscribe(&session, &format!("polyc/{run}/metrics/learner/*"))
-        .await
-        .unwrap();
-    let certs = subscribe(&session, &format!("polyc/{run}/certificates/*"))
-        .await
-        .unwrap();
+    let mut c = Cluster::builder("dashboard-py")
+        .learner(&["--batch-size", "2048", "--checkpoint-every", "2"])
+        .actor("w0", &QUICK_ACTOR)
+        .start()
+        .await;
+    let (run, ep) = (c.run.clone(), c.ep.clone());
+    let session = c.client().await;
+    let metrics = c.subscribe(&session, "metrics/learner/*").await;
+    let certs = c.subscribe(&session, "certificates/*").await;
     wait_json::<LearnerMetrics>(
         &metrics,
         Duration::from_secs(60),
-        &mut [&mut learner, &mut actor],
+        &mut c.all(),
         "the first learner update",
         |_, _| true,
     )
@@ -157,23 +143,8 @@ async fn python_dashboard_shows_training_and_the_published_certificate() {
 
     // With a certifier: the dashboard prints its first certificate (the quick heuristic
     // one of a checkpoint; the sound one follows) and exits 0.
-    let mut certifier = Proc::spawn(
-        "certifier",
-        dir.path(),
-        &[
-            "certifier",
-            "--run",
-            &run,
-            "--connect",
-            &ep,
-            "--runs-dir",
-            runs,
-            "--grid",
-            "101x101",
-            "--mc-trials",
-            "200",
-        ],
-    );
+    c.start_certifier(&["--grid", "101x101", "--mc-trials", "200"])
+        .await;
     let out = dashboard(
         &python,
         &[
@@ -194,17 +165,11 @@ async fn python_dashboard_shows_training_and_the_published_certificate() {
         out.status.success(),
         "dashboard failed ({}):\n{stdout}\n{stderr}\n{}",
         out.status,
-        reports(&[&learner, &actor, &certifier])
+        c.reports()
     );
     let cert_rows = rows(&stdout, &run, "certificate");
     assert_eq!(cert_rows.len(), 1, "{stdout}");
-    check_certificate_rows(
-        &cert_rows,
-        &certs,
-        &mut Vec::new(),
-        &mut [&mut learner, &mut actor, &mut certifier],
-    )
-    .await;
+    check_certificate_rows(&cert_rows, &certs, &mut Vec::new(), &mut c.all()).await;
 }
 
 /// Each certificate row shows the verdict, soundness and volumes of a certificate the
@@ -277,45 +242,14 @@ async fn python_dashboard_shows_a_sound_certificate() {
     let Some(python) = python_with_zenoh() else {
         return;
     };
-    let dir = TestDir::new("dashboard-py-sound");
-    let run = unique_run("dashpys");
-    let port = free_port();
-    let ep = endpoint(port);
-    let runs = dir.path().join("runs");
-    let mut certifier = Proc::spawn(
-        "certifier",
-        dir.path(),
-        &[
-            "certifier",
-            "--run",
-            &run,
-            "--listen",
-            &ep,
-            "--runs-dir",
-            runs.to_str().unwrap(),
-            "--grid",
-            "101x101",
-            "--mc-trials",
-            "200",
-        ],
-    );
-    wait_listening(port, Duration::from_secs(20), &mut [&mut certifier])
-        .await
-        .unwrap();
-    let session = client_session(port).await.unwrap();
-    let certs = subscribe(&session, &format!("polyc/{run}/certificates/*"))
-        .await
-        .unwrap();
-    wait_tokens(
-        &session,
-        &format!("polyc/{run}/alive/certifier/*"),
-        Duration::from_secs(30),
-        &mut [&mut certifier],
-        "the certifier's liveliness token",
-        |t| !t.is_empty(),
-    )
-    .await
-    .unwrap();
+    let mut c = Cluster::builder("dashboard-py-sound")
+        .certifier(&["--grid", "101x101", "--mc-trials", "200"])
+        .start()
+        .await;
+    let (run, ep) = (c.run.clone(), c.ep.clone());
+    let session = c.client().await;
+    let certs = c.subscribe(&session, "certificates/*").await;
+    c.wait_alive(&session, "certifier", 1).await;
 
     let py = python.clone();
     let args: Vec<String> = [
@@ -347,7 +281,7 @@ async fn python_dashboard_shows_a_sound_certificate() {
         let first = wait_json::<Certificate>(
             &certs,
             Duration::from_secs(3),
-            &mut [&mut certifier],
+            &mut c.all(),
             "a certificate of the checkpoint",
             |_, _| true,
         )
@@ -357,7 +291,7 @@ async fn python_dashboard_shows_a_sound_certificate() {
                 seen.push(c);
                 break;
             }
-            Err(e) if attempt >= 20 => panic!("{e:#}\n{}", certifier.report()),
+            Err(e) if attempt >= 20 => panic!("{e:#}\n{}", c.reports()),
             Err(_) => {}
         }
     }
@@ -369,10 +303,10 @@ async fn python_dashboard_shows_a_sound_certificate() {
         out.status.success(),
         "dashboard failed ({}):\n{stdout}\n{stderr}\n{}",
         out.status,
-        certifier.report()
+        c.reports()
     );
     let cert_rows = rows(&stdout, &run, "certificate");
-    let shown = check_certificate_rows(&cert_rows, &certs, &mut seen, &mut [&mut certifier]).await;
+    let shown = check_certificate_rows(&cert_rows, &certs, &mut seen, &mut c.all()).await;
     let last = shown
         .last()
         .unwrap_or_else(|| panic!("no certificate row:\n{stdout}"));

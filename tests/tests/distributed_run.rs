@@ -9,71 +9,19 @@ use std::time::{Duration, Instant};
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn learner_certifier_and_two_actors() {
-    let dir = TestDir::new("distributed");
-    let run = unique_run("dist");
-    let port = free_port();
-    let ep = endpoint(port);
-    let runs = dir.path().join("runs");
-    let runs = runs.to_str().unwrap();
-
-    let mut learner = start_learner(
-        dir.path(),
-        &run,
-        port,
-        std::path::Path::new(runs),
-        &["--checkpoint-every", "2"],
-    )
-    .await;
-    let session = client_session(port).await.unwrap();
-    let metrics = subscribe(&session, &format!("polyc/{run}/metrics/learner/*"))
-        .await
-        .unwrap();
-    let certs = subscribe(&session, &format!("polyc/{run}/certificates/*"))
-        .await
-        .unwrap();
-
-    let mut certifier = Proc::spawn(
-        "certifier",
-        dir.path(),
-        &[
-            "certifier",
-            "--run",
-            &run,
-            "--connect",
-            &ep,
-            "--runs-dir",
-            runs,
-            "--grid",
-            "101x101",
-            "--mc-trials",
-            "200",
-        ],
-    );
-    let actor = |w: &str, seed: &str| {
-        Proc::spawn(
-            w,
-            dir.path(),
-            &[
-                "actor",
-                "--run",
-                &run,
-                "--worker",
-                w,
-                "--connect",
-                &ep,
-                "--n-envs",
-                "2",
-                "--n-steps",
-                "1024",
-                "--max-wait-ms",
-                "500",
-                "--seed",
-                seed,
-            ],
-        )
-    };
-    let mut w0 = actor("w0", "1");
-    let mut w1 = actor("w1", "2");
+    let mut c = Cluster::builder("distributed")
+        .learner(&["--checkpoint-every", "2"])
+        .start()
+        .await;
+    let run = c.run.clone();
+    let session = c.client().await;
+    let metrics = c.subscribe(&session, "metrics/learner/*").await;
+    let certs = c.subscribe(&session, "certificates/*").await;
+    c.start_certifier(&["--grid", "101x101", "--mc-trials", "200"])
+        .await;
+    for (w, seed) in [("w0", "1"), ("w1", "2")] {
+        c.start_actor(w, &[&QUICK_ACTOR[..], &["--seed", seed]].concat());
+    }
 
     // Training advances, update after update, with data from both workers.
     let started = Instant::now();
@@ -83,7 +31,7 @@ async fn learner_certifier_and_two_actors() {
         let (_, m) = wait_json::<LearnerMetrics>(
             &metrics,
             Duration::from_secs(40).saturating_sub(started.elapsed()),
-            &mut [&mut learner, &mut certifier, &mut w0, &mut w1],
+            &mut c.all(),
             "learner metrics from several updates, with both workers seen",
             |_, _| true,
         )
@@ -110,7 +58,7 @@ async fn learner_certifier_and_two_actors() {
     let (key, cert) = wait_json::<serde_json::Value>(
         &certs,
         Duration::from_secs(40),
-        &mut [&mut learner, &mut certifier, &mut w0, &mut w1],
+        &mut c.all(),
         "a certificate",
         |_, _| true,
     )
@@ -143,10 +91,7 @@ async fn learner_certifier_and_two_actors() {
     }
     assert_eq!(cert["grid"], serde_json::json!([101, 101]), "{cert}");
     assert!(
-        std::path::Path::new(runs)
-            .join(&run)
-            .join("certificates.jsonl")
-            .is_file(),
+        c.run_dir().join("certificates.jsonl").is_file(),
         "the certifier keeps no certificates.jsonl"
     );
 
@@ -166,7 +111,7 @@ async fn learner_certifier_and_two_actors() {
     .unwrap();
 
     // Kill w1 outright. The learner keeps training on w0's data alone.
-    w1.kill();
+    c.kill("w1");
     // Skip metrics already queued from before the kill.
     let mut v_kill = last.policy_version;
     while let Ok(Some(s)) = metrics.try_recv() {
@@ -177,7 +122,7 @@ async fn learner_certifier_and_two_actors() {
     let (_, after) = wait_json::<LearnerMetrics>(
         &metrics,
         Duration::from_secs(40),
-        &mut [&mut learner, &mut certifier, &mut w0],
+        &mut c.all(),
         "learner metrics three updates after w1 was killed",
         |_, m| m.policy_version >= v_kill + 3,
     )
@@ -190,7 +135,7 @@ async fn learner_certifier_and_two_actors() {
         &session,
         &alive,
         Duration::from_secs(20),
-        &mut [&mut learner, &mut w0],
+        &mut c.only(&["learner", "w0"]),
         "w1's token to disappear",
         |t| t.contains(&w0_key) && !t.contains(&w1_key),
     )
@@ -198,6 +143,7 @@ async fn learner_certifier_and_two_actors() {
     .unwrap();
 
     // A graceful stop: SIGTERM makes the learner write a final checkpoint and exit 0.
+    let learner = c.proc("learner");
     learner.terminate();
     let status = learner.wait_exit(Duration::from_secs(30)).await;
     assert!(
@@ -215,7 +161,7 @@ async fn learner_certifier_and_two_actors() {
     let final_version = summary["version"].as_u64().expect("summary.version");
     assert!(final_version >= after.policy_version, "{summary}");
     assert_eq!(
-        newest_checkpoint(&std::path::Path::new(runs).join(&run)),
+        newest_checkpoint(&c.run_dir()),
         Some(final_version),
         "the final checkpoint is not the stopped learner's version"
     );

@@ -7,33 +7,17 @@ use std::time::Duration;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn up_then_eval_writes_a_consistent_csv() {
-    let dir = TestDir::new("eval-csv");
-    let run = unique_run("evalcsv");
-    let port = free_port();
-    let ep = endpoint(port);
-    let runs = dir.path().join("runs");
-    let mut up = Proc::spawn(
-        "up",
-        dir.path(),
-        &[
-            "up",
-            "--run",
-            &run,
-            "--runs-dir",
-            runs.to_str().unwrap(),
-            "--critic-polish-updates",
-            "0",
-            "--max-env-steps",
-            "8192",
-            "--listen",
-            &ep,
-            "--no-progress",
-            "--grid",
-            "51x51",
-            "--mc-trials",
-            "100",
-        ],
-    );
+    let mut c = Cluster::builder("eval-csv")
+        .up(&[
+            &["--critic-polish-updates", "0", "--max-env-steps", "8192"][..],
+            &QUICK_CERTIFIER,
+        ]
+        .concat())
+        .start()
+        .await;
+    let (run, runs) = (c.run.clone(), c.runs.clone());
+    let dir = &c.dir;
+    let mut up = c.take("up");
     let status = up.wait_exit(Duration::from_secs(60)).await;
     assert!(
         status.is_some_and(|s| s.success()),

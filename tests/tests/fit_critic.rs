@@ -8,56 +8,27 @@ use proto::Checkpoint;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
-fn polyc_ok(dir: &Path, args: &[&str], timeout: Duration) -> (String, String) {
-    let out = run_polyc(dir, args, timeout);
-    let (stdout, stderr) = (
-        String::from_utf8_lossy(&out.stdout).into_owned(),
-        String::from_utf8_lossy(&out.stderr).into_owned(),
-    );
-    assert!(
-        out.status.success(),
-        "polyc {args:?} failed ({:?}):\n{stdout}\n{stderr}",
-        out.status
-    );
-    (stdout, stderr)
-}
-
 fn read_checkpoint(path: &Path) -> Checkpoint {
-    let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("reading {}: {e}", path.display()));
-    proto::decode(&bytes).unwrap_or_else(|e| panic!("decoding {}: {e}", path.display()))
+    runfiles::load(path).unwrap_or_else(|e| panic!("{e:#}"))
 }
 
-#[test]
-fn a_critic_fitted_to_plain_ppo_certifies_the_same_controller() {
-    let dir = TestDir::new("fit-critic");
-    let run = unique_run("fitcritic");
-    let runs = dir.path().join("runs");
-    let ep = endpoint(free_port());
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_critic_fitted_to_plain_ppo_certifies_the_same_controller() {
     // Plain PPO to "solved"; its own critic is discarded by the fit, so no polish.
-    polyc_ok(
-        dir.path(),
+    let mut c = Cluster::builder("fit-critic").start().await;
+    let up = c.args(
+        Role::Up,
+        "up",
         &[
-            "up",
-            "--beta",
-            "0",
-            "--run",
-            &run,
-            "--runs-dir",
-            runs.to_str().unwrap(),
-            "--listen",
-            &ep,
-            "--no-progress",
-            "--critic-polish-updates",
-            "0",
-            "--grid",
-            "51x51",
-            "--mc-trials",
-            "100",
-        ],
-        Duration::from_secs(300),
+            &["--beta", "0", "--critic-polish-updates", "0"][..],
+            &QUICK_CERTIFIER,
+        ]
+        .concat(),
     );
+    let (run, runs, dir) = (&c.run, &c.runs, &c.dir);
+    run_polyc_ok(dir.path(), &up, Duration::from_secs(300));
     let summary: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(runs.join(&run).join("summary.json")).unwrap(),
+        &std::fs::read_to_string(runs.join(run).join("summary.json")).unwrap(),
     )
     .unwrap();
     assert_eq!(
@@ -68,7 +39,7 @@ fn a_critic_fitted_to_plain_ppo_certifies_the_same_controller() {
     let input_bytes = std::fs::read(&input).unwrap();
 
     let fitted = dir.path().join("fitted.bin");
-    let (stdout, stderr) = polyc_ok(
+    let (stdout, stderr) = run_polyc_ok(
         dir.path(),
         &[
             "fit-critic",
@@ -106,7 +77,7 @@ fn a_critic_fitted_to_plain_ppo_certifies_the_same_controller() {
     );
 
     // The fitted critic is a Lyapunov function for the plain-PPO controller.
-    let (cert, _) = polyc_ok(
+    let (cert, _) = run_polyc_ok(
         dir.path(),
         &[
             "certify",

@@ -148,31 +148,17 @@ fn hostile_messages() -> Vec<(&'static str, Vec<u8>)> {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn hostile_transitions_are_dropped_and_counted() {
-    let dir = TestDir::new("hostile");
-    let run = unique_run("hostile");
-    let port = free_port();
-    let runs = dir.path().join("runs");
-    let mut learner = start_learner(dir.path(), &run, port, &runs, &["--batch-size", "2048"]).await;
-    let session = client_session(port).await.unwrap();
-    let metrics = subscribe(&session, &format!("polyc/{run}/metrics/learner/*"))
-        .await
-        .unwrap();
+    let mut c = Cluster::builder("hostile")
+        .learner(&["--batch-size", "2048"])
+        .start()
+        .await;
+    let session = c.client().await;
+    let metrics = c.subscribe(&session, "metrics/learner/*").await;
     // The learner declares its transitions subscriber before its liveliness token, and
     // both before it answers for its weights: once a weights `get` answers, what we
     // publish reaches the subscriber.
-    wait_tokens(
-        &session,
-        &format!("polyc/{run}/alive/learner/**"),
-        Duration::from_secs(20),
-        &mut [&mut learner],
-        "the learner's liveliness token",
-        |t| t.len() == 1,
-    )
-    .await
-    .unwrap();
-    let w: Vec<PolicyWeights> = get_messages(&session, &format!("polyc/{run}/weights"))
-        .await
-        .unwrap();
+    c.wait_alive(&session, "learner", 1).await;
+    let w: Vec<PolicyWeights> = get_messages(&session, &c.key("weights")).await.unwrap();
     assert_eq!(
         w.iter().map(|w| w.version).collect::<Vec<_>>(),
         [0],
@@ -182,7 +168,7 @@ async fn hostile_transitions_are_dropped_and_counted() {
     // Everything goes through one publisher on one key, so it arrives in order: all bad
     // messages are counted before the valid batch triggers the update.
     let publisher = session
-        .declare_publisher(format!("polyc/{run}/transitions/evil"))
+        .declare_publisher(c.key("transitions/evil"))
         .congestion_control(CongestionControl::Block)
         .await
         .unwrap();
@@ -200,7 +186,7 @@ async fn hostile_transitions_are_dropped_and_counted() {
     let (_, m) = wait_json::<LearnerMetrics>(
         &metrics,
         Duration::from_secs(45),
-        &mut [&mut learner],
+        &mut c.all(),
         "learner metrics after the first update",
         |_, m| m.policy_version >= 1,
     )
@@ -227,11 +213,9 @@ async fn hostile_transitions_are_dropped_and_counted() {
     );
 
     // Still up and serving: it answers for version-1 weights, and has not exited.
-    let w: Vec<PolicyWeights> = get_messages(&session, &format!("polyc/{run}/weights"))
-        .await
-        .unwrap();
+    let w: Vec<PolicyWeights> = get_messages(&session, &c.key("weights")).await.unwrap();
     assert_eq!(w.iter().map(|w| w.version).collect::<Vec<_>>(), [1]);
-    learner.check_alive().unwrap();
+    c.proc("learner").check_alive().unwrap();
 
     // Stale data: with the default --max-policy-lag 1, a batch collected with version 0
     // is dropped once the learner is at version 2, counted, and never trained on.
@@ -244,7 +228,7 @@ async fn hostile_transitions_are_dropped_and_counted() {
     wait_json::<LearnerMetrics>(
         &metrics,
         Duration::from_secs(45),
-        &mut [&mut learner],
+        &mut c.all(),
         "version 2",
         |_, m| m.policy_version >= 2,
     )
@@ -255,7 +239,7 @@ async fn hostile_transitions_are_dropped_and_counted() {
     let (_, m) = wait_json::<LearnerMetrics>(
         &metrics,
         Duration::from_secs(45),
-        &mut [&mut learner],
+        &mut c.all(),
         "version 3",
         |_, m| m.policy_version >= 3,
     )
@@ -277,9 +261,9 @@ async fn hostile_transitions_are_dropped_and_counted() {
         "stale steps were still simulated and count: {m:?}"
     );
 
-    let stderr = learner.stderr();
+    let learner = c.proc("learner");
     assert!(
-        stderr.contains("dropped a transition message"),
+        learner.stderr().contains("dropped a transition message"),
         "the drops are not logged:\n{}",
         learner.report()
     );

@@ -11,41 +11,20 @@ use std::time::{Duration, Instant};
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn separate_roles_solve_polish_survive_a_learner_kill_and_certify() {
-    let dir = TestDir::new("lifecycle");
-    let run = unique_run("life");
-    let port = free_port();
-    let ep = endpoint(port);
-    let runs = dir.path().join("runs");
-    let run_dir = runs.join(&run);
-    let runs_s = runs.to_str().unwrap();
-
-    let mut learner = start_learner(dir.path(), &run, port, &runs, &[]).await;
-    let session = client_session(port).await.unwrap();
-    let status = subscribe(&session, &format!("polyc/{run}/status"))
-        .await
-        .unwrap();
-    let mut certifier = Proc::spawn(
-        "certifier",
-        dir.path(),
-        &[
-            "certifier",
-            "--run",
-            &run,
-            "--connect",
-            &ep,
-            "--runs-dir",
-            runs_s,
-        ],
-    );
-    // The seeds `polyc up --seed 0` gives its two workers.
-    let mut a0 = start_actor(dir.path(), &run, "actor-0", &ep, &["--seed", "1"]);
-    let mut a1 = start_actor(dir.path(), &run, "actor-1", &ep, &["--seed", "2"]);
+    let mut c = Cluster::builder("lifecycle").learner(&[]).start().await;
+    let (run, ep, run_dir) = (c.run.clone(), c.ep.clone(), c.run_dir());
+    let session = c.client().await;
+    let status = c.subscribe(&session, "status").await;
+    c.start_certifier(&[]).await;
+    // The names and seeds `polyc up --seed 0` gives its two workers.
+    c.start_actor("actor-0", &["--seed", "1"]);
+    c.start_actor("actor-1", &["--seed", "2"]);
 
     // Training, then polishing: the learner decides "solved" itself.
     let (_, polishing) = wait_json::<RunStatus>(
         &status,
         Duration::from_secs(420),
-        &mut [&mut learner, &mut certifier, &mut a0, &mut a1],
+        &mut c.all(),
         "the learner to solve and start polishing",
         |_, s| s.phase == RunPhase::Polishing && s.polish_updates_left.is_some_and(|l| l <= 70),
     )
@@ -65,28 +44,17 @@ async fn separate_roles_solve_polish_survive_a_learner_kill_and_certify() {
     assert_eq!(polishing.endpoints, [ep.clone()], "{polishing:?}");
 
     // kill -9 while polishing; the newest checkpoint says so.
-    learner.kill();
+    c.kill("learner");
     let newest = newest_checkpoint(&run_dir).expect("a checkpoint on disk");
     let resumed_from = newest;
-    let mut learner = Proc::spawn(
-        "learner-resumed",
-        dir.path(),
-        &[
-            "learner",
-            "--run",
-            &run,
-            "--listen",
-            &ep,
-            "--runs-dir",
-            runs_s,
-            "--resume",
-        ],
-    );
+    c.start_learner("learner-resumed", &["--resume"]).await;
+    // It exits once done, so the wait below does not watch it.
+    let mut learner = c.take("learner-resumed");
     let started = Instant::now();
     let (_, done) = wait_json::<RunStatus>(
         &status,
         Duration::from_secs(300),
-        &mut [&mut certifier, &mut a0, &mut a1],
+        &mut c.all(),
         "the resumed learner to polish, certify and finish",
         |_, s| s.phase == RunPhase::Done,
     )
@@ -125,7 +93,7 @@ async fn separate_roles_solve_polish_survive_a_learner_kill_and_certify() {
         summary.verdict.as_deref(),
         Some("validated"),
         "{summary:#?}\n{}",
-        certifier.report()
+        c.reports()
     );
     assert!(summary.certified_volume_fraction.is_some_and(|f| f > 0.05));
     assert!(
@@ -141,13 +109,20 @@ async fn separate_roles_solve_polish_survive_a_learner_kill_and_certify() {
     }
     // Actors stop collecting once the run certifies: no new transitions after done.
     // (They idle until stopped; `--exit-when-done` makes them exit.)
-    a0.check_alive().unwrap();
+    c.proc("actor-0").check_alive().unwrap();
 
     // `--resume` of the finished run says so, exits 0 and trains nothing.
     let before = list_dir(&run_dir.join("checkpoints"));
     let out = run_polyc(
-        dir.path(),
-        &["learner", "--run", &run, "--runs-dir", runs_s, "--resume"],
+        c.dir.path(),
+        &[
+            "learner",
+            "--run",
+            &run,
+            "--runs-dir",
+            c.runs_str(),
+            "--resume",
+        ],
         Duration::from_secs(60),
     );
     let stderr = String::from_utf8_lossy(&out.stderr);

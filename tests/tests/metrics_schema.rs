@@ -2,8 +2,8 @@
 //! `metrics/actor/<worker>` validates against `docs/metrics.schema.json` (the schema
 //! `docs/topics.md` promises dashboards), with `application/json` encoding.
 
+use polyc_tests::schema::{validate, validate_def};
 use polyc_tests::*;
-use proto::schema::{validate, validate_def};
 use serde_json::Value;
 use std::time::Duration;
 
@@ -13,17 +13,15 @@ const STATUS_SCHEMA: &str = include_str!("../../docs/status.schema.json");
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn learner_and_actor_metrics_validate_against_the_documented_schema() {
     let schema: Value = serde_json::from_str(SCHEMA).expect("the schema is valid JSON");
-    let dir = TestDir::new("metrics-schema");
-    let run = unique_run("mschema");
-    let port = free_port();
-    let ep = endpoint(port);
-    let runs = dir.path().join("runs");
-    let mut learner = start_learner(dir.path(), &run, port, &runs, &["--batch-size", "2048"]).await;
-    let session = client_session(port).await.unwrap();
-    let sub = subscribe(&session, &format!("polyc/{run}/metrics/**"))
-        .await
-        .unwrap();
-    let mut actor = start_actor(dir.path(), &run, "w0", &ep, &QUICK_ACTOR);
+    let mut c = Cluster::builder("metrics-schema")
+        .learner(&["--batch-size", "2048"])
+        .start()
+        .await;
+    let run = c.run.clone();
+    let session = c.client().await;
+    let sub = c.subscribe(&session, "metrics/**").await;
+    c.start_actor("w0", &QUICK_ACTOR);
+    let learner_pid = c.proc("learner").pid();
 
     // Until both roles have published, the learner three updates, the last with a mean
     // return (not null).
@@ -35,10 +33,11 @@ async fn learner_and_actor_metrics_validate_against_the_documented_schema() {
         assert!(
             std::time::Instant::now() < deadline,
             "learner metrics seen: {learner_ok}, actor metrics seen: {actor_ok}\n{}",
-            reports(&[&learner, &actor])
+            c.reports()
         );
-        learner.check_alive().unwrap();
-        actor.check_alive().unwrap();
+        for p in c.all() {
+            p.check_alive().unwrap();
+        }
         let Ok(Ok(sample)) =
             tokio::time::timeout(Duration::from_millis(500), sub.recv_async()).await
         else {
@@ -48,17 +47,16 @@ async fn learner_and_actor_metrics_validate_against_the_documented_schema() {
         assert_eq!(sample.encoding().to_string(), "application/json", "{key}");
         let v: Value = serde_json::from_slice(&sample.payload().to_bytes())
             .unwrap_or_else(|e| panic!("{key} is not JSON: {e}"));
-        let (def, other) =
-            if key == format!("polyc/{run}/metrics/learner/learner-{}", learner.pid()) {
-                learner_updates += 1;
-                learner_ok = learner_updates >= 3 && !v["mean_return"].is_null();
-                ("learner", "actor")
-            } else if key == format!("polyc/{run}/metrics/actor/w0") {
-                actor_ok = true;
-                ("actor", "learner")
-            } else {
-                panic!("unexpected metrics key {key}: {v}");
-            };
+        let (def, other) = if key == format!("polyc/{run}/metrics/learner/learner-{learner_pid}") {
+            learner_updates += 1;
+            learner_ok = learner_updates >= 3 && !v["mean_return"].is_null();
+            ("learner", "actor")
+        } else if key == format!("polyc/{run}/metrics/actor/w0") {
+            actor_ok = true;
+            ("actor", "learner")
+        } else {
+            panic!("unexpected metrics key {key}: {v}");
+        };
         let errors = validate(&schema, &v);
         assert!(errors.is_empty(), "{key}: {errors:#?}\n{v:#}");
         let errors = validate_def(&schema, def, &v);
@@ -80,45 +78,20 @@ async fn learner_and_actor_metrics_validate_against_the_documented_schema() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn up_evaluations_validate_against_the_documented_schema() {
     let schema: Value = serde_json::from_str(SCHEMA).expect("the schema is valid JSON");
-    let dir = TestDir::new("eval-schema");
-    let run = unique_run("evalschema");
-    let port = free_port();
-    let ep = endpoint(port);
-    let runs = dir.path().join("runs");
-    let mut up = Proc::spawn(
-        "up",
-        dir.path(),
-        &[
-            "up",
-            "--run",
-            &run,
-            "--runs-dir",
-            runs.to_str().unwrap(),
-            "--listen",
-            &ep,
-            "--no-progress",
-            "--critic-polish-updates",
-            "0",
-            "--max-env-steps",
-            "16384",
-            "--eval-episodes",
-            "10",
-            "--grid",
-            "51x51",
-            "--mc-trials",
-            "100",
-        ],
-    );
-    wait_listening(port, Duration::from_secs(20), &mut [&mut up])
-        .await
-        .unwrap();
-    let session = client_session(port).await.unwrap();
-    let sub = subscribe(&session, &format!("polyc/{run}/metrics/eval/**"))
-        .await
-        .unwrap();
-    let status_sub = subscribe(&session, &format!("polyc/{run}/status"))
-        .await
-        .unwrap();
+    let mut c = Cluster::builder("eval-schema")
+        .up(&[
+            &["--critic-polish-updates", "0", "--max-env-steps", "16384"][..],
+            &["--eval-episodes", "10"],
+            &QUICK_CERTIFIER,
+        ]
+        .concat())
+        .start()
+        .await;
+    let (run, runs) = (c.run.clone(), c.runs.clone());
+    let session = c.client().await;
+    let sub = c.subscribe(&session, "metrics/eval/**").await;
+    let status_sub = c.subscribe(&session, "status").await;
+    let mut up = c.take("up");
     let status_schema: Value = serde_json::from_str(STATUS_SCHEMA).unwrap();
     let mut phases: Vec<String> = Vec::new();
     let mut seen: Vec<Value> = Vec::new();

@@ -8,37 +8,33 @@
 //! Needs Docker and docker-compose: outside CI a machine without them skips with a
 //! message; under `CI=true` the test fails instead.
 
-use polyc_tests::compose::{build_image, check, docker_or_skip, repo_root, run_timeout, Compose};
-use polyc_tests::http::{self, next_put, open_sse};
+use polyc_tests::compose::{check, run_timeout, ComposeRun};
+use polyc_tests::http::{self, open_sse, wait_learner};
 use polyc_tests::*;
-use proto::status::{Certificate, LearnerMetrics};
+use proto::status::Certificate;
 use std::process::Command;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 #[test]
 fn actors_on_other_networks_train_through_the_router() {
-    if !docker_or_skip("actors_on_other_networks_train_through_the_router") {
-        return;
-    }
-    build_image().unwrap();
-    let dir = TestDir::new("multihost");
-    let run = unique_run("multihost");
-    let (zport, hport) = (free_port(), free_port());
-    let rest = format!("127.0.0.1:{hport}");
-    let cluster = Compose::new(
-        &run,
-        &repo_root().join("deploy/multihost/docker-compose.yml"),
+    let Some(ComposeRun {
+        run, rest, cluster, ..
+    }) = ComposeRun::prepare(
+        "actors_on_other_networks_train_through_the_router",
+        "multihost",
+        "deploy/multihost/docker-compose.yml",
         &[
-            ("POLYC_RUN", run.clone()),
-            ("POLYC_ZENOH_PORT", zport.to_string()),
-            ("POLYC_REST_PORT", hport.to_string()),
             ("POLYC_BATCH_SIZE", "1024".into()),
             ("POLYC_N_STEPS", "256".into()),
             ("POLYC_CHECKPOINT_EVERY", "2".into()),
             ("POLYC_CERT_GRID", "51x51".into()),
             ("POLYC_MC_TRIALS", "100".into()),
         ],
-    );
+    )
+    else {
+        return;
+    };
+    let dir = TestDir::new("multihost");
     let long = Duration::from_secs(180);
     cluster.run(&["up", "-d"], long).unwrap();
 
@@ -66,19 +62,17 @@ fn actors_on_other_networks_train_through_the_router() {
 
     // Training proceeds on both actors' data, version after version.
     let sse = open_sse(&rest, &format!("/polyc/{run}/metrics/learner/**"), long).unwrap();
-    let started = Instant::now();
     let mut versions = Vec::new();
-    let last = loop {
-        let left = long.saturating_sub(started.elapsed());
-        let (key, value) = next_put(&sse, left)
-            .unwrap_or_else(|e| panic!("learner metrics, versions so far {versions:?}: {e:#}"));
-        let m: LearnerMetrics = serde_json::from_value(value.clone())
-            .unwrap_or_else(|e| panic!("learner metrics on {key} ({e}): {value}"));
-        versions.push(m.policy_version);
-        if m.workers_seen == ["actor-b", "actor-c"] && versions.len() >= 4 {
-            break m;
-        }
-    };
+    let last = wait_learner(
+        &sse,
+        &run,
+        long,
+        "four updates with both actors seen",
+        |m| {
+            versions.push(m.policy_version);
+            m.workers_seen == ["actor-b", "actor-c"] && versions.len() >= 4
+        },
+    );
     assert!(
         versions.windows(2).all(|w| w[1] > w[0]),
         "policy versions do not grow: {versions:?}"

@@ -7,16 +7,6 @@ use polyc_tests::*;
 use std::path::Path;
 use std::time::{Duration, Instant};
 
-/// (width, height) of a PNG that decodes completely.
-fn png_size(bytes: &[u8]) -> (u32, u32) {
-    let mut reader = png::Decoder::new(std::io::Cursor::new(bytes))
-        .read_info()
-        .expect("a PNG header");
-    let mut buf = vec![0; reader.output_buffer_size().expect("sized")];
-    let info = reader.next_frame(&mut buf).expect("PNG image data");
-    (info.width, info.height)
-}
-
 fn assert_svg(path: &Path) {
     let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
     let doc = roxmltree::Document::parse(&text)
@@ -31,54 +21,28 @@ fn assert_svg(path: &Path) {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn certifier_publishes_landscape_pictures_and_polyc_plot_draws_a_run() {
-    let dir = TestDir::new("pictures");
-    let run = unique_run("pics");
-    let port = free_port();
-    let ep = endpoint(port);
-    let runs = dir.path().join("runs");
-    let runs_s = runs.to_str().unwrap();
-    let run_dir = runs.join(&run);
-
-    let mut learner = start_learner(
-        dir.path(),
-        &run,
-        port,
-        &runs,
-        &["--batch-size", "2048", "--checkpoint-every", "1"],
-    )
-    .await;
-    let session = client_session(port).await.unwrap();
-    let key = format!("polyc/{run}/pictures/landscape");
+    let mut c = Cluster::builder("pictures")
+        .learner(&["--batch-size", "2048", "--checkpoint-every", "1"])
+        .start()
+        .await;
+    let run_dir = c.run_dir();
+    let session = c.client().await;
+    let key = c.key("pictures/landscape");
     let pictures = subscribe(&session, &key).await.unwrap();
-    let mut certifier = Proc::spawn(
-        "certifier",
-        dir.path(),
-        &[
-            "certifier",
-            "--run",
-            &run,
-            "--connect",
-            &ep,
-            "--runs-dir",
-            runs_s,
-            "--grid",
-            "101x101",
-            "--mc-trials",
-            "100",
-        ],
-    );
-    let mut actor = start_actor(dir.path(), &run, "w0", &ep, &QUICK_ACTOR);
+    c.start_certifier(&["--grid", "101x101", "--mc-trials", "100"])
+        .await;
+    c.start_actor("w0", &QUICK_ACTOR);
 
     // A PNG arrives on the pictures key, with its encoding.
     let deadline = Instant::now() + Duration::from_secs(60);
     let sample = loop {
-        for p in [&mut learner, &mut certifier, &mut actor] {
+        for p in c.all() {
             p.check_alive().unwrap();
         }
         assert!(
             Instant::now() < deadline,
             "no picture on {key} within 60 s\n{}",
-            reports(&[&learner, &certifier, &actor])
+            c.reports()
         );
         if let Ok(Ok(s)) =
             tokio::time::timeout(Duration::from_millis(250), pictures.recv_async()).await
@@ -121,11 +85,13 @@ async fn certifier_publishes_landscape_pictures_and_polyc_plot_draws_a_run() {
     assert_eq!(png_size(&got.payload().to_bytes()), (1000, 760));
 
     // `polyc plot --run` draws the run's newest checkpoint.
+    let learner = c.proc("learner");
     learner.terminate();
     let status = learner.wait_exit(Duration::from_secs(30)).await;
     assert!(status.is_some_and(|s| s.success()), "{}", learner.report());
-    actor.terminate();
-    certifier.terminate();
+    c.proc("w0").terminate();
+    c.proc("certifier").terminate();
+    let dir = &c.dir;
     let out = dir.path().join("pics");
     let o = run_polyc(
         dir.path(),

@@ -9,45 +9,10 @@ use std::collections::BTreeMap;
 use std::path::Path;
 use std::time::{Duration, Instant};
 
-fn learner_args<'a>(run: &'a str, ep: &'a str, runs: &'a str, extra: &[&'a str]) -> Vec<&'a str> {
-    let mut v = vec![
-        "learner",
-        "--run",
-        run,
-        "--listen",
-        ep,
-        "--runs-dir",
-        runs,
-        "--batch-size",
-        "2048",
-        "--checkpoint-every",
-        "1",
-    ];
-    v.extend_from_slice(extra);
-    v
-}
+/// The learner of both lives: small batches, a checkpoint after every update.
+const LEARNER: [&str; 4] = ["--batch-size", "2048", "--checkpoint-every", "1"];
 
-fn actor_args<'a>(run: &'a str, ep: &'a str, seed: &'a str) -> Vec<&'a str> {
-    vec![
-        "actor",
-        "--run",
-        run,
-        "--worker",
-        "a0",
-        "--connect",
-        ep,
-        "--n-envs",
-        "2",
-        "--n-steps",
-        "1024",
-        "--max-wait-ms",
-        "500",
-        "--seed",
-        seed,
-    ]
-}
-
-/// Names of leftover temp files (`.<name>.tmp-<pid>`, see `checkpoint::write_atomic`).
+/// Names of leftover temp files (`.<name>.tmp-<pid>`, see `runfiles::write_atomic`).
 fn temp_files(dir: &Path) -> Vec<String> {
     list_dir(dir)
         .into_iter()
@@ -57,25 +22,15 @@ fn temp_files(dir: &Path) -> Vec<String> {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn killed_learner_resumes_from_its_checkpoint() {
-    let dir = TestDir::new("resume");
-    let run = unique_run("resume");
-    let port = free_port();
-    let ep = endpoint(port);
-    let runs_path = dir.path().join("runs");
-    let runs = runs_path.to_str().unwrap();
-    let run_dir = runs_path.join(&run);
+    let mut c = Cluster::builder("resume").learner(&LEARNER).start().await;
+    let run = c.run.clone();
+    let run_dir = c.run_dir();
     let ckpt_dir = run_dir.join("checkpoints");
 
     // First life: train a few updates, checkpointing after each.
-    let mut learner = Proc::spawn("learner-1", dir.path(), &learner_args(&run, &ep, runs, &[]));
-    wait_listening(port, Duration::from_secs(20), &mut [&mut learner])
-        .await
-        .unwrap();
-    let session = client_session(port).await.unwrap();
-    let metrics = subscribe(&session, &format!("polyc/{run}/metrics/learner/*"))
-        .await
-        .unwrap();
-    let mut actor = Proc::spawn("actor-1", dir.path(), &actor_args(&run, &ep, "1"));
+    let session = c.client().await;
+    let metrics = c.subscribe(&session, "metrics/learner/*").await;
+    c.start_actor("a0", &[&QUICK_ACTOR[..], &["--seed", "1"]].concat());
     // Metrics by version, to compare the resumed counters with.
     let mut seen: BTreeMap<u64, LearnerMetrics> = BTreeMap::new();
     let started = Instant::now();
@@ -83,7 +38,7 @@ async fn killed_learner_resumes_from_its_checkpoint() {
         let (_, m) = wait_json::<LearnerMetrics>(
             &metrics,
             Duration::from_secs(40).saturating_sub(started.elapsed()),
-            &mut [&mut learner, &mut actor],
+            &mut c.all(),
             "three updates of the first learner",
             |_, _| true,
         )
@@ -93,8 +48,8 @@ async fn killed_learner_resumes_from_its_checkpoint() {
     }
     // Kill it as a crash would: no chance to write a final checkpoint. The actor goes
     // too, so the second life starts from a clean slate of workers.
-    learner.kill();
-    actor.kill();
+    c.kill("learner");
+    c.kill("a0");
     drop(metrics);
     session.close().await.unwrap();
 
@@ -122,11 +77,21 @@ async fn killed_learner_resumes_from_its_checkpoint() {
     }
 
     // Without --resume the existing run directory is refused, naming the flag.
-    let out = run_polyc(
-        dir.path(),
-        &learner_args(&run, &endpoint(free_port()), runs, &[]),
-        Duration::from_secs(30),
-    );
+    let other = endpoint(free_port());
+    let refused = [
+        &[
+            "learner",
+            "--run",
+            &run,
+            "--listen",
+            &other,
+            "--runs-dir",
+            c.runs_str(),
+        ][..],
+        &LEARNER,
+    ]
+    .concat();
+    let out = run_polyc(c.dir.path(), &refused, Duration::from_secs(30));
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(
         !out.status.success(),
@@ -143,28 +108,11 @@ async fn killed_learner_resumes_from_its_checkpoint() {
     );
 
     // Second life, same port and run directory.
-    let mut learner = Proc::spawn(
-        "learner-2",
-        dir.path(),
-        &learner_args(&run, &ep, runs, &["--resume"]),
-    );
-    wait_listening(port, Duration::from_secs(20), &mut [&mut learner])
-        .await
-        .unwrap();
-    let session = client_session(port).await.unwrap();
-    let metrics = subscribe(&session, &format!("polyc/{run}/metrics/learner/*"))
-        .await
-        .unwrap();
-    wait_tokens(
-        &session,
-        &format!("polyc/{run}/alive/learner/**"),
-        Duration::from_secs(20),
-        &mut [&mut learner],
-        "the resumed learner's token",
-        |t| t.len() == 1,
-    )
-    .await
-    .unwrap();
+    c.start_learner("learner-2", &[&LEARNER[..], &["--resume"]].concat())
+        .await;
+    let session = c.client().await;
+    let metrics = c.subscribe(&session, "metrics/learner/*").await;
+    c.wait_alive(&session, "learner", 1).await;
     // A kill mid-write may have left a temp file; the resumed learner removed it.
     assert_eq!(
         temp_files(&ckpt_dir),
@@ -173,20 +121,18 @@ async fn killed_learner_resumes_from_its_checkpoint() {
         list_dir(&ckpt_dir)
     );
     // Its weights continue from the checkpoint, before any new data.
-    let w: Vec<PolicyWeights> = get_messages(&session, &format!("polyc/{run}/weights"))
-        .await
-        .unwrap();
+    let w: Vec<PolicyWeights> = get_messages(&session, &c.key("weights")).await.unwrap();
     assert_eq!(
         w.iter().map(|w| w.version).collect::<Vec<_>>(),
         [k],
         "the resumed learner serves weights of the wrong version"
     );
 
-    let mut actor = Proc::spawn("actor-2", dir.path(), &actor_args(&run, &ep, "2"));
+    c.start_actor("a0", &[&QUICK_ACTOR[..], &["--seed", "2"]].concat());
     let (_, first) = wait_json::<LearnerMetrics>(
         &metrics,
         Duration::from_secs(40),
-        &mut [&mut learner, &mut actor],
+        &mut c.all(),
         "the resumed learner's first metrics",
         |_, _| true,
     )
@@ -206,7 +152,7 @@ async fn killed_learner_resumes_from_its_checkpoint() {
     wait_json::<LearnerMetrics>(
         &metrics,
         Duration::from_secs(40),
-        &mut [&mut learner, &mut actor],
+        &mut c.all(),
         "a second update of the resumed learner",
         |_, m| m.policy_version >= k + 2,
     )
@@ -214,6 +160,7 @@ async fn killed_learner_resumes_from_its_checkpoint() {
     .unwrap();
 
     // Graceful stop; then the directory holds complete checkpoints only.
+    let learner = c.proc("learner-2");
     learner.terminate();
     let status = learner.wait_exit(Duration::from_secs(30)).await;
     assert!(
@@ -221,7 +168,7 @@ async fn killed_learner_resumes_from_its_checkpoint() {
         "resumed learner did not stop cleanly: {status:?}\n{}",
         learner.report()
     );
-    actor.kill();
+    c.kill("a0");
     let files = list_dir(&ckpt_dir);
     assert_eq!(
         temp_files(&ckpt_dir),

@@ -10,26 +10,8 @@ use std::time::{Duration, Instant};
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn roles_through_the_router_and_its_rest_plugin() {
-    let dir = TestDir::new("router");
-    let run = unique_run("router");
-    let zport = free_port();
-    let hport = free_port();
-    let ep = endpoint(zport);
-    let rest = format!("127.0.0.1:{hport}");
-    let runs = dir.path().join("runs");
-    let runs = runs.to_str().unwrap();
-
-    let mut router = Proc::spawn(
-        "router",
-        dir.path(),
-        &["router", "--listen", &ep, "--rest-http-port", &rest],
-    );
-    wait_listening(zport, Duration::from_secs(20), &mut [&mut router])
-        .await
-        .unwrap();
-    wait_listening(hport, Duration::from_secs(20), &mut [&mut router])
-        .await
-        .unwrap();
+    let mut c = Cluster::builder("router").router().start().await;
+    let (run, rest) = (c.run.clone(), c.rest().to_string());
 
     // Subscribe before anything publishes, so the first update's metrics are seen.
     let sse = Sse::open(&rest, &format!("/polyc/{run}/metrics/**")).unwrap();
@@ -37,37 +19,25 @@ async fn roles_through_the_router_and_its_rest_plugin() {
     // What the README's router commands give each role: `--connect` and nothing else.
     // (As Zenoh peers that listen nowhere, a learner and an actor behind a router never
     // heard each other; a process that only connects defaults to client mode.)
-    let client = ["--connect", &ep];
-    let mut learner = Proc::spawn(
+    c.start_learner(
         "learner",
-        dir.path(),
+        &["--batch-size", "1024", "--checkpoint-every", "1"],
+    )
+    .await;
+    c.start_certifier(&QUICK_CERTIFIER).await;
+    // What the README promises a new worker needs: nothing but --connect.
+    c.start_actor(
+        "w0",
         &[
-            &["learner", "--run", &run, "--runs-dir", runs][..],
-            &["--batch-size", "1024", "--checkpoint-every", "1"],
-            &client,
-        ]
-        .concat(),
-    );
-    let mut certifier = Proc::spawn(
-        "certifier",
-        dir.path(),
-        &[
-            &["certifier", "--run", &run, "--runs-dir", runs][..],
-            &["--grid", "51x51", "--mc-trials", "100"],
-            &client,
-        ]
-        .concat(),
-    );
-    let mut actor = Proc::spawn(
-        "actor",
-        dir.path(),
-        &[
-            &["actor", "--run", &run, "--worker", "w0", "--seed", "1"][..],
-            &["--n-envs", "2", "--n-steps", "256", "--max-wait-ms", "500"],
-            // What the README promises a new worker needs: nothing but --connect.
-            &client,
-        ]
-        .concat(),
+            "--seed",
+            "1",
+            "--n-envs",
+            "2",
+            "--n-steps",
+            "256",
+            "--max-wait-ms",
+            "500",
+        ],
     );
 
     // The metrics stream: `event: PUT` samples whose `value` is the metrics JSON itself
@@ -76,14 +46,14 @@ async fn roles_through_the_router_and_its_rest_plugin() {
     let mut learner_versions = Vec::new();
     let mut actor_seen = false;
     while learner_versions.len() < 2 || !actor_seen {
-        for p in [&mut router, &mut learner, &mut certifier, &mut actor] {
+        for p in c.all() {
             p.check_alive().unwrap();
         }
         assert!(
             started.elapsed() < Duration::from_secs(60),
             "within 60 s the SSE stream brought learner versions {learner_versions:?}, \
              actor metrics seen: {actor_seen}\n{}",
-            reports(&[&router, &learner, &actor])
+            c.reports()
         );
         let Some(ev) = sse.next(Duration::from_millis(500)).unwrap() else {
             continue;
@@ -121,7 +91,7 @@ async fn roles_through_the_router_and_its_rest_plugin() {
     let path = format!("/polyc/{run}/certificates/**");
     let started = Instant::now();
     let cert = loop {
-        for p in [&mut router, &mut learner, &mut certifier, &mut actor] {
+        for p in c.all() {
             p.check_alive().unwrap();
         }
         let body = http::get_json(&rest, &path, Duration::from_secs(15)).unwrap();
@@ -134,7 +104,7 @@ async fn roles_through_the_router_and_its_rest_plugin() {
         assert!(
             started.elapsed() < Duration::from_secs(60),
             "no certificate through GET {path} within 60 s\n{}",
-            reports(&[&learner, &certifier])
+            c.reports()
         );
         tokio::time::sleep(Duration::from_millis(500)).await;
     };
@@ -164,6 +134,7 @@ async fn roles_through_the_router_and_its_rest_plugin() {
 
     // SIGTERM stops the router cleanly.
     drop(sse);
+    let router = c.proc("router");
     router.terminate();
     let status = router.wait_exit(Duration::from_secs(15)).await;
     assert!(

@@ -7,30 +7,13 @@ use polyc_tests::*;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
-fn polyc_ok(dir: &Path, args: &[&str]) -> (String, String) {
-    let out = run_polyc(dir, args, Duration::from_secs(120));
-    let (stdout, stderr) = (
-        String::from_utf8_lossy(&out.stdout).into_owned(),
-        String::from_utf8_lossy(&out.stderr).into_owned(),
-    );
-    assert!(
-        out.status.success(),
-        "polyc {args:?} failed ({:?}):\n{stdout}\n{stderr}",
-        out.status
-    );
-    assert!(!stderr.contains("panicked"), "polyc {args:?}:\n{stderr}");
-    (stdout, stderr)
+fn polyc_ok<S: AsRef<str> + std::fmt::Debug>(dir: &Path, args: &[S]) -> (String, String) {
+    run_polyc_ok(dir, args, Duration::from_secs(120))
 }
 
-/// (width, height) of a PNG that decodes completely.
-fn png_size(path: &Path) -> (u32, u32) {
-    let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-    let mut reader = png::Decoder::new(std::io::Cursor::new(bytes))
-        .read_info()
-        .expect("a PNG header");
-    let mut buf = vec![0; reader.output_buffer_size().expect("sized")];
-    let info = reader.next_frame(&mut buf).expect("PNG image data");
-    (info.width, info.height)
+/// (width, height) of the PNG file at `path`.
+fn png_file_size(path: &Path) -> (u32, u32) {
+    png_size(&std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display())))
 }
 
 /// The SVG parses and mentions the display grid it was drawn from.
@@ -66,47 +49,43 @@ const SAMPLING: [&str; 8] = [
     "20",
 ];
 
-#[test]
-fn the_sampling_method_draws_and_exports_its_landscape() {
-    let dir = TestDir::new("sampling-outputs");
-    let run = unique_run("sampling");
-    let runs = dir.path().join("runs");
-    let run_dir = runs.join(&run);
-    let ep = endpoint(free_port());
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_sampling_method_draws_and_exports_its_landscape() {
     // A short run, certified by sampling: the certifier publishes a landscape picture
     // for the checkpoint and `up` draws the final pictures.
-    let mut up = vec![
+    let mut c = Cluster::builder("sampling-outputs").start().await;
+    let up = c.args(
+        Role::Up,
         "up",
-        "--run",
-        &run,
-        "--runs-dir",
-        runs.to_str().unwrap(),
-        "--listen",
-        &ep,
-        "--no-progress",
-        "--actors",
-        "1",
-        "--envs-per-actor",
-        "1",
-        "--n-steps",
-        "512",
-        "--max-env-steps",
-        "1024",
-        "--eval-episodes",
-        "1",
-        "--critic-polish-updates",
-        "0",
-        "--checkpoint-every",
-        "1",
-    ];
-    up.extend_from_slice(&SAMPLING);
+        &[
+            &[
+                "--actors",
+                "1",
+                "--envs-per-actor",
+                "1",
+                "--n-steps",
+                "512",
+                "--max-env-steps",
+                "1024",
+                "--eval-episodes",
+                "1",
+                "--critic-polish-updates",
+                "0",
+                "--checkpoint-every",
+                "1",
+            ][..],
+            &SAMPLING,
+        ]
+        .concat(),
+    );
+    let (dir, run_dir) = (&c.dir, c.run_dir());
     let (_, stderr) = polyc_ok(dir.path(), &up);
     assert!(
         !stderr.contains("no landscape picture") && !stderr.contains("could not draw"),
         "{stderr}"
     );
     for name in ["landscape-v1.png", "landscape.png", "phase.png"] {
-        assert_eq!(png_size(&run_dir.join(name)), (1000, 760), "{name}");
+        assert_eq!(png_file_size(&run_dir.join(name)), (1000, 760), "{name}");
     }
     assert_display_svg(&run_dir.join("landscape.svg"));
     let ckpt: PathBuf = run_dir.join("checkpoints").join("ckpt-0000000001.bin");
@@ -157,7 +136,7 @@ fn the_sampling_method_draws_and_exports_its_landscape() {
     let (stdout, stderr) = polyc_ok(dir.path(), &args);
     sampling_certificate(&stdout);
     for name in ["landscape.png", "phase.png"] {
-        assert_eq!(png_size(&pics.join(name)), (1000, 760), "{name}");
+        assert_eq!(png_file_size(&pics.join(name)), (1000, 760), "{name}");
         assert!(stderr.contains(&format!("wrote {}", pics.join(name).display())));
     }
     assert_display_svg(&pics.join("landscape.svg"));
@@ -179,7 +158,7 @@ fn the_sampling_method_draws_and_exports_its_landscape() {
     assert_eq!(stdout.lines().count(), 4, "{stdout}");
     assert!(stderr.contains("candidate critic"), "{stderr}");
     for name in ["landscape.png", "phase.png"] {
-        assert_eq!(png_size(&out.join(name)), (800, 600), "{name}");
+        assert_eq!(png_file_size(&out.join(name)), (800, 600), "{name}");
     }
     assert_display_svg(&out.join("landscape.svg"));
 }

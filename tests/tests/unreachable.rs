@@ -9,12 +9,13 @@ use std::time::{Duration, Instant};
 /// silently.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_worker_waits_for_its_endpoint_says_so_and_joins_later() {
-    let dir = TestDir::new("unreachable");
-    let ep = endpoint(free_port());
+    let mut c = Cluster::builder("unreachable").start().await;
+    let ep = c.ep.clone();
+    // No --worker: the default id, as a new user's worker has.
     let mut actor = Proc::spawn(
         "actor",
-        dir.path(),
-        &["actor", "--run", "r", "--connect", &ep],
+        c.dir.path(),
+        &["actor", "--run", &c.run, "--connect", &ep],
     );
     let started = Instant::now();
     while !actor.stderr().contains("still waiting to connect") {
@@ -34,24 +35,13 @@ async fn a_worker_waits_for_its_endpoint_says_so_and_joins_later() {
 
     // Once something listens there, the waiting worker connects and is trained on: the
     // learner reaches its step budget only with the worker's transitions.
-    let runs = dir.path().join("runs");
-    let mut learner = Proc::spawn(
+    // Not waited for: it may reach its budget before a port poll would see it listen.
+    let args = c.args(
+        Role::Learner,
         "learner",
-        dir.path(),
-        &[
-            "learner",
-            "--run",
-            "r",
-            "--listen",
-            &ep,
-            "--runs-dir",
-            runs.to_str().unwrap(),
-            "--batch-size",
-            "1024",
-            "--max-env-steps",
-            "2048",
-        ],
+        &["--batch-size", "1024", "--max-env-steps", "2048"],
     );
+    let mut learner = Proc::spawn("learner", c.dir.path(), &args);
     let status = learner.wait_exit(Duration::from_secs(60)).await;
     assert!(
         status.is_some_and(|s| s.success()),
