@@ -2,6 +2,11 @@
 //! binary as separate OS processes and watch them over Zenoh, as a user's dashboard
 //! would.
 //!
+//! Key design decision: one fixture starts roles — [`Cluster`] (router, learner,
+//! certifier, actors or `up`, wired as the README wires them) for processes on this
+//! machine, [`compose::ComposeRun`] for the docker-compose clusters — so a test says
+//! which roles with which flags, and how they find each other is written once.
+//!
 //! The binary is not built by this crate (a package cannot depend on another package's
 //! binary on stable Cargo). `cargo nextest run --workspace --release` builds it,
 //! because the `polyc` package has integration tests of its own (`cli/tests/`), and
