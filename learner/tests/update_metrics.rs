@@ -4,7 +4,6 @@
 //! JSON is exactly what `docs/metrics.schema.json` documents.
 
 use polyc_learner::{Polyc, PolycConfig, Segment};
-use proto::schema::validate_def;
 use proto::status::{LearnerMetrics, UpdateMetrics};
 use rand::{rngs::StdRng, SeedableRng};
 use serde_json::Value;
@@ -79,7 +78,17 @@ fn an_updates_statistics_are_the_published_metrics() {
     let published: BTreeSet<&str> = obj.keys().map(String::as_str).collect();
     assert_eq!(published, documented);
     assert_eq!(published, required);
-    let errors = validate_def(&schema, "learner", &json);
+    // Validated against `$defs/learner` with the maintained jsonschema validator.
+    let def = serde_json::json!({
+        "$schema": schema["$schema"],
+        "$ref": "#/$defs/learner",
+        "$defs": schema["$defs"],
+    });
+    let validator = jsonschema::validator_for(&def).expect("the schema compiles");
+    let errors: Vec<String> = validator
+        .iter_errors(&json)
+        .map(|e| e.to_string())
+        .collect();
     assert!(errors.is_empty(), "{errors:#?}\n{json:#}");
 
     // And it reads back into the same value.
