@@ -261,17 +261,25 @@ async fn draw_progress(
 /// The run's result for people: the solve, the proof and the heuristic checks beside it.
 fn print_summary(s: &RunSummary, cert: Option<&Certificate>) {
     println!(
-        "{} {}: held-out eval mean return {:.1} ± {:.1} over {} episodes (stop set {:.1} ± {:.1} over {}) after {} env steps in {:.1} s",
+        "{} {}: eval mean return {:.1} ± {:.1} over {} episodes (the stop set) after {} env steps in {:.1} s",
         if s.solved { "SOLVED" } else { "NOT SOLVED" },
         s.run,
-        s.heldout_mean_return,
-        s.heldout_std_return,
-        s.heldout_episodes,
         s.eval_mean_return,
         s.eval_std_return,
         s.eval_episodes,
         s.env_steps,
         s.wall_s
+    );
+    println!(
+        "held-out eval (episodes the stop decision never saw): mean return {:.1} ± {:.1} over {} episodes{}",
+        s.heldout_mean_return,
+        s.heldout_std_return,
+        s.heldout_episodes,
+        if s.solved && !s.heldout_solved {
+            " — below the solved return: the stop set favours the update that happened to pass"
+        } else {
+            ""
+        }
     );
     let Some(c) = cert else {
         println!("no certificate for the final checkpoint");

@@ -46,8 +46,10 @@ services:
       - --seed=${POLYC_SEED:-0}
       - --batch-size=${POLYC_BATCH_SIZE:-4096}
       - --checkpoint-every=${POLYC_CHECKPOINT_EVERY:-5}
+      - --max-env-steps=${POLYC_MAX_ENV_STEPS:-300000}
       - --runs-dir=/runs
       - --resume
+      - --linger
       - --zenoh-config=/etc/polyc/zenoh.json5
     volumes:
       - runs:/runs

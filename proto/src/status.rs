@@ -433,8 +433,13 @@ pub struct RunSummary {
     pub env: String,
     pub algo: String,
     pub seed: u64,
-    /// The held-out evaluation of the final policy reaches the solved return.
+    /// The final policy's stop-set evaluation reaches the solved return: the criterion
+    /// the run stopped on (README: "mean ≥ −200 over 100 evaluation episodes").
     pub solved: bool,
+    /// The held-out evaluation of the final policy reaches the solved return too. It is
+    /// the unbiased figure: the stop set decided when to stop, so it favours a lucky
+    /// update, and a policy just over the line there is often just under it here.
+    pub heldout_solved: bool,
     /// The stop set: the deterministic evaluation episodes that decided "solved" after
     /// every update (the same seeds each time, so it favours the luckiest update).
     pub eval_mean_return: f64,

@@ -321,3 +321,33 @@ pub fn wait_learner(
         last = Some(m);
     }
 }
+
+/// Asks `GET /polyc/<run>/status` every 2 s until the run's status says `done`, within
+/// `timeout`; panics with the last answer and `context()` (e.g. the learner's logs).
+pub fn wait_done(
+    addr: &str,
+    run: &str,
+    timeout: Duration,
+    context: impl Fn() -> String,
+) -> proto::status::RunStatus {
+    let path = format!("/polyc/{run}/status");
+    let started = std::time::Instant::now();
+    loop {
+        let last = get_json(addr, &path, Duration::from_secs(15));
+        if let Ok(serde_json::Value::Array(a)) = &last {
+            if let Some(st) = a.first().and_then(|s| {
+                serde_json::from_value::<proto::status::RunStatus>(s["value"].clone()).ok()
+            }) {
+                if st.phase == proto::status::RunPhase::Done {
+                    return st;
+                }
+            }
+        }
+        assert!(
+            started.elapsed() < timeout,
+            "no `done` status on {path} within {timeout:?}; last answer {last:?}\n{}",
+            context()
+        );
+        std::thread::sleep(Duration::from_secs(2));
+    }
+}

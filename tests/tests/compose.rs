@@ -14,7 +14,7 @@
 use polyc_tests::compose::{in_ci, repo_root, ComposeRun};
 use polyc_tests::http::{self, open_sse, wait_learner};
 use polyc_tests::*;
-use proto::status::{Certificate, RunPhase, RunStatus, RunSummary};
+use proto::status::{Certificate, RunSummary};
 use std::collections::BTreeSet;
 use std::time::{Duration, Instant};
 
@@ -108,27 +108,9 @@ fn compose_cluster_trains_scales_and_resumes() {
 
     // The run ends by itself: solved, polished, certified. Its status, asked through
     // the REST plugin, says done and carries the summary.
-    let status_path = format!("/polyc/{run}/status");
-    let deadline = Instant::now() + Duration::from_secs(900);
-    let status: RunStatus = loop {
-        let last = http::get_json(&rest, &status_path, Duration::from_secs(15));
-        if let Ok(serde_json::Value::Array(a)) = &last {
-            if let Some(st) = a
-                .first()
-                .and_then(|s| serde_json::from_value::<RunStatus>(s["value"].clone()).ok())
-            {
-                if st.phase == RunPhase::Done {
-                    break st;
-                }
-            }
-        }
-        assert!(
-            Instant::now() < deadline,
-            "no `done` status within 900 s; last answer {last:?}\n{}",
-            cluster.logs(Some("learner"))
-        );
-        std::thread::sleep(Duration::from_secs(2));
-    };
+    let status = http::wait_done(&rest, &run, Duration::from_secs(900), || {
+        cluster.logs(Some("learner"))
+    });
     eprintln!(
         "the cluster's run was done {:.0} s after `up` (with a down/up in between)",
         started.elapsed().as_secs_f64()

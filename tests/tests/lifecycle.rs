@@ -84,6 +84,11 @@ async fn separate_roles_solve_polish_survive_a_learner_kill_and_certify() {
     assert_eq!(summary, on_disk);
     assert!(summary.solved, "{summary:#?}");
     assert!(summary.heldout_episodes == 100 && summary.heldout_mean_return.is_finite());
+    assert_eq!(
+        summary.heldout_solved,
+        summary.heldout_mean_return >= polishing.solved_return,
+        "{summary:#?}"
+    );
     assert!(summary.policy_version > resumed_from, "{summary:#?}");
     // The solve happened once, before the kill, and the summary remembers it.
     assert_eq!(summary.solved_at_env_steps, polishing.solved_at_env_steps);

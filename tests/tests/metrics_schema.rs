@@ -20,7 +20,14 @@ async fn learner_and_actor_metrics_validate_against_the_documented_schema() {
     let run = c.run.clone();
     let session = c.client().await;
     let sub = c.subscribe(&session, "metrics/**").await;
-    c.start_actor("w0", &QUICK_ACTOR);
+    // Standard starts (not uniform over the domain), so full episodes end and the
+    // learner's training `mean_return` is a number the schema is checked on.
+    let actor_args: Vec<&str> = QUICK_ACTOR
+        .iter()
+        .copied()
+        .chain(["--uniform-starts", "0"])
+        .collect();
+    c.start_actor("w0", &actor_args);
     let learner_pid = c.proc("learner").pid();
 
     // Until both roles have published, the learner three updates, the last with a mean

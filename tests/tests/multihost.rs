@@ -9,9 +9,9 @@
 //! message; under `CI=true` the test fails instead.
 
 use polyc_tests::compose::{check, run_timeout, ComposeRun};
-use polyc_tests::http::{self, open_sse, wait_learner};
+use polyc_tests::http;
 use polyc_tests::*;
-use proto::status::Certificate;
+use proto::status::{Certificate, LearnerMetrics};
 use std::process::Command;
 use std::time::Duration;
 
@@ -23,9 +23,9 @@ fn actors_on_other_networks_train_through_the_router() {
         "actors_on_other_networks_train_through_the_router",
         "multihost",
         "deploy/multihost/docker-compose.yml",
+        // The run's own batch and segments (the defaults): it trains to `done`, and
+        // smaller batches would only mean more evaluations per env step.
         &[
-            ("POLYC_BATCH_SIZE", "1024".into()),
-            ("POLYC_N_STEPS", "256".into()),
             ("POLYC_CHECKPOINT_EVERY", "2".into()),
             ("POLYC_CERT_GRID", "51x51".into()),
             ("POLYC_MC_TRIALS", "100".into()),
@@ -60,25 +60,39 @@ fn actors_on_other_networks_train_through_the_router() {
     assert_eq!(networks("actor-c").1, [net("c")]);
     assert_eq!(networks("router").1, [net("a"), net("b"), net("c")]);
 
-    // Training proceeds on both actors' data, version after version.
-    let sse = open_sse(&rest, &format!("/polyc/{run}/metrics/learner/**"), long).unwrap();
-    let mut versions = Vec::new();
-    let last = wait_learner(
-        &sse,
-        &run,
-        long,
-        "four updates with both actors seen",
-        |m| {
-            versions.push(m.policy_version);
-            m.workers_seen == ["actor-b", "actor-c"] && versions.len() >= 4
-        },
-    );
+    // The run trains on both actors' data to its end (solved, polished, certified), as
+    // on one machine: its status says done, and its metrics show both actors, version
+    // after version.
+    let status = http::wait_done(&rest, &run, Duration::from_secs(600), || {
+        cluster.logs(Some("learner"))
+    });
+    let summary = status.summary.expect("a done status carries the summary");
+    assert!(summary.solved, "{summary:#?}");
+    assert_eq!(summary.dropped_malformed, 0, "{summary:#?}");
+    let metrics = dir.path().join("metrics.jsonl");
+    let mut cp = Command::new("docker");
+    cp.args(["cp", &format!("{learner_id}:/runs/{run}/metrics.jsonl")])
+        .arg(&metrics);
+    check(run_timeout(cp, long).unwrap(), "docker cp metrics.jsonl").unwrap();
+    let lines: Vec<LearnerMetrics> = std::fs::read_to_string(&metrics)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap_or_else(|e| panic!("metrics line ({e}): {l}")))
+        .collect();
+    let versions: Vec<u64> = lines.iter().map(|m| m.policy_version).collect();
     assert!(
         versions.windows(2).all(|w| w[1] > w[0]),
         "policy versions do not grow: {versions:?}"
     );
-    assert_eq!(last.dropped_malformed, 0, "{last:?}");
-    drop(sse);
+    assert!(
+        lines
+            .iter()
+            .filter(|m| m.workers_seen == ["actor-b", "actor-c"])
+            .count()
+            >= 4,
+        "fewer than four updates saw both actors: {:?}",
+        lines.iter().map(|m| &m.workers_seen).collect::<Vec<_>>()
+    );
 
     // Certificates arrive (through the router's REST plugin).
     let sample = http::wait_first_sample(
@@ -125,15 +139,19 @@ fn actors_on_other_networks_train_through_the_router() {
             .arg(format!("{}:/probe.json5:ro", probe_cfg.display()))
             .args(["polyc:latest", "actor", "--run", &run, "--worker", worker])
             .args(["--connect", &format!("tcp/{learner_ip}:7447")])
+            // The run is done by now: a probe that reaches the learner hears so and exits.
             .args(["--zenoh-config", "/probe.json5", "--max-segments", "1"])
+            .arg("--exit-when-done")
             .args(["--n-envs", "1", "--n-steps", "64"]);
         run_timeout(c, Duration::from_secs(120)).unwrap()
     };
     let from_a = probe("a", "probe-a");
-    let summary = check(from_a, "a probe actor on network a").unwrap();
-    let summary: serde_json::Value = serde_json::from_str(summary.trim())
-        .unwrap_or_else(|e| panic!("probe on a: stdout is not its summary ({e}): {summary}"));
-    assert_eq!(summary["batches_sent"], 1, "{summary}");
+    let stderr = String::from_utf8_lossy(&from_a.stderr).into_owned();
+    check(from_a, "a probe actor on network a").unwrap();
+    assert!(
+        stderr.contains("the run is done"),
+        "the probe on network a did not hear the learner's status:\n{stderr}"
+    );
     for network in ["b", "c"] {
         let out = probe(network, &format!("probe-{network}"));
         let stderr = String::from_utf8_lossy(&out.stderr);

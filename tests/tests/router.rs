@@ -77,6 +77,11 @@ async fn roles_through_the_router_and_its_rest_plugin() {
                 .unwrap_or_else(|e| panic!("actor metrics value ({e}): {sample}"));
             assert_eq!(m.worker, "w0");
             actor_seen = true;
+        } else if key.starts_with(&format!("polyc/{run}/metrics/eval/")) {
+            // The learner's evaluation after every update (its schema has its own test).
+            let m: proto::status::EvalMetrics = serde_json::from_value(value.clone())
+                .unwrap_or_else(|e| panic!("eval metrics value ({e}): {sample}"));
+            assert_eq!(m.run, run);
         } else {
             panic!("unexpected key {key} on the metrics stream: {sample}");
         }

@@ -36,10 +36,21 @@ async fn a_worker_waits_for_its_endpoint_says_so_and_joins_later() {
     // Once something listens there, the waiting worker connects and is trained on: the
     // learner reaches its step budget only with the worker's transitions.
     // Not waited for: it may reach its budget before a port poll would see it listen.
+    // No polish and no wait for a certificate (this cluster has no certifier): the
+    // learner writes its summary and exits once the budget is spent.
     let args = c.args(
         Role::Learner,
         "learner",
-        &["--batch-size", "1024", "--max-env-steps", "2048"],
+        &[
+            "--batch-size",
+            "1024",
+            "--max-env-steps",
+            "2048",
+            "--critic-polish-updates",
+            "0",
+            "--certify-timeout-s",
+            "0",
+        ],
     );
     let mut learner = Proc::spawn("learner", c.dir.path(), &args);
     let status = learner.wait_exit(Duration::from_secs(60)).await;
