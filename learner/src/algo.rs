@@ -1111,10 +1111,9 @@ mod tests {
         let mut a = agent(1.0, 0.0);
         a.cfg.risk_successor_weight = 0.4;
         a.cfg.risk_lift_radius = 1.5;
+        let near = |d2: f32, w: f32| (a.successor_weight(d2) - w).abs() < 1e-6;
         assert_eq!(a.successor_weight(0.0), 1.0);
-        assert_eq!(a.successor_weight(1.5 * 1.5), 0.4);
-        assert_eq!(a.successor_weight(9.0), 0.4);
-        assert!((a.successor_weight(1.125) - 0.7).abs() < 1e-6);
+        assert!(near(1.5 * 1.5, 0.4) && near(9.0, 0.4) && near(1.125, 0.7));
         let x = random_columns(cols, &mut rng);
         let out = Mat::from_fn(1, cols.total(), |_, _| rng.gen_range(-1.0..2.0));
         let r = a.step_risk(&x, &out, cols, 0.0);
@@ -1152,7 +1151,20 @@ mod tests {
     fn a_stalled_state_is_lifted_only_away_from_the_equilibrium() {
         let cols = Columns { m: 2, kc: 0, kf: 0 };
         let mut x = Mat::zeros(3, cols.total());
-        let stalled = [1.2f32, -0.8, 0.5];
+        // A state far from s* (outside the blend radius) where the fresh critic is
+        // positive, so the decrease hinge a·V is active at the stall.
+        let fresh = agent(0.0, 0.0).critic;
+        let stalled: [f32; 3] = [
+            [1.2f32, -0.8, 0.5],
+            [-1.0, 1.0, -1.0],
+            [1.5, 1.5, 1.5],
+            [-1.5, -1.2, 0.9],
+            [0.9, -1.4, -1.3],
+            [-1.3, 0.7, 1.4],
+        ]
+        .into_iter()
+        .find(|s| fresh.forward(&Mat::from_column_slice(3, 1, s))[0] > 0.05)
+        .expect("no candidate state with V > 0");
         for r in 0..3 {
             x[(r, 0)] = stalled[r];
             x[(r, cols.m)] = stalled[r];
@@ -1164,6 +1176,7 @@ mod tests {
             let mut a = agent(0.0, 0.0);
             a.cfg.risk_shrink_weight = 0.0;
             a.cfg.risk_pd_weight = 0.0;
+            a.cfg.risk_stall_floor = 0.0;
             a.cfg.risk_successor_weight = rho;
             a.cfg.risk_lift_radius = 0.5;
             let (out, tape) = a.critic.forward_train(&x);
