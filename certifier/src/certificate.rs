@@ -65,6 +65,8 @@ impl Subject<'_> {
             run: self.run.to_string(),
             env: self.spec.id.to_string(),
             checkpoint_version: self.version,
+            // Set by whoever holds the bytes (the service, `polyc certify`).
+            checkpoint_sha256: None,
             created: rfc3339_now(),
             mode: self.cfg.mode.name().into(),
             method: f.method.into(),

@@ -111,14 +111,17 @@ pub async fn run(
     )
     .await?;
 
-    // Start from the learner's latest checkpoint if one exists.
-    let mut pending: Option<Checkpoint> = None;
+    // Start from the newest checkpoint there is: the learner's latest (a `get`) or, when
+    // no learner answers (it is down, or the run is over), the run directory's newest.
+    // Each comes with the SHA-256 of its bytes, which is what a certificate is of.
+    let mut pending: Option<(Checkpoint, String)> = None;
     if let Ok(replies) = session.get(&ckey).timeout(Duration::from_secs(3)).await {
         while let Ok(r) = replies.recv_async().await {
             if let Ok(s) = r.result() {
-                match proto::decode::<Checkpoint>(&s.payload().to_bytes()) {
-                    Ok(c) if pending.as_ref().is_none_or(|p| c.version > p.version) => {
-                        pending = Some(c)
+                let bytes = s.payload().to_bytes();
+                match proto::decode::<Checkpoint>(&bytes) {
+                    Ok(c) if pending.as_ref().is_none_or(|(p, _)| c.version > p.version) => {
+                        pending = Some((c, runfiles::sha256_hex(&bytes)))
                     }
                     Ok(_) => {}
                     Err(e) => tracing::warn!("ignoring checkpoint reply: {e}"),
@@ -126,33 +129,61 @@ pub async fn run(
             }
         }
     }
+    if pending.is_none() {
+        match runfiles::load_latest(&cfg.run_dir) {
+            Ok(Some((path, _))) => {
+                match runfiles::load_with_digest(&path) {
+                    Ok(c) => {
+                        tracing::info!("no learner answered; certifying the run directory's newest checkpoint {}", path.display());
+                        pending = Some(c);
+                    }
+                    Err(e) => tracing::warn!("{e:#}"),
+                }
+            }
+            Ok(None) => {}
+            Err(e) => tracing::warn!("no checkpoint of the run directory to start from: {e:#}"),
+        }
+    }
     tracing::info!(
         have_checkpoint = pending.is_some(),
         "certifier following {ckey}"
     );
     let mut certified = 0u64;
-    let mut last_version: Option<u64> = None;
+    // The (version, content digest) last certified: a version whose content changed
+    // (a learner that rewrote it) is certified again.
+    let mut last_certified: Option<(u64, String)> = None;
     let mut log = std::fs::OpenOptions::new()
         .create(true)
         .append(true)
         .open(cfg.run_dir.join("certificates.jsonl"))
         .context("opening certificates.jsonl")?;
     loop {
-        let ckpt = match pending.take() {
+        let (ckpt, sha256) = match pending.take() {
             Some(c) => c,
             None => tokio::select! {
                 s = sub.recv_async() => {
                     let s = s.map_err(|e| anyhow::anyhow!("checkpoint subscriber closed: {e}"))?;
-                    match proto::decode::<Checkpoint>(&s.payload().to_bytes()) {
-                        Ok(c) => c,
+                    let bytes = s.payload().to_bytes();
+                    match proto::decode::<Checkpoint>(&bytes) {
+                        Ok(c) => (c, runfiles::sha256_hex(&bytes)),
                         Err(e) => { tracing::warn!("dropped a checkpoint message: {e}"); continue; }
                     }
                 }
                 _ = stop.changed() => { if *stop.borrow() { break; } continue; }
             },
         };
-        if ckpt.run != cfg.run || last_version == Some(ckpt.version) {
+        if ckpt.run != cfg.run
+            || last_certified
+                .as_ref()
+                .is_some_and(|(v, d)| *v == ckpt.version && *d == sha256)
+        {
             continue;
+        }
+        if last_certified
+            .as_ref()
+            .is_some_and(|(v, _)| *v == ckpt.version)
+        {
+            tracing::warn!(version = ckpt.version, sha256 = %sha256, "checkpoint content changed since its certificate; certifying it again");
         }
         let version = ckpt.version;
         // Sound certificates take seconds: publish the quick heuristic one first
@@ -218,14 +249,15 @@ pub async fn run(
             })
             .await
             .context("certification task panicked")?;
-            let (cert, pictures) = match cert {
+            let (mut cert, pictures) = match cert {
                 Ok(c) => c,
                 Err(e) => {
                     tracing::warn!("could not certify checkpoint {version}: {e:#}");
                     continue;
                 }
             };
-            last_version = Some(version);
+            last_certified = Some((version, sha256.clone()));
+            cert.checkpoint_sha256 = Some(sha256.clone());
             let json = serde_json::to_string(&cert)?;
             writeln!(log, "{json}").context("appending certificates.jsonl")?;
             let key = keys::certificate(&cfg.run, version);

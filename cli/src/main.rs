@@ -398,7 +398,7 @@ async fn dispatch(cmd: Cmd) -> Result<()> {
             Ok(())
         }
         Cmd::Certify(a) => {
-            let ckpt = runfiles::load(&a.checkpoint)?;
+            let (ckpt, sha256) = runfiles::load_with_digest(&a.checkpoint)?;
             let cfg = a.cert.config();
             let candidate = a.candidate.clone();
             let opts = a.picture_opts.options();
@@ -406,11 +406,12 @@ async fn dispatch(cmd: Cmd) -> Result<()> {
                 opts.validate(envs::make(&ckpt.env)?.spec())
                     .context("picture settings")?;
             }
-            let (cert, land, ckpt) = tokio::task::spawn_blocking(move || {
+            let (mut cert, land, ckpt) = tokio::task::spawn_blocking(move || {
                 certifier::checkpoint::certify_checkpoint_with(&ckpt, &cfg, &candidate)
                     .map(|(cert, land)| (cert, land, ckpt))
             })
             .await??;
+            cert.checkpoint_sha256 = Some(sha256);
             // The certificate first: an output that cannot be written does not cost it.
             println!("{}", serde_json::to_string_pretty(&cert)?);
             if let certifier::LandscapeKind::Display { samples } = land.kind {

@@ -11,7 +11,7 @@ use proto::status::{
     Certificate, CheckpointPhase, CounterexampleSet, EvalMetrics, LearnerMetrics, RunPhase,
     RunStatus, RunSummary,
 };
-use proto::{keys, DecodeError, PolicyWeights, TransitionBatch};
+use proto::{keys, Checkpoint, DecodeError, PolicyWeights, TransitionBatch};
 use runfiles::{mlp_to_wire, norm_to_wire};
 use serde::{Deserialize, Serialize};
 use std::collections::{BTreeSet, VecDeque};
@@ -98,6 +98,9 @@ pub struct Counters {
     pub dropped_malformed: u64,
     pub episodes: u64,
     pub updates: u64,
+    /// Failed writes to the run directory (see [`LearnerMetrics::write_errors`]).
+    #[serde(default)]
+    pub write_errors: u64,
     /// Where the run is in its lifecycle (its phase, polish progress, when it solved):
     /// stored with every checkpoint so a restart continues in the same phase.
     #[serde(flatten)]
@@ -342,9 +345,9 @@ impl Learner {
         }
     }
 
-    fn checkpoint_bytes(&self) -> Vec<u8> {
+    fn checkpoint(&self) -> Checkpoint {
         let a = &self.agent;
-        let c = checkpoint::to_checkpoint(
+        checkpoint::to_checkpoint(
             a,
             &self.cfg.run,
             &self.cfg.env,
@@ -352,8 +355,7 @@ impl Learner {
             self.counters.env_steps,
             serde_json::to_string(&self.cfg).unwrap_or_default(),
             serde_json::to_string(&self.counters).unwrap_or_default(),
-        );
-        proto::encode(&c)
+        )
     }
 
     fn metrics(&self, s: &UpdateStats, wall: f64, update_s: f64) -> LearnerMetrics {
@@ -364,6 +366,7 @@ impl Learner {
             transitions_trained: self.counters.transitions_trained,
             dropped_stale: self.counters.dropped_stale,
             dropped_malformed: self.counters.dropped_malformed,
+            write_errors: self.counters.write_errors,
             workers_seen: self.workers.iter().cloned().collect(),
             mean_return: if self.returns.is_empty() {
                 None
@@ -412,19 +415,23 @@ impl Io<'_> {
     }
 
     /// Writes the checkpoint of the current version (temp + fsync + rename) and
-    /// publishes it. A file already at its path is the same version's weights written by
-    /// this run (versions only rise within a run); it is kept, unless the phase it
-    /// records is not the current one, when the finished replacement goes in its place.
+    /// publishes it. A file already at its path is kept only when it is this very state
+    /// (the same weights, in the same phase: a stop right after a periodic checkpoint),
+    /// so a certificate of it stays a certificate of the file; anything else there (a
+    /// corrupt file, another state) is replaced.
     async fn checkpoint(&self, l: &Learner) -> Result<PathBuf> {
         let path = runfiles::checkpoint_path(&l.cfg.run_dir, l.version);
-        let bytes = l.checkpoint_bytes();
-        let current = runfiles::load(&path).ok().filter(|c| {
-            serde_json::from_str::<CheckpointPhase>(&c.counters_json)
-                .is_ok_and(|p| p.phase == l.counters.lifecycle.phase)
-        });
-        if current.is_none() {
+        let fresh = l.checkpoint();
+        let keep = runfiles::load(&path)
+            .ok()
+            .is_some_and(|on_disk| same_state(&on_disk, &fresh));
+        let bytes = if keep {
+            std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?
+        } else {
+            let bytes = proto::encode(&fresh);
             runfiles::write_atomic(&path, &bytes)?;
-        }
+            bytes
+        };
         let z = ZBytes::from(bytes);
         self.checkpoint
             .set(keys::checkpoints(&l.cfg.run), z.clone());
@@ -503,7 +510,9 @@ pub async fn run(
             }
             checkpoint::restore(&mut agent, &c)?;
             version = c.version;
-            counters = serde_json::from_str(&c.counters_json).unwrap_or_default();
+            counters = serde_json::from_str(&c.counters_json).with_context(|| {
+                format!("reading the counters (phase, steps) stored in {}", path.display())
+            })?;
             tracing::info!(
                 "resumed from {} (version {version}, {} env steps, phase {})",
                 path.display(),
@@ -685,7 +694,13 @@ pub async fn run(
                 let mut m = l.metrics(&stats, w, update_s);
                 m.steps_per_s =
                     (l.counters.env_steps - start_steps) as f64 / started.elapsed().as_secs_f64().max(1e-9);
-                writeln!(metrics_log, "{}", serde_json::to_string(&m)?).ok();
+                if let Err(e) = writeln!(metrics_log, "{}", serde_json::to_string(&m)?)
+                    .and_then(|()| metrics_log.flush())
+                {
+                    l.counters.write_errors += 1;
+                    m.write_errors = l.counters.write_errors;
+                    tracing::error!(version = l.version, errors = l.counters.write_errors, "could not append to metrics.jsonl: {e}");
+                }
                 proto::net::put_json(&session, &metrics_key, &m).await?;
                 tracing::debug!(version = l.version, ?m.mean_return, risk = stats.metrics.lyapunov_risk, "update");
 
@@ -755,10 +770,18 @@ pub async fn run(
                     proto::net::put_json(&session, &eval_key, &e).await?;
                 }
                 // A phase change is always checkpointed, so a restart continues in it.
-                if l.version.is_multiple_of(l.cfg.checkpoint_every.max(1))
-                    || l.counters.lifecycle.phase != before
-                {
+                if l.counters.lifecycle.phase != before {
+                    // The final checkpoint and phase changes must be on disk: an error
+                    // here stops the learner.
                     last_checkpoint = Some(save_now(&io, &mut l, w).await?);
+                } else if l.version.is_multiple_of(l.cfg.checkpoint_every.max(1)) {
+                    match save_now(&io, &mut l, w).await {
+                        Ok(p) => last_checkpoint = Some(p),
+                        Err(e) => {
+                            l.counters.write_errors += 1;
+                            tracing::error!(version = l.version, errors = l.counters.write_errors, "checkpoint not saved, training goes on: {e:#}");
+                        }
+                    }
                 }
                 io.status(&l, w, None).await?;
             }
@@ -771,11 +794,10 @@ pub async fn run(
     }
     if l.counters.lifecycle.phase != RunPhase::Certifying {
         // Stopped early: a checkpoint of where we are, for `--resume`.
-        let path = runfiles::checkpoint_path(&l.cfg.run_dir, l.version);
-        if !path.exists() {
-            let w = wall(&l);
-            last_checkpoint = Some(save_now(&io, &mut l, w).await?);
-        }
+        // Kept when the file there is this state, written otherwise (even over a
+        // corrupt file at the path).
+        let w = wall(&l);
+        last_checkpoint = Some(save_now(&io, &mut l, w).await?);
         tracing::info!(
             version = l.version,
             phase = l.counters.lifecycle.phase.name(),
@@ -784,7 +806,7 @@ pub async fn run(
         return Ok(LearnerSummary {
             version: l.version,
             counters: l.counters.clone(),
-            last_checkpoint: last_checkpoint.or(Some(path)),
+            last_checkpoint,
             wall_s: wall(&l),
             phase: l.counters.lifecycle.phase,
             summary: None,
@@ -793,8 +815,9 @@ pub async fn run(
 
     // Certifying: the final checkpoint is on disk; wait for its certificate.
     let final_path = runfiles::checkpoint_path(&l.cfg.run_dir, l.version);
-    if !final_path.exists() || last_checkpoint.as_ref() != Some(&final_path) {
-        // Resumed in this phase (or never written): publish it again for the certifier.
+    if last_checkpoint.as_ref() != Some(&final_path) {
+        // Resumed in this phase: written again unless the file there is this state, and
+        // published again for the certifier.
         let w = wall(&l);
         save_now(&io, &mut l, w).await?;
     }
@@ -915,6 +938,25 @@ pub async fn run(
 }
 
 /// Checkpoints the current version with the run's wall time so far.
+/// Whether two checkpoints hold the same learner state: version, networks, normaliser
+/// and lifecycle phase (timestamps and wall-clock counters may differ).
+fn same_state(a: &Checkpoint, b: &Checkpoint) -> bool {
+    let phase = |c: &Checkpoint| {
+        serde_json::from_str::<CheckpointPhase>(&c.counters_json)
+            .ok()
+            .map(|p| p.phase)
+    };
+    a.run == b.run
+        && a.version == b.version
+        && a.policy == b.policy
+        && a.log_std == b.log_std
+        && a.value == b.value
+        && a.critic == b.critic
+        && a.normalizer == b.normalizer
+        && phase(a).is_some()
+        && phase(a) == phase(b)
+}
+
 async fn save_now(io: &Io<'_>, l: &mut Learner, wall: f64) -> Result<PathBuf> {
     let before = l.counters.lifecycle.wall_s_before;
     l.counters.lifecycle.wall_s_before = wall;

@@ -77,6 +77,11 @@ pub struct Certificate {
     pub run: String,
     pub env: String,
     pub checkpoint_version: u64,
+    /// SHA-256 (hex) of the checkpoint bytes the certificate was computed on, as the
+    /// certifier received or read them: the checkpoint file's digest (`sha256sum`), so
+    /// a reader can tell which content a version's certificate is about.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub checkpoint_sha256: Option<String>,
     /// RFC 3339 UTC.
     pub created: String,
     /// `almost` or `strict`.
@@ -297,6 +302,11 @@ pub struct LearnerMetrics {
     pub transitions_trained: u64,
     pub dropped_stale: u64,
     pub dropped_malformed: u64,
+    /// Writes to the run directory that failed (metrics.jsonl, checkpoints): each is
+    /// logged as an error; training goes on from memory (a full disk must not cost the
+    /// run), but a reader can see the files are behind.
+    #[serde(default)]
+    pub write_errors: u64,
     pub workers_seen: Vec<String>,
     /// Mean return of the last 100 episodes reported by actors.
     pub mean_return: Option<f64>,

@@ -88,16 +88,35 @@ pub fn checkpoint_version(file_name: &str) -> Option<u64> {
     digits.parse().ok()
 }
 
+/// SHA-256 of `bytes`, lower-case hex: the identity of a checkpoint's content, which a
+/// certificate names so it can be checked against the file it claims to be about.
+pub fn sha256_hex(bytes: &[u8]) -> String {
+    use sha2::Digest;
+    sha2::Sha256::digest(bytes)
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect()
+}
+
 /// Reads and validates a checkpoint file.
 pub fn load(path: &Path) -> Result<Checkpoint> {
+    load_with_digest(path).map(|(c, _)| c)
+}
+
+/// Reads and validates a checkpoint file, with the SHA-256 of the bytes it decoded.
+pub fn load_with_digest(path: &Path) -> Result<(Checkpoint, String)> {
     let bytes =
         std::fs::read(path).with_context(|| format!("reading checkpoint {}", path.display()))?;
-    proto::decode::<Checkpoint>(&bytes)
-        .with_context(|| format!("decoding checkpoint {}", path.display()))
+    let c = proto::decode::<Checkpoint>(&bytes)
+        .with_context(|| format!("decoding checkpoint {}", path.display()))?;
+    Ok((c, sha256_hex(&bytes)))
 }
 
 /// The newest checkpoint in `run_dir` that decodes; broken files are skipped with a
-/// warning (they can only come from outside tampering: ours are renamed into place).
+/// warning (they can only come from outside tampering or another protocol version:
+/// ours are renamed into place). `None` only when the directory holds no checkpoint
+/// file at all: when files are there and none decodes it is an error, because a caller
+/// that took the run for new would overwrite them.
 pub fn load_latest(run_dir: &Path) -> Result<Option<(PathBuf, Checkpoint)>> {
     let dir = run_dir.join("checkpoints");
     let Ok(rd) = std::fs::read_dir(&dir) else {
@@ -111,13 +130,26 @@ pub fn load_latest(run_dir: &Path) -> Result<Option<(PathBuf, Checkpoint)>> {
         })
         .collect();
     files.sort();
+    let mut newest_error = None;
+    let count = files.len();
     for (_, p) in files.into_iter().rev() {
         match load(&p) {
             Ok(c) => return Ok(Some((p, c))),
-            Err(e) => tracing::warn!("skipping unreadable checkpoint: {e:#}"),
+            Err(e) => {
+                tracing::warn!("skipping unreadable checkpoint: {e:#}");
+                newest_error.get_or_insert(e);
+            }
         }
     }
-    Ok(None)
+    match newest_error {
+        None => Ok(None),
+        Some(e) => Err(e.context(format!(
+            "none of the {count} checkpoint file(s) in {} can be read (the newest error \
+             is below); they are left as they are: move them away to start the run \
+             again, or use a polyc that reads them",
+            dir.display()
+        ))),
+    }
 }
 
 #[cfg(test)]
@@ -179,7 +211,17 @@ mod tests {
         assert!(load_latest(&dir).unwrap().is_none());
         std::fs::create_dir_all(dir.join("checkpoints")).unwrap();
         std::fs::write(checkpoint_path(&dir, 3), b"garbage").unwrap();
-        assert!(load_latest(&dir).unwrap().is_none());
+        std::fs::write(checkpoint_path(&dir, 5), b"PLYC").unwrap();
+        // Files there and none readable: an error naming the directory and the newest
+        // file, never "no checkpoint" (a new run would overwrite them).
+        let e = format!("{:#}", load_latest(&dir).unwrap_err());
+        assert!(
+            e.contains("none of the 2 checkpoint file(s)")
+                && e.contains("ckpt-0000000005.bin")
+                && e.contains(&dir.join("checkpoints").display().to_string()),
+            "{e}"
+        );
+        assert_eq!(std::fs::read(checkpoint_path(&dir, 5)).unwrap(), b"PLYC");
         let e = load(&checkpoint_path(&dir, 3)).unwrap_err();
         assert!(
             format!("{e:#}").contains("decoding checkpoint")
@@ -187,6 +229,14 @@ mod tests {
             "{e:#}"
         );
         std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn sha256_is_the_standard_digest() {
+        assert_eq!(
+            sha256_hex(b"abc"),
+            "ba7816bf8f01cfea414140de5dae2223b00361a396177a9cb410ff61f20015ad"
+        );
     }
 
     #[test]
