@@ -213,6 +213,19 @@ impl Proc {
         }
     }
 
+    /// SIGTERM, then waits up to `timeout`; panics with its report unless it exited 0
+    /// (a graceful stop: roles write what they must and exit cleanly).
+    pub async fn stop_cleanly(&mut self, timeout: Duration) {
+        self.terminate();
+        let status = self.wait_exit(timeout).await;
+        assert!(
+            status.is_some_and(|s| s.success()),
+            "{} did not stop cleanly on SIGTERM within {timeout:?}: {status:?}\n{}",
+            self.name,
+            self.report()
+        );
+    }
+
     /// Waits up to `timeout` for it to exit on its own.
     pub async fn wait_exit(&mut self, timeout: Duration) -> Option<ExitStatus> {
         let deadline = Instant::now() + timeout;
@@ -298,45 +311,9 @@ pub fn run_polyc_ok<S: AsRef<str> + std::fmt::Debug>(
 }
 
 /// Runs `cmd` to completion with stdin closed and stdout/stderr captured; kills it and
-/// panics after `timeout`.
-pub fn run_command(mut cmd: Command, timeout: Duration) -> Output {
-    let what = format!("{cmd:?}");
-    let mut child = cmd
-        .stdin(Stdio::null())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap_or_else(|e| panic!("spawning {what}: {e}"));
-    // Drain the pipes on threads so a chatty child cannot block on a full pipe.
-    let mut out = child.stdout.take().expect("piped");
-    let mut err = child.stderr.take().expect("piped");
-    let t_out = std::thread::spawn(move || {
-        let mut v = Vec::new();
-        std::io::Read::read_to_end(&mut out, &mut v).ok();
-        v
-    });
-    let t_err = std::thread::spawn(move || {
-        let mut v = Vec::new();
-        std::io::Read::read_to_end(&mut err, &mut v).ok();
-        v
-    });
-    let deadline = Instant::now() + timeout;
-    let status = loop {
-        if let Some(s) = child.try_wait().expect("try_wait") {
-            break s;
-        }
-        if Instant::now() >= deadline {
-            let _ = child.kill();
-            let _ = child.wait();
-            panic!("{what} did not finish within {timeout:?}");
-        }
-        std::thread::sleep(Duration::from_millis(20));
-    };
-    Output {
-        status,
-        stdout: t_out.join().expect("stdout reader"),
-        stderr: t_err.join().expect("stderr reader"),
-    }
+/// panics after `timeout` ([`compose::run_timeout`], for tests that want the panic).
+pub fn run_command(cmd: Command, timeout: Duration) -> Output {
+    compose::run_timeout(cmd, timeout).unwrap_or_else(|e| panic!("{e:#}"))
 }
 
 /// Waits until something accepts TCP connections on 127.0.0.1:`port`.

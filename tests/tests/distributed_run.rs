@@ -144,13 +144,7 @@ async fn learner_certifier_and_two_actors() {
 
     // A graceful stop: SIGTERM makes the learner write a final checkpoint and exit 0.
     let learner = c.proc("learner");
-    learner.terminate();
-    let status = learner.wait_exit(Duration::from_secs(30)).await;
-    assert!(
-        status.is_some_and(|s| s.success()),
-        "learner did not stop cleanly on SIGTERM: {status:?}\n{}",
-        learner.report()
-    );
+    learner.stop_cleanly(Duration::from_secs(30)).await;
     let summary: serde_json::Value =
         serde_json::from_str(learner.stdout().trim()).unwrap_or_else(|e| {
             panic!(

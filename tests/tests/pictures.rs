@@ -86,9 +86,7 @@ async fn certifier_publishes_landscape_pictures_and_polyc_plot_draws_a_run() {
 
     // `polyc plot --run` draws the run's newest checkpoint.
     let learner = c.proc("learner");
-    learner.terminate();
-    let status = learner.wait_exit(Duration::from_secs(30)).await;
-    assert!(status.is_some_and(|s| s.success()), "{}", learner.report());
+    learner.stop_cleanly(Duration::from_secs(30)).await;
     c.proc("w0").terminate();
     c.proc("certifier").terminate();
     let dir = &c.dir;

@@ -161,13 +161,7 @@ async fn killed_learner_resumes_from_its_checkpoint() {
 
     // Graceful stop; then the directory holds complete checkpoints only.
     let learner = c.proc("learner-2");
-    learner.terminate();
-    let status = learner.wait_exit(Duration::from_secs(30)).await;
-    assert!(
-        status.is_some_and(|s| s.success()),
-        "resumed learner did not stop cleanly: {status:?}\n{}",
-        learner.report()
-    );
+    learner.stop_cleanly(Duration::from_secs(30)).await;
     c.kill("a0");
     let files = list_dir(&ckpt_dir);
     assert_eq!(

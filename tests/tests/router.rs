@@ -143,13 +143,7 @@ async fn roles_through_the_router_and_its_rest_plugin() {
     // SIGTERM stops the router cleanly.
     drop(sse);
     let router = c.proc("router");
-    router.terminate();
-    let status = router.wait_exit(Duration::from_secs(15)).await;
-    assert!(
-        status.is_some_and(|s| s.success()),
-        "router did not stop cleanly on SIGTERM: {status:?}\n{}",
-        router.report()
-    );
+    router.stop_cleanly(Duration::from_secs(15)).await;
 }
 
 #[test]
