@@ -4,6 +4,7 @@
     python3 -m venv venv && venv/bin/pip install eclipse-zenoh==1.10.2
     venv/bin/python examples/dashboard.py                              # `polyc up` on this machine
     venv/bin/python examples/dashboard.py --connect tcp/ROUTER:7447 --run demo
+    venv/bin/python examples/dashboard.py --zenoh-config OUT_DIR/dashboard/zenoh.json5 --connect tls/ROUTER:7447
 
 One row per learner update (policy version, env steps, mean return, actors seen) and one
 per certificate (checkpoint version, verdict, soundness, certified volume, empirical
@@ -39,8 +40,13 @@ def num(x, fmt="{:.1f}"):
 
 def main():
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--connect", default="tcp/127.0.0.1:7447",
-                   help="Zenoh endpoint of polyc up or a router (default %(default)s)")
+    p.add_argument("--connect",
+                   help="Zenoh endpoint of polyc up or a router (default tcp/127.0.0.1:7447, "
+                        "or the endpoints of --zenoh-config)")
+    p.add_argument("--zenoh-config", metavar="FILE",
+                   help="a Zenoh JSON5 config to start from: TLS, user/password, e.g. the "
+                        "secure profile's dashboard identity (deploy/secure/make-certs.sh "
+                        "writes OUT_DIR/dashboard/zenoh.json5)")
     p.add_argument("--run", default="*", help="run id, or * for every run (default)")
     p.add_argument("--until-certificate", action="store_true",
                    help="exit 0 once a certificate has been shown")
@@ -52,14 +58,23 @@ def main():
                    help="at most one learner row and one eval row per run every S seconds (default 1)")
     args = p.parse_args()
 
-    conf = zenoh.Config()
+    if args.zenoh_config:
+        try:
+            conf = zenoh.Config.from_file(args.zenoh_config)
+        except zenoh.ZError as e:
+            sys.exit(f"dashboard: cannot read Zenoh config {args.zenoh_config}: {e}")
+    else:
+        conf = zenoh.Config()
+        args.connect = args.connect or "tcp/127.0.0.1:7447"
     conf.insert_json5("mode", '"client"')
-    conf.insert_json5("connect/endpoints", json.dumps([args.connect]))
+    if args.connect:
+        conf.insert_json5("connect/endpoints", json.dumps([args.connect]))
     conf.insert_json5("scouting/multicast/enabled", "false")
+    where = args.connect or conf.get_json("connect/endpoints")
     try:
         session = zenoh.open(conf)
     except zenoh.ZError as e:
-        sys.exit(f"dashboard: cannot connect to {args.connect}: {e}")
+        sys.exit(f"dashboard: cannot connect to {where}: {e}")
 
     # Subscriber callbacks run on Zenoh's threads: hand samples to the main thread.
     samples = queue.Queue()
@@ -74,7 +89,7 @@ def main():
     actors = {}        # run -> set of worker ids
     last_row = {}      # run, or (run, "eval") -> time of its last learner / eval row
     deadline = None if args.timeout is None else time.monotonic() + args.timeout
-    print(f"dashboard: watching {prefix}/{{metrics,certificates}}/** via {args.connect}", flush=True)
+    print(f"dashboard: watching {prefix}/{{metrics,certificates}}/** via {where}", flush=True)
     print(HEADER, flush=True)
     try:
         while True:

@@ -22,7 +22,8 @@ pub struct RouterArgs {
     #[arg(long, value_parser = endpoint)]
     connect: Vec<String>,
     /// HTTP port of the REST plugin: a port (binds 0.0.0.0), IPv4:PORT, or `none` to
-    /// disable it. Default: 8000, unless --zenoh-config sets plugins/rest/http_port.
+    /// disable it. Default: 8000, unless --zenoh-config sets plugins/rest/http_port, or
+    /// enables access control (then: off, and only a loopback address is accepted).
     #[arg(long, value_parser = rest_http_port)]
     rest_http_port: Option<RestPort>,
     /// Answer multicast scouting (off by default, like every polyc role).
@@ -97,6 +98,14 @@ impl RouterArgs {
             .ok()
             .and_then(|s| serde_json::from_str::<serde_json::Value>(&s).ok())
             .filter(|v| !v.is_null());
+        // The REST plugin's requests run on the router's own session, which access
+        // control does not cover (it filters the links of remote sessions): REST on a
+        // router with access control would hand every key, read and write, to anyone
+        // who reaches the HTTP port. There it is off unless asked for, and only on a
+        // loopback address.
+        let acl = c
+            .get_json("access_control/enabled")
+            .is_ok_and(|v| v.trim() == "true");
         let rest = match (&self.rest_http_port, from_file) {
             (Some(RestPort::Off), _) => None,
             (Some(RestPort::At(a)), _) => Some(a.to_string()),
@@ -104,8 +113,25 @@ impl RouterArgs {
                 serde_json::Value::String(s) => s,
                 other => other.to_string(),
             }),
+            (None, None) if acl => None,
             (None, None) => Some("0.0.0.0:8000".to_string()),
         };
+        if let (true, Some(addr)) = (acl, &rest) {
+            let loopback = addr
+                .parse::<SocketAddr>()
+                .is_ok_and(|a| a.ip().is_loopback());
+            if !loopback {
+                return Err(anyhow!(
+                    "the REST plugin on {addr} would bypass the access control of {}: \
+                     HTTP requests run inside the router, where access control does not \
+                     apply. Bind it to 127.0.0.1:PORT or turn it off (--rest-http-port none)",
+                    self.zenoh_config
+                        .as_deref()
+                        .map(|p| p.display().to_string())
+                        .unwrap_or_else(|| "the Zenoh config".into())
+                ));
+            }
+        }
         if let Some(addr) = &rest {
             set(
                 &mut c,
@@ -202,6 +228,42 @@ fn panic_message(e: tokio::task::JoinError) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn args(file: &std::path::Path, rest: Option<RestPort>) -> RouterArgs {
+        RouterArgs {
+            listen: vec![],
+            connect: vec![],
+            rest_http_port: rest,
+            scout: false,
+            zenoh_config: Some(file.to_path_buf()),
+        }
+    }
+
+    #[test]
+    fn with_access_control_rest_is_off_or_on_loopback() {
+        let file =
+            std::env::temp_dir().join(format!("polyc-router-acl-{}.json5", std::process::id()));
+        std::fs::write(
+            &file,
+            r#"{ mode: "router", access_control: { enabled: true, default_permission: "deny" } }"#,
+        )
+        .unwrap();
+        let rest = |r: Option<RestPort>| args(&file, r).config().map(|(_, rest)| rest);
+        assert_eq!(rest(None).unwrap(), None, "off by default");
+        assert_eq!(rest(Some(RestPort::Off)).unwrap(), None);
+        let lo = RestPort::At("127.0.0.1:9000".parse().unwrap());
+        assert_eq!(rest(Some(lo)).unwrap().as_deref(), Some("127.0.0.1:9000"));
+        let open = RestPort::At("0.0.0.0:9000".parse().unwrap());
+        let e = format!("{:#}", rest(Some(open)).unwrap_err());
+        assert!(
+            e.contains("0.0.0.0:9000") && e.contains("access control"),
+            "{e}"
+        );
+        // Without access control a file without a REST setting keeps the default.
+        std::fs::write(&file, r#"{ mode: "router" }"#).unwrap();
+        assert_eq!(rest(None).unwrap().as_deref(), Some("0.0.0.0:8000"));
+        std::fs::remove_file(&file).unwrap();
+    }
 
     #[test]
     fn rest_ports() {

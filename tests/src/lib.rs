@@ -12,6 +12,7 @@
 pub mod cdp;
 pub mod compose;
 pub mod http;
+pub mod secure;
 
 use anyhow::{anyhow, bail, Context, Result};
 use serde::de::DeserializeOwned;
