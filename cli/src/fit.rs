@@ -1,7 +1,7 @@
 //! `polyc fit-critic`: fit a fresh Lyapunov critic to a trained, frozen policy (the
 //! paper's Fig. 1 "PPO, critic fitted afterwards" candidate), then `polyc certify` it.
 
-use crate::args::{fraction, positive_u64, positive_usize};
+use crate::args::{fraction, positive_u64, positive_usize, AlgoArgs};
 use anyhow::{bail, Context, Result};
 use rand::SeedableRng;
 use std::path::PathBuf;
@@ -36,6 +36,10 @@ pub struct FitCriticArgs {
     /// Seed of the rollouts and of the fresh critic.
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Critic hyper-parameters to fit with instead of the checkpoint's (only the flags
+    /// given; the rest stay the checkpoint's).
+    #[command(flatten)]
+    algo: AlgoArgs,
 }
 
 pub async fn run(a: FitCriticArgs) -> Result<()> {
@@ -49,17 +53,21 @@ pub async fn run(a: FitCriticArgs) -> Result<()> {
             a.out.display()
         );
     }
-    let ckpt = learner::checkpoint::load(&a.checkpoint)?;
+    let ckpt = runfiles::load(&a.checkpoint)?;
     let env = envs::make(&ckpt.env)?;
     let envs = envs::VecEnv::new(env, a.n_envs, a.seed)
         .with_uniform_starts(a.uniform_starts, a.uniform_start_steps);
     // Mean-action successors too: the critic trains on the deterministic closed loop.
     let mut rollout = actor::Rollout::new(envs, true);
     let mut rng = rand::rngs::StdRng::seed_from_u64(a.seed);
+    let stored: learner::LearnerConfig = serde_json::from_str(&ckpt.config_json)
+        .context("reading the learner configuration stored in the checkpoint")?;
+    let algo = a.algo.config_over(stored.algo.clone())?;
     let cfg = learner::FitCriticConfig {
         updates: a.updates,
         seed: a.seed,
         anneal_lr: a.anneal,
+        algo: (algo != stored.algo).then_some(algo),
     };
     let (n_steps, path) = (a.n_steps, a.checkpoint.clone());
     let fitted = tokio::task::spawn_blocking(move || {
@@ -69,17 +77,17 @@ pub async fn run(a: FitCriticArgs) -> Result<()> {
     })
     .await?
     .with_context(|| format!("fitting a critic to the policy of {}", path.display()))?;
-    learner::checkpoint::write_atomic(&a.out, &proto::encode(&fitted.checkpoint))?;
+    runfiles::write_atomic(&a.out, &proto::encode(&fitted.checkpoint))?;
     let (first, last) = (&fitted.stats[0], &fitted.stats[fitted.stats.len() - 1]);
     eprintln!(
         "fitted a fresh critic in {} updates ({} transitions): Lyapunov risk {:.4} → {:.4}, \
          Lie-violation fraction {:.3} → {:.3}",
         fitted.stats.len(),
         fitted.stats.iter().map(|s| s.transitions).sum::<usize>(),
-        first.lyapunov_risk,
-        last.lyapunov_risk,
-        first.lie_violation_fraction,
-        last.lie_violation_fraction,
+        first.metrics.lyapunov_risk,
+        last.metrics.lyapunov_risk,
+        first.metrics.lie_violation_fraction,
+        last.metrics.lie_violation_fraction,
     );
     println!("{}", a.out.display());
     Ok(())

@@ -10,9 +10,11 @@
 //! [`Counterexamples`] and enter every later critic update's risk (see
 //! [`PolycConfig::counterexample_weight`] and [`PolycConfig::fixed_point_weight`]).
 
+use crate::ppo::{gae, policy_gradient, shaped_advantage, value_gradient, PolicyBatch};
 use anyhow::{bail, Result};
 use nalgebra::DMatrix;
-use nn::{clip_global_norm, Adam, DiagGaussian, Mat, Mlp, RunningNorm, Vector};
+use nn::{clip_global_norm, Adam, DiagGaussian, Mat, Mlp, MlpGrads, RunningNorm, Vector};
+use proto::status::UpdateMetrics;
 use rand::rngs::StdRng;
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
@@ -87,6 +89,27 @@ pub struct PolycConfig {
     /// decrease, so V there is pushed above most of the domain, out of the sublevel set
     /// (0 = off, the default).
     pub fixed_point_weight: f32,
+    /// Weight ρ of the successor's gradient in the decrease hinge, away from s* (1 = the
+    /// risk's true gradient). At a stalled state (s' ≈ s) the true gradient lowers V by
+    /// a per unit, so the closed loop's saddles sink to the level of the bulk; with
+    /// ρ < 1 − a·Δt the hinge lifts V there instead, and the lift spreads back along the
+    /// saddles' stable manifolds as the ridge a large sublevel set needs.
+    pub risk_successor_weight: f32,
+    /// Radius r (normalised observation space) inside which ρ and the stall floor blend
+    /// out towards s* as ‖s − s*‖²/r², so the closed loop's own equilibrium is never lifted.
+    pub risk_lift_radius: f32,
+    /// Height κ of a floor `max(0, κ·exp(−‖s′ − s‖²/(σΔt)²)·min(1, ‖s − s*‖²/r²) − V(s))`
+    /// where the closed loop stalls away from s* (its other fixed points and their
+    /// neighbourhoods), read off the transitions; the decrease hinge carries the lift back
+    /// along the stable manifolds (0 = off).
+    pub risk_stall_floor: f32,
+    /// Speed σ (normalised observation units per second) below which a transition counts
+    /// as stalled for [`PolycConfig::risk_stall_floor`].
+    pub risk_stall_speed: f32,
+    /// In critic-only updates, anchor V(·)² and centre the positive-definiteness floor
+    /// at the closed loop's own fixed point, read off the transitions (the state near
+    /// s* that its mean-action successor moves least), instead of the nominal s*.
+    pub equilibrium_from_data: bool,
 }
 
 impl Default for PolycConfig {
@@ -116,6 +139,11 @@ impl Default for PolycConfig {
             critic_mean_transitions: true,
             counterexample_weight: 0.0,
             fixed_point_weight: 0.0,
+            risk_successor_weight: 1.0,
+            risk_lift_radius: 0.5,
+            risk_stall_floor: 0.0,
+            risk_stall_speed: 0.5,
+            equilibrium_from_data: true,
         }
     }
 }
@@ -132,6 +160,15 @@ impl PolycConfig {
         unit("gamma", self.gamma)?;
         unit("gae_lambda", self.gae_lambda)?;
         unit("beta", self.beta)?;
+        unit("risk_successor_weight", self.risk_successor_weight)?;
+        for (name, v) in [
+            ("risk_lift_radius", self.risk_lift_radius),
+            ("risk_stall_speed", self.risk_stall_speed),
+        ] {
+            if !(v.is_finite() && v > 0.0) {
+                bail!("{name} = {v} must be a positive number");
+            }
+        }
         for (name, v) in [
             ("clip", self.clip),
             ("lr", self.lr),
@@ -150,6 +187,7 @@ impl PolycConfig {
             ("risk_shrink_weight", self.risk_shrink_weight),
             ("counterexample_weight", self.counterexample_weight),
             ("fixed_point_weight", self.fixed_point_weight),
+            ("risk_stall_floor", self.risk_stall_floor),
         ] {
             if !(v.is_finite() && v >= 0.0) {
                 bail!("{name} = {v} must be a non-negative number");
@@ -210,32 +248,16 @@ impl<'a> Segment<'a> {
     }
 }
 
-/// What one update reports.
-#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+/// What one update reports: the published figures ([`UpdateMetrics`], embedded as they
+/// are in the learner's metrics) and the learner's own counters.
+#[derive(Clone, Debug, Default)]
 pub struct UpdateStats {
+    pub metrics: UpdateMetrics,
     pub transitions: usize,
-    pub policy_loss: f64,
-    pub value_loss: f64,
-    pub entropy: f64,
-    pub approx_kl: f64,
-    pub clip_fraction: f64,
-    pub lyapunov_risk: f64,
-    pub lie_violation_fraction: f64,
-    pub critic_min: f64,
-    pub critic_max: f64,
-    pub critic_at_equilibrium: f64,
-    pub beta: f64,
     pub skipped_nonfinite_steps: u64,
     /// Counterexample states and fixed points that entered this update's critic risk.
     pub counterexamples: usize,
     pub fixed_points: usize,
-    /// Mean per-transition risk of the counterexample pairs (unweighted), over the last
-    /// critic epoch; None when no counterexample entered the risk.
-    pub counterexample_risk: Option<f64>,
-    /// Fraction of counterexample pairs with `L V + a·V ≥ 0` under the updated critic.
-    pub counterexample_violation_fraction: Option<f64>,
-    /// Mean fixed-point hinge `max(0, q − V(p))` (unweighted), over the last critic epoch.
-    pub fixed_point_risk: Option<f64>,
 }
 
 /// States the certifier reported, in state coordinates, with the environment that
@@ -269,50 +291,57 @@ impl Probes {
 }
 
 /// Column layout of one critic step's forward pass:
-/// `[s (m) | s' (m) | s* | c (kc) | c' (kc) | p (kf)]`.
+/// `[s (m) | s' (m) | s* | c (kc) | c' (kc) | p (kf)]`: `m` transitions of the batch,
+/// the equilibrium, `kc` counterexample pairs and `kf` fixed points.
 #[derive(Clone, Copy, Debug)]
-struct Columns {
-    m: usize,
-    kc: usize,
-    kf: usize,
+pub struct Columns {
+    pub m: usize,
+    pub kc: usize,
+    pub kf: usize,
 }
 
 impl Columns {
-    fn eq(&self) -> usize {
+    /// The column of s*.
+    pub fn eq(&self) -> usize {
         2 * self.m
     }
-    fn cex(&self, j: usize) -> usize {
+    /// The column of counterexample state c_j.
+    pub fn cex(&self, j: usize) -> usize {
         2 * self.m + 1 + j
     }
-    fn cex_next(&self, j: usize) -> usize {
+    /// The column of c_j's successor c'_j.
+    pub fn cex_next(&self, j: usize) -> usize {
         2 * self.m + 1 + self.kc + j
     }
-    fn fixed(&self, j: usize) -> usize {
+    /// The column of fixed point p_j.
+    pub fn fixed(&self, j: usize) -> usize {
         2 * self.m + 1 + 2 * self.kc + j
     }
-    fn total(&self) -> usize {
+    /// Columns in all.
+    pub fn total(&self) -> usize {
         2 * self.m + 1 + 2 * self.kc + self.kf
     }
 }
 
 /// The risk of one critic step and its gradient with respect to the critic's outputs.
-struct StepRisk {
+#[derive(Clone, Debug)]
+pub struct StepRisk {
     /// The batch's risk: mean per-transition risk plus V(s*)² (what `lyapunov_risk`
     /// reports, comparable with and without counterexamples).
-    batch: f64,
+    pub batch: f64,
     /// Mean per-transition risk of the counterexample pairs (unweighted; 0 if none).
-    counterexample: f64,
+    pub counterexample: f64,
     /// Mean fixed-point hinge (unweighted; 0 if none).
-    fixed_point: f64,
+    pub fixed_point: f64,
     /// `batch + counterexample_weight·counterexample + fixed_point_weight·fixed_point`.
-    #[cfg_attr(not(test), allow(dead_code))]
-    total: f64,
-    /// ∂total/∂V at every column.
-    grad: Mat,
+    pub total: f64,
+    /// ∂total/∂V at every column (`1 × cols.total()`), the decrease hinge's successor
+    /// columns scaled by [`PolycConfig::risk_successor_weight`] (exact when it is 1).
+    pub grad: Mat,
 }
 
 /// The `p` quantile (nearest rank) of `v`; NaN sorts last.
-fn quantile(v: &[f32], p: f32) -> f32 {
+pub fn quantile(v: &[f32], p: f32) -> f32 {
     if v.is_empty() {
         return 0.0;
     }
@@ -448,6 +477,12 @@ impl Polyc {
         let critic_next = self.norm.normalized(&Mat::from_vec(od, n, critic_next));
         let mut eq = Mat::from_column_slice(od, 1, &self.equilibrium_obs);
         self.norm.apply(&mut eq);
+        let nominal_eq = eq.clone();
+        if self.policy_frozen && self.cfg.equilibrium_from_data {
+            if let Some(k) = closed_loop_fixed_point(&obs, &critic_next, &eq) {
+                eq = Mat::from_column_slice(od, 1, obs.column(k).as_slice());
+            }
+        }
         let probes = probes.normalized(&self.norm);
 
         let mut stats = UpdateStats {
@@ -456,43 +491,45 @@ impl Polyc {
         };
 
         // Lines 10–12: train V_θ on the discretised Lyapunov risk over the buffer.
-        stats.lyapunov_risk = self.train_critic(&obs, &critic_next, &eq, &probes, &mut stats);
+        stats.metrics.lyapunov_risk =
+            self.train_critic(&obs, &critic_next, &eq, &probes, &mut stats);
         if probes.cex.ncols() > 0 {
             let lie = self.lie_derivative(&probes.cex, &probes.cex_next);
             let v = self.critic.forward(&probes.cex);
             let a = self.cfg.risk_rate;
             let bad = lie.iter().zip(v.iter()).filter(|(&l, &v)| l + a * v >= 0.0);
-            stats.counterexample_violation_fraction =
+            stats.metrics.counterexample_violation_fraction =
                 Some(bad.count() as f64 / probes.cex.ncols() as f64);
         }
         if self.policy_frozen {
             let lie = self.lie_derivative(&obs, &critic_next);
-            self.critic_stats(&obs, &eq, &lie, &mut stats);
-            stats.beta = self.beta as f64;
+            self.critic_stats(&obs, &nominal_eq, &lie, &mut stats);
+            stats.metrics.beta = self.beta as f64;
             return Ok(stats);
         }
 
         // Line 14–16: GAE(λ) advantages and returns under the value net V^r.
         let v_obs = self.value.forward(&obs);
         let v_next = self.value.forward(&next);
-        let (adv, returns) = self.gae(segments, v_obs.as_slice(), v_next.as_slice());
+        let (adv, returns) = gae(
+            segments,
+            v_obs.as_slice(),
+            v_next.as_slice(),
+            self.cfg.gamma,
+            self.cfg.gae_lambda,
+        );
 
         // Line 17: A_L = (1 − β)·Â + β·min(0, −L V_θ), with L V_θ under the updated critic.
         let lie = self.lie_derivative(&obs, &next);
         self.critic_stats(&obs, &eq, &lie, &mut stats);
-        let beta = self.beta;
-        let adv_l: Vec<f32> = adv
-            .iter()
-            .zip(&lie)
-            .map(|(&a, &l)| (1.0 - beta) * a + beta * (-l).min(0.0))
-            .collect();
+        let adv_l = shaped_advantage(&adv, &lie, self.beta);
 
         // Optional Lagrangian step on β (paper, end of Section IV.B): β ← β + α·E[L V].
         if self.cfg.beta_lr > 0.0 {
             let mean_lie = lie.iter().map(|&l| l as f64).sum::<f64>() / n as f64;
             self.beta = (self.beta + self.cfg.beta_lr * mean_lie as f32).clamp(0.0, 1.0);
         }
-        stats.beta = self.beta as f64;
+        stats.metrics.beta = self.beta as f64;
 
         // Lines 18–21: PPO-clip on the policy, regression of V^r on the returns.
         self.train_policy_and_value(&obs, &actions, &old_logp, &adv_l, &returns, &mut stats);
@@ -501,10 +538,10 @@ impl Polyc {
 
     fn critic_stats(&self, obs: &Mat, eq: &Mat, lie: &[f32], stats: &mut UpdateStats) {
         let crit_obs = self.critic.forward(obs);
-        stats.critic_min = crit_obs.min() as f64;
-        stats.critic_max = crit_obs.max() as f64;
-        stats.critic_at_equilibrium = self.critic.forward(eq)[0] as f64;
-        stats.lie_violation_fraction =
+        stats.metrics.critic_min = crit_obs.min() as f64;
+        stats.metrics.critic_max = crit_obs.max() as f64;
+        stats.metrics.critic_at_equilibrium = self.critic.forward(eq)[0] as f64;
+        stats.metrics.lie_violation_fraction =
             lie.iter().filter(|&&l| l >= 0.0).count() as f64 / lie.len().max(1) as f64;
     }
 
@@ -516,36 +553,6 @@ impl Polyc {
             .zip(vn.iter())
             .map(|(&a, &b)| (b - a) / self.dt)
             .collect()
-    }
-
-    /// GAE(λ) per environment column of each segment; cut at episode ends, bootstrapped
-    /// from V(s') unless the episode terminated.
-    fn gae(&self, segments: &[Segment], v: &[f32], vn: &[f32]) -> (Vec<f32>, Vec<f32>) {
-        let (g, lam) = (self.cfg.gamma, self.cfg.gae_lambda);
-        let n = v.len();
-        let mut adv = vec![0.0f32; n];
-        let mut offset = 0;
-        for s in segments {
-            for e in 0..s.n_envs {
-                let mut last = 0.0f32;
-                for t in (0..s.n_steps).rev() {
-                    let i = t * s.n_envs + e;
-                    let j = offset + i;
-                    let not_term = if s.terminated[i] { 0.0 } else { 1.0 };
-                    let not_done = if s.terminated[i] || s.truncated[i] {
-                        0.0
-                    } else {
-                        1.0
-                    };
-                    let delta = s.rewards[i] + g * not_term * vn[j] - v[j];
-                    last = delta + g * lam * not_done * last;
-                    adv[j] = last;
-                }
-            }
-            offset += s.n_envs * s.n_steps;
-        }
-        let returns = adv.iter().zip(v).map(|(a, v)| a + v).collect();
-        (adv, returns)
     }
 
     /// Counterexample pairs (s, s' = F(s) with F one step of the current policy mean)
@@ -666,11 +673,7 @@ impl Polyc {
                     x.column_mut(cols.fixed(j))
                         .copy_from(&probes.fixed.column(j));
                 }
-                let (out, tape) = self.critic.forward_train(&x);
-                let q = quantile(&out.as_slice()[..m], FIXED_POINT_QUANTILE);
-                let r = self.step_risk(&x, &out, cols, q);
-                grads.fill_zero();
-                self.critic.backward(&tape, &r.grad, &mut grads);
+                let r = self.critic_gradient(&x, cols, &mut grads);
                 let norm = clip_global_norm(&mut grads.slices_mut(), self.cfg.max_grad_norm);
                 if !norm.is_finite() {
                     stats.skipped_nonfinite_steps += 1;
@@ -689,9 +692,21 @@ impl Polyc {
                 last_fp = (kf > 0).then(|| epoch_fp / steps as f64);
             }
         }
-        stats.counterexample_risk = last_cex;
-        stats.fixed_point_risk = last_fp;
+        stats.metrics.counterexample_risk = last_cex;
+        stats.metrics.fixed_point_risk = last_fp;
         last_epoch_risk
+    }
+
+    /// [`Polyc::step_risk`] of the critic on the columns `cols` of `x`, `q` the
+    /// [`FIXED_POINT_QUANTILE`] of V over the minibatch's states, with the critic's
+    /// parameter gradient of its total written into `grads` (overwritten).
+    pub fn critic_gradient(&self, x: &Mat, cols: Columns, grads: &mut MlpGrads) -> StepRisk {
+        let (out, tape) = self.critic.forward_train(x);
+        let q = quantile(&out.as_slice()[..cols.m], FIXED_POINT_QUANTILE);
+        let r = self.step_risk(x, &out, cols, q);
+        grads.fill_zero();
+        self.critic.backward(&tape, &r.grad, grads);
+        r
     }
 
     /// The risk of one critic step, given the critic's outputs `out` on the columns
@@ -703,8 +718,9 @@ impl Polyc {
     ///   held constant (the caller passes the minibatch's quantile),
     ///
     /// where `ℓ(s, s') = max(−V(s), 0) + max(0, (V(s') − V(s))/Δt + a·V(s)) + λ·V(s)
-    /// + max(0, μ‖s − s*‖² − V(s))`.
-    fn step_risk(&self, x: &Mat, out: &Mat, cols: Columns, q: f32) -> StepRisk {
+    /// + max(0, μ‖s − s*‖² − V(s)) + max(0, stall(s, s′) − V(s))`, the stall floor of
+    /// [`PolycConfig::risk_stall_floor`].
+    pub fn step_risk(&self, x: &Mat, out: &Mat, cols: Columns, q: f32) -> StepRisk {
         let mut g = Mat::zeros(1, cols.total());
         let (m, e) = (cols.m, cols.eq());
         let inv = 1.0 / m as f32;
@@ -766,6 +782,9 @@ impl Polyc {
         let (dt, a, mu) = (self.dt, self.cfg.risk_rate, self.cfg.risk_pd_weight);
         let shrink = self.cfg.risk_shrink_weight;
         let (v, vn) = (out[i], out[j]);
+        let d2: f32 = (0..self.obs_dim)
+            .map(|r| (x[(r, i)] - x[(r, eq)]).powi(2))
+            .sum();
         let mut risk = 0.0f64;
         if v < 0.0 {
             risk += -v as f64;
@@ -774,17 +793,27 @@ impl Polyc {
         let lie = (vn - v) / dt + a * v;
         if lie > 0.0 {
             risk += lie as f64;
-            g[j] += scale / dt;
+            g[j] += scale * self.successor_weight(d2) / dt;
             g[i] += scale * (a - 1.0 / dt);
         }
         if shrink > 0.0 {
             risk += (shrink * v) as f64;
             g[i] += scale * shrink;
         }
+        let kappa = self.cfg.risk_stall_floor;
+        if kappa > 0.0 {
+            let speed2: f32 = (0..self.obs_dim)
+                .map(|r| (x[(r, j)] - x[(r, i)]).powi(2))
+                .sum::<f32>()
+                / (dt * dt);
+            let sigma = self.cfg.risk_stall_speed;
+            let floor = kappa * (-speed2 / (sigma * sigma)).exp() * self.lift_gate(d2);
+            if floor > v {
+                risk += (floor - v) as f64;
+                g[i] -= scale;
+            }
+        }
         if mu > 0.0 {
-            let d2: f32 = (0..self.obs_dim)
-                .map(|r| (x[(r, i)] - x[(r, eq)]).powi(2))
-                .sum();
             let pd = mu * d2 - v;
             if pd > 0.0 {
                 risk += pd as f64;
@@ -792,6 +821,22 @@ impl Polyc {
             }
         }
         risk
+    }
+
+    /// ρ of [`PolycConfig::risk_successor_weight`] at squared distance `d2` from s*:
+    /// 1 at s*, blending to ρ at `risk_lift_radius`.
+    fn successor_weight(&self, d2: f32) -> f32 {
+        let rho = self.cfg.risk_successor_weight;
+        if rho >= 1.0 {
+            return 1.0;
+        }
+        1.0 - (1.0 - rho) * self.lift_gate(d2)
+    }
+
+    /// `min(1, d2/r²)`, r = `risk_lift_radius`: 0 at s*, 1 from the radius on.
+    fn lift_gate(&self, d2: f32) -> f32 {
+        let r = self.cfg.risk_lift_radius;
+        (d2 / (r * r)).min(1.0)
     }
 
     fn train_policy_and_value(
@@ -827,28 +872,25 @@ impl Polyc {
                 }
 
                 // Policy: L = −mean(min(r·A, clip(r)·A)) − c_ent·H.
-                let (mean, tape) = self.policy.forward_train(&x);
-                let logp = self.dist.log_prob(&mean, &a);
-                let mut w = Vector::zeros(m);
-                let mut loss = 0.0f64;
-                for k in 0..m {
-                    let log_ratio = logp[k] - old_logp[chunk[k]];
-                    let r = log_ratio.exp();
-                    let (u, c) = (r * adv_mb[k], r.clamp(1.0 - clip, 1.0 + clip) * adv_mb[k]);
-                    loss -= u.min(c) as f64;
-                    if u <= c {
-                        w[k] = -adv_mb[k] * r / m as f32;
-                    }
-                    kl += ((r - 1.0) - log_ratio) as f64;
-                    if (r - 1.0).abs() > clip {
-                        cf += 1.0;
-                    }
-                }
-                pl += loss / m as f64;
-                let (g_mean, mut g_logstd) = self.dist.log_prob_grads(&mean, &a, &w);
-                g_logstd.add_scalar_mut(-self.cfg.ent_coef);
-                pgrads.fill_zero();
-                self.policy.backward(&tape, &g_mean, &mut pgrads);
+                let old_lp: Vec<f32> = chunk.iter().map(|&i| old_logp[i]).collect();
+                let batch = PolicyBatch {
+                    obs: &x,
+                    actions: &a,
+                    old_log_probs: &old_lp,
+                    advantages: &adv_mb,
+                };
+                let loss = policy_gradient(
+                    &self.policy,
+                    &self.dist,
+                    &batch,
+                    clip,
+                    self.cfg.ent_coef,
+                    &mut pgrads,
+                );
+                pl += loss.surrogate;
+                kl += loss.kl_sum;
+                cf += loss.clipped as f64;
+                let mut g_logstd = loss.d_log_std;
                 {
                     let mut gs = pgrads.slices_mut();
                     gs.push(g_logstd.as_mut_slice());
@@ -865,15 +907,8 @@ impl Polyc {
                 }
 
                 // Value: L = ½·mean((V^r(s) − G)²).
-                let (v, vtape) = self.value.forward_train(&x);
-                let mut gv = Mat::zeros(1, m);
-                for k in 0..m {
-                    let e = v[k] - returns[chunk[k]];
-                    vl += 0.5 * (e * e) as f64 / m as f64;
-                    gv[k] = e / m as f32;
-                }
-                vgrads.fill_zero();
-                self.value.backward(&vtape, &gv, &mut vgrads);
+                let ret: Vec<f32> = chunk.iter().map(|&i| returns[i]).collect();
+                vl += value_gradient(&self.value, &x, &ret, &mut vgrads);
                 let norm = clip_global_norm(&mut vgrads.slices_mut(), self.cfg.max_grad_norm);
                 if norm.is_finite() {
                     self.value_opt
@@ -885,12 +920,35 @@ impl Polyc {
             }
         }
         let total = (self.cfg.epochs * n) as f64;
-        stats.policy_loss = pl / steps as f64;
-        stats.value_loss = vl / steps as f64;
-        stats.approx_kl = kl / total;
-        stats.clip_fraction = cf / total;
-        stats.entropy = self.dist.entropy() as f64;
+        stats.metrics.policy_loss = pl / steps as f64;
+        stats.metrics.value_loss = vl / steps as f64;
+        stats.metrics.approx_kl = kl / total;
+        stats.metrics.clip_fraction = cf / total;
+        stats.metrics.entropy = self.dist.entropy() as f64;
     }
+}
+
+/// Squared distance (normalised observation space) within which a transition's state
+/// can stand for the closed loop's own equilibrium.
+pub const FIXED_POINT_SEARCH_RADIUS2: f32 = 0.25;
+
+/// The column of `obs` within [`FIXED_POINT_SEARCH_RADIUS2`] of `eq` whose successor
+/// moves least: episodes that have converged sit on the closed loop's fixed point, so
+/// this is that fixed point to the data's precision (None if no state is that close).
+fn closed_loop_fixed_point(obs: &Mat, next: &Mat, eq: &Mat) -> Option<usize> {
+    let dist2 = |a: &Mat, i: usize, b: &Mat, j: usize| -> f32 {
+        a.column(i)
+            .iter()
+            .zip(b.column(j).iter())
+            .map(|(x, y)| (x - y).powi(2))
+            .sum()
+    };
+    (0..obs.ncols())
+        .filter(|&k| dist2(obs, k, eq, 0) < FIXED_POINT_SEARCH_RADIUS2)
+        .map(|k| (k, dist2(obs, k, next, k)))
+        .filter(|(_, m)| m.is_finite())
+        .min_by(|a, b| a.1.total_cmp(&b.1))
+        .map(|(k, _)| k)
 }
 
 /// Copies the chosen columns of `m` (each `rows` long) into a new matrix.
@@ -925,6 +983,9 @@ mod tests {
             risk_rate: 0.3,
             risk_pd_weight: 0.2,
             risk_shrink_weight: 0.05,
+            risk_stall_floor: 1.5,
+            risk_stall_speed: 30.0,
+            risk_lift_radius: 1.0,
             counterexample_weight,
             fixed_point_weight,
             ..PolycConfig::default()
@@ -1034,6 +1095,125 @@ mod tests {
                 "directional derivative: analytic {analytic}, finite difference {fd}"
             );
         }
+    }
+
+    /// With ρ < 1 the decrease hinge's gradient is the true one at every state column
+    /// and ρ(‖s − s*‖²) times the true one at its successor's column; ρ is 1 at s* and
+    /// the configured weight from the radius on.
+    #[test]
+    fn successor_weight_scales_only_the_successors_gradient() {
+        let mut rng = StdRng::seed_from_u64(13);
+        let cols = Columns {
+            m: 12,
+            kc: 4,
+            kf: 0,
+        };
+        let mut a = agent(1.0, 0.0);
+        a.cfg.risk_successor_weight = 0.4;
+        a.cfg.risk_lift_radius = 1.5;
+        assert_eq!(a.successor_weight(0.0), 1.0);
+        assert_eq!(a.successor_weight(1.5 * 1.5), 0.4);
+        assert_eq!(a.successor_weight(9.0), 0.4);
+        assert!((a.successor_weight(1.125) - 0.7).abs() < 1e-6);
+        let x = random_columns(cols, &mut rng);
+        let out = Mat::from_fn(1, cols.total(), |_, _| rng.gen_range(-1.0..2.0));
+        let r = a.step_risk(&x, &out, cols, 0.0);
+        let d2 = |i: usize| -> f32 {
+            (0..3)
+                .map(|k| (x[(k, i)] - x[(k, cols.eq())]).powi(2))
+                .sum()
+        };
+        let pairs: Vec<(usize, usize)> = (0..cols.m)
+            .map(|k| (k, cols.m + k))
+            .chain((0..cols.kc).map(|j| (cols.cex(j), cols.cex_next(j))))
+            .collect();
+        let mut unscaled = r.grad.clone();
+        let mut scaled = 0;
+        for &(i, j) in &pairs {
+            let rho = a.successor_weight(d2(i));
+            if r.grad[j] != 0.0 && rho < 0.99 {
+                scaled += 1;
+            }
+            unscaled[j] /= rho;
+        }
+        assert!(scaled >= 4, "only {scaled} successor gradients were scaled");
+        let kinks = check_gradient(
+            &unscaled,
+            &out,
+            |o| a.step_risk(&x, o, cols, 0.0).total,
+            "successor weight",
+        );
+        assert!(kinks <= 2, "{kinks} kinks, the check says little");
+    }
+
+    /// At a stalled state away from s* (s' = s) a step on the true gradient lowers V, and
+    /// a step with ρ below 1 − a·Δt raises it; at s* itself ρ is 1 and V is lowered.
+    #[test]
+    fn a_stalled_state_is_lifted_only_away_from_the_equilibrium() {
+        let cols = Columns { m: 2, kc: 0, kf: 0 };
+        let mut x = Mat::zeros(3, cols.total());
+        let stalled = [1.2f32, -0.8, 0.5];
+        for r in 0..3 {
+            x[(r, 0)] = stalled[r];
+            x[(r, cols.m)] = stalled[r];
+            // The second transition sits at s* (column eq is 0).
+            x[(r, 1)] = 0.0;
+            x[(r, cols.m + 1)] = 0.0;
+        }
+        let step_v = |rho: f32, at: usize| -> f32 {
+            let mut a = agent(0.0, 0.0);
+            a.cfg.risk_shrink_weight = 0.0;
+            a.cfg.risk_pd_weight = 0.0;
+            a.cfg.risk_successor_weight = rho;
+            a.cfg.risk_lift_radius = 0.5;
+            let (out, tape) = a.critic.forward_train(&x);
+            // Only the chosen transition's terms enter the step.
+            let mut r = a.step_risk(&x, &out, cols, 0.0);
+            for k in 0..cols.total() {
+                if k != at && k != cols.m + at {
+                    r.grad[k] = 0.0;
+                }
+            }
+            let mut grads = a.critic.zero_grads();
+            a.critic.backward(&tape, &r.grad, &mut grads);
+            let net = stepped(&a.critic, &grads.to_flat(), 1e-3);
+            net.forward(&x)[at] - out[at]
+        };
+        let v = agent(0.0, 0.0).critic.forward(&x);
+        assert!(
+            v[0] > 0.0,
+            "the stalled state's V must be positive for the hinge"
+        );
+        assert!(
+            step_v(1.0, 0) < 0.0,
+            "the true gradient lowers V at a stall"
+        );
+        assert!(step_v(0.5, 0) > 0.0, "ρ = 0.5 lifts V at a stall");
+        if v[1] > 0.0 {
+            assert!(step_v(0.5, 1) < 0.0, "V is lowered at s* whatever ρ");
+        }
+    }
+
+    /// The state of the batch nearest to standing still within reach of s* is taken as
+    /// the closed loop's fixed point; none when no state is near s*.
+    #[test]
+    fn the_closed_loops_fixed_point_is_read_off_the_transitions() {
+        let eq = Mat::from_column_slice(3, 1, &[0.0, 0.0, 0.0]);
+        let obs = Mat::from_column_slice(
+            3,
+            4,
+            &[0.1, 0.0, 0.0, 0.05, 0.02, 0.0, 2.0, 2.0, 2.0, 0.2, 0.1, 0.0],
+        );
+        let mut next = obs.clone();
+        next[(0, 0)] += 0.01;
+        next[(2, 1)] += 1e-4;
+        next[(2, 3)] += 0.02;
+        // Column 2 does not move at all, but it is far from s*.
+        assert_eq!(closed_loop_fixed_point(&obs, &next, &eq), Some(1));
+        let far = Mat::from_column_slice(3, 1, &[2.0, 2.0, 2.0]);
+        assert_eq!(closed_loop_fixed_point(&obs, &next, &far), Some(2));
+        let nowhere = Mat::from_column_slice(3, 1, &[9.0, 9.0, 9.0]);
+        assert_eq!(closed_loop_fixed_point(&obs, &next, &nowhere), None);
     }
 
     /// Mean of `max(0, L V + a·V)` over the counterexample columns, under `net`.
@@ -1255,8 +1435,8 @@ mod tests {
             "weight 0 is not off"
         );
         assert_eq!(s_off.counterexamples, 0);
-        assert_eq!(s_off.counterexample_risk, None);
-        assert_eq!(s_none.counterexample_violation_fraction, None);
+        assert_eq!(s_off.metrics.counterexample_risk, None);
+        assert_eq!(s_none.metrics.counterexample_violation_fraction, None);
         let (_, s_on) = train(5.0, true);
         assert_eq!(s_on.counterexamples, bad.len());
         // The untrained-on critic's violation fraction at the same states, for comparison.
@@ -1277,12 +1457,12 @@ mod tests {
                 .count() as f64
                 / bad.len() as f64
         };
-        let frac_on = s_on.counterexample_violation_fraction.unwrap();
+        let frac_on = s_on.metrics.counterexample_violation_fraction.unwrap();
         assert!(
             frac_on < frac_off,
             "violating fraction at the counterexamples: {frac_on} trained on them, \
              {frac_off} without"
         );
-        assert!(s_on.counterexample_risk.unwrap().is_finite());
+        assert!(s_on.metrics.counterexample_risk.unwrap().is_finite());
     }
 }

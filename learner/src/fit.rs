@@ -24,6 +24,9 @@ pub struct FitCriticConfig {
     /// Anneal the critic's learning rate linearly to zero over the updates (as the
     /// learner's polish phase does with `critic_polish_anneal`).
     pub anneal_lr: bool,
+    /// Hyper-parameters to fit with instead of the checkpoint's (recorded in the fitted
+    /// checkpoint's configuration); None: the checkpoint's own.
+    pub algo: Option<crate::PolycConfig>,
 }
 
 /// The checkpoint with its critic replaced by the fitted one, and each update's stats.
@@ -43,8 +46,16 @@ pub fn fit_critic(
     if cfg.updates == 0 {
         bail!("fitting a critic needs at least one update");
     }
-    let learner: LearnerConfig = serde_json::from_str(&ckpt.config_json)
+    let mut learner: LearnerConfig = serde_json::from_str(&ckpt.config_json)
         .context("reading the learner configuration stored in the checkpoint")?;
+    let config_json = match &cfg.algo {
+        Some(algo) => {
+            algo.validate()?;
+            learner.algo = algo.clone();
+            serde_json::to_string(&learner).context("encoding the fitted configuration")?
+        }
+        None => ckpt.config_json.clone(),
+    };
     let env = envs::make(&ckpt.env)?;
     let spec = env.spec().clone();
     let mut eq_obs = vec![0.0f32; spec.obs_dim];
@@ -59,7 +70,7 @@ pub fn fit_critic(
     agent.rng = fresh.rng;
     agent.policy_frozen = true;
 
-    let policy = nn::Policy::from_checkpoint(ckpt)?;
+    let policy = runfiles::policy_from_checkpoint(ckpt)?;
     let mut stats = Vec::with_capacity(cfg.updates as usize);
     for u in 0..cfg.updates {
         let batch = collect(&policy).with_context(|| format!("collecting batch {u}"))?;
@@ -77,7 +88,7 @@ pub fn fit_critic(
         &ckpt.env,
         ckpt.version,
         ckpt.env_steps,
-        ckpt.config_json.clone(),
+        config_json,
         ckpt.counters_json.clone(),
     );
     Ok(FittedCritic { checkpoint, stats })
@@ -109,6 +120,7 @@ mod tests {
             critic_polish_updates: 0,
             critic_polish_anneal: false,
             counterexample_buffer: 0,
+            plan: Default::default(),
             algo: PolycConfig {
                 critic_epochs: 2,
                 ..PolycConfig::default()
@@ -143,6 +155,7 @@ mod tests {
             updates: 6,
             seed: 11,
             anneal_lr: true,
+            algo: None,
         };
         let fitted = fit_critic(&ckpt, &cfg, rollouts()).unwrap();
         let c = &fitted.checkpoint;
@@ -166,6 +179,7 @@ mod tests {
             updates,
             seed: 0,
             anneal_lr: false,
+            algo: None,
         };
         let e = fit_critic(&ckpt, &cfg(0), rollouts()).err().unwrap();
         assert!(e.to_string().contains("at least one update"), "{e:#}");

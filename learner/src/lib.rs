@@ -3,11 +3,17 @@
 //! What it is for: consuming transition batches from any number of rollout workers,
 //! training the policy, the reward value net V^r and the Lyapunov critic V_θ
 //! (Algorithm 1 of Chang & Gao, in [`algo`]), and publishing weights after every update
-//! and checkpoints every few updates.
+//! and checkpoints every few updates — and carrying the run's lifecycle wherever it runs
+//! ([`lifecycle`]: evaluate after every update, stop at solved or the budget, polish the
+//! critic on the frozen policy, write the final checkpoint, wait for its certificate,
+//! write `summary.json`, publish each phase on `status`).
 //!
 //! Key design decision: the algorithm ([`algo::Polyc`]) is a plain synchronous struct
 //! that knows nothing of Zenoh; the service ([`service::run`]) owns all I/O and runs each
 //! update on a blocking thread while it keeps receiving (and validating) the next batch.
+//! The losses with hand-derived gradients are pure functions ([`ppo`] for GAE, the shaped
+//! advantage, PPO-clip and the value loss; [`algo::Polyc::step_risk`] for the Lyapunov
+//! risk) that the update calls and `tests/gradients.rs` checks against finite differences.
 //! The learner trains on transitions — never the environment's equations; from the
 //! environment it takes dimensions, Δt and the equilibrium observation, and it steps the
 //! certifier's counterexample states once under its current policy mean (a counterexample
@@ -16,10 +22,11 @@
 pub mod algo;
 pub mod checkpoint;
 pub mod fit;
+pub mod lifecycle;
+pub mod ppo;
 pub mod service;
 
 pub use algo::{Counterexamples, Polyc, PolycConfig, Segment, UpdateStats};
 pub use fit::{fit_critic, FitCriticConfig, FittedCritic};
-pub use service::{
-    run, AfterUpdate, Counters, LearnerConfig, LearnerSummary, DEFAULT_COUNTEREXAMPLE_BUFFER,
-};
+pub use lifecycle::RunPlan;
+pub use service::{run, Counters, LearnerConfig, LearnerSummary, DEFAULT_COUNTEREXAMPLE_BUFFER};
