@@ -334,6 +334,7 @@ async fn an_actor_cannot_publish_weights_certificates_or_pass_for_a_learner() {
         "pictures/landscape",
         "counterexamples/1",
         "metrics/learner/l0",
+        "metrics/eval/l0",
         "status",
     ];
     for key in evil_keys {
@@ -512,6 +513,7 @@ async fn a_dashboard_reads_certificates_and_cannot_publish_anything() {
         "counterexamples/5",
         "transitions/w0",
         "metrics/learner/l0",
+        "metrics/eval/l0",
         "metrics/actor/w0",
         "status",
     ] {
