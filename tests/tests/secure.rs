@@ -276,7 +276,11 @@ async fn an_actor_cannot_publish_weights_certificates_or_pass_for_a_learner() {
         observe(
             &learner,
             "learner",
-            &[k("transitions/*"), k("counterexamples/**")],
+            &[
+                k("transitions/*"),
+                k("counterexamples/**"),
+                k("certificates/**"),
+            ],
             &seen,
         )
         .await,
@@ -314,6 +318,15 @@ async fn an_actor_cannot_publish_weights_certificates_or_pass_for_a_learner() {
         "good certificate",
         &seen,
         "dashboard",
+    )
+    .await;
+    // The learner waits for the final checkpoint's certificate.
+    put_until_seen(
+        &certifier,
+        &k("certificates/1"),
+        "good certificate",
+        &seen,
+        "learner",
     )
     .await;
     put_until_seen(
@@ -656,6 +669,12 @@ async fn training_reaches_solved_with_every_role_on_the_profile() {
                 runs,
                 "--checkpoint-every",
                 "2",
+                // No step budget: on a loaded machine the actors' steps can spend it
+                // before the policy solves. Linger: it stays up once done, for the
+                // checks below.
+                "--max-env-steps",
+                "0",
+                "--linger",
             ]),
             net(&lc),
         ]
