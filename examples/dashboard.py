@@ -4,6 +4,7 @@
     python3 -m venv venv && venv/bin/pip install eclipse-zenoh==1.10.2
     venv/bin/python examples/dashboard.py                              # `polyc up` on this machine
     venv/bin/python examples/dashboard.py --connect tcp/ROUTER:7447 --run demo
+    venv/bin/python examples/dashboard.py --zenoh-config OUT_DIR/dashboard/zenoh.json5 --connect tls/ROUTER:7447
 
 One row per learner update (policy version, env steps, mean return, actors seen), one per
 evaluation, one per phase of the run (training, polishing, certifying, done: from
@@ -41,8 +42,13 @@ def num(x, fmt="{:.1f}"):
 
 def main():
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--connect", default="tcp/127.0.0.1:7447",
-                   help="Zenoh endpoint of polyc up or a router (default %(default)s)")
+    p.add_argument("--connect",
+                   help="Zenoh endpoint of polyc up or a router (default tcp/127.0.0.1:7447, "
+                        "or the endpoints of --zenoh-config)")
+    p.add_argument("--zenoh-config", metavar="FILE",
+                   help="a Zenoh JSON5 config to start from: TLS, user/password, e.g. the "
+                        "secure profile's dashboard identity (deploy/secure/make-certs.sh "
+                        "writes OUT_DIR/dashboard/zenoh.json5)")
     p.add_argument("--run", default="*", help="run id, or * for every run (default)")
     p.add_argument("--until-certificate", action="store_true",
                    help="exit 0 once a certificate has been shown")
@@ -56,10 +62,19 @@ def main():
                    help="at most one learner row and one eval row per run every S seconds (default 1)")
     args = p.parse_args()
 
-    conf = zenoh.Config()
+    if args.zenoh_config:
+        try:
+            conf = zenoh.Config.from_file(args.zenoh_config)
+        except zenoh.ZError as e:
+            sys.exit(f"dashboard: cannot read Zenoh config {args.zenoh_config}: {e}")
+    else:
+        conf = zenoh.Config()
+        args.connect = args.connect or "tcp/127.0.0.1:7447"
     conf.insert_json5("mode", '"client"')
-    conf.insert_json5("connect/endpoints", json.dumps([args.connect]))
+    if args.connect:
+        conf.insert_json5("connect/endpoints", json.dumps([args.connect]))
     conf.insert_json5("scouting/multicast/enabled", "false")
+    where = args.connect or conf.get_json("connect/endpoints")
     deadline = None if args.timeout is None else time.monotonic() + args.timeout
     # Started before `polyc up` (or the router): wait for the endpoint, saying so.
     said = False
@@ -69,9 +84,9 @@ def main():
             break
         except zenoh.ZError as e:
             if deadline is not None and time.monotonic() >= deadline:
-                sys.exit(f"dashboard: cannot connect to {args.connect} within {args.timeout:g} s: {e}")
+                sys.exit(f"dashboard: cannot connect to {where} within {args.timeout:g} s: {e}")
             if not said:
-                print(f"dashboard: waiting for {args.connect} (is polyc up or a router running?)",
+                print(f"dashboard: waiting for {where} (is polyc up or a router running?)",
                       file=sys.stderr, flush=True)
                 said = True
             time.sleep(1.0)
@@ -93,7 +108,7 @@ def main():
     last_row = {}      # run, or (run, "eval") -> time of its last learner / eval row
     held_eval = {}     # run -> the newest eval row not printed (rate limit), shown at a phase change
     phases = {}        # run -> the last phase shown
-    print(f"dashboard: watching {prefix}/{{metrics,certificates,status}} via {args.connect}", flush=True)
+    print(f"dashboard: watching {prefix}/{{metrics,certificates,status}} via {where}", flush=True)
     print(HEADER, flush=True)
     try:
         while True:

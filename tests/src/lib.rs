@@ -19,6 +19,7 @@ pub mod cluster;
 pub mod compose;
 pub mod http;
 pub mod schema;
+pub mod secure;
 
 pub use cluster::{Cluster, Role};
 
