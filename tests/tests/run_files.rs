@@ -6,7 +6,8 @@
 //!   yet", start at version 0 and overwrite them).
 //! - A failing write of `metrics.jsonl` is logged and counted in the published metrics
 //!   (`write_errors`), and training goes on (it used to be ignored without a word).
-//! - A certifier with no learner up certifies the run directory's newest checkpoint,
+//! - A certifier with no learner up certifies the run directory's newest readable
+//!   checkpoint (a truncated newer file is skipped, named),
 //!   names the bytes it certified (`checkpoint_sha256` = the file's SHA-256), and
 //!   certifies a version again when its content changes (it used to skip a version it
 //!   had certified, and to wait for a learner to publish).
@@ -147,6 +148,12 @@ async fn a_certifier_alone_certifies_the_run_directory_and_again_when_a_version_
     std::fs::create_dir_all(&ckpts).unwrap();
     std::fs::write(ckpts.join("ckpt-0000000093.bin"), &on_disk).unwrap();
     let disk_sha = runfiles::sha256_hex(&on_disk);
+    // A newer file that is not a checkpoint (truncated): skipped, 93 is the newest.
+    std::fs::write(
+        ckpts.join("ckpt-0000000095.bin"),
+        &on_disk[..on_disk.len() / 3],
+    )
+    .unwrap();
 
     let session = c.client().await;
     let certs = c.subscribe(&session, "certificates/*").await;
@@ -173,10 +180,14 @@ async fn a_certifier_alone_certifies_the_run_directory_and_again_when_a_version_
     .await
     .unwrap_or_else(|e| panic!("{e:#}\n{}", c.reports()));
     assert_eq!(first.run, c.run);
+    let log = c.proc("certifier").stderr();
     assert!(
-        c.proc("certifier")
-            .stderr()
-            .contains("certifying the run directory's newest checkpoint"),
+        log.contains("skipping unreadable checkpoint") && log.contains("ckpt-0000000095.bin"),
+        "the truncated newer file was not named:\n{log}"
+    );
+    assert!(
+        log.contains("certifying the run directory's newest checkpoint")
+            && log.contains("ckpt-0000000093.bin"),
         "{}",
         c.reports()
     );
