@@ -41,7 +41,11 @@ async fn separate_roles_solve_polish_survive_a_learner_kill_and_certify() {
         "{polishing:?}"
     );
     assert_eq!(polishing.batch_size, 4096, "{polishing:?}");
-    assert_eq!(polishing.endpoints, [ep.clone()], "{polishing:?}");
+    assert_eq!(
+        polishing.endpoints,
+        std::slice::from_ref(&ep),
+        "{polishing:?}"
+    );
 
     // kill -9 while polishing; the newest checkpoint says so.
     c.kill("learner");
