@@ -46,24 +46,27 @@ pub fn norm_from_wire(w: &Normalizer) -> RunningNorm {
 
 /// The acting policy of a weights message (what actors receive).
 pub fn policy_from_weights(w: &PolicyWeights) -> Result<Policy> {
-    Ok(Policy {
-        version: w.version,
-        norm: norm_from_wire(&w.normalizer),
-        mean: mlp_from_wire(&w.policy).context("policy net")?,
-        dist: DiagGaussian {
-            log_std: Vector::from_column_slice(&w.log_std),
-        },
-    })
+    policy_of(w.version, &w.normalizer, &w.policy, &w.log_std)
 }
 
 /// The acting policy stored in a checkpoint.
 pub fn policy_from_checkpoint(c: &Checkpoint) -> Result<Policy> {
+    policy_of(c.version, &c.normalizer, &c.policy, &c.log_std)
+}
+
+/// Weights and checkpoints carry the policy in the same four fields.
+fn policy_of(
+    version: u64,
+    normalizer: &Normalizer,
+    policy: &MlpWeights,
+    log_std: &[f32],
+) -> Result<Policy> {
     Ok(Policy {
-        version: c.version,
-        norm: norm_from_wire(&c.normalizer),
-        mean: mlp_from_wire(&c.policy).context("policy net")?,
+        version,
+        norm: norm_from_wire(normalizer),
+        mean: mlp_from_wire(policy).context("policy net")?,
         dist: DiagGaussian {
-            log_std: Vector::from_column_slice(&c.log_std),
+            log_std: Vector::from_column_slice(log_std),
         },
     })
 }
