@@ -52,7 +52,8 @@ for entry in "${configs[@]}"; do
     fi
     # The same final checkpoint at a stricter ε: how much rests on the ε allowance.
     ckpt="$(python3 -c 'import json,sys; print(json.load(open(sys.argv[1]))["checkpoint"])' "$summary")"
-    "$polyc" certify --checkpoint "$ckpt" --cert-mode almost --epsilon-fraction 0.0002 > "$RUNS_DIR/$run/cert-eps0.0002.json" 2>/dev/null || true
+    "$polyc" certify --checkpoint "$ckpt" --cert-mode almost --epsilon-fraction 0.0002 > "$RUNS_DIR/$run/cert-eps0.0002.json" 2> "$RUNS_DIR/$run/cert-eps0.0002.stderr" \
+      || failed+=("$name, seed $s: polyc certify at ε 0.0002 failed (see $RUNS_DIR/$run/cert-eps0.0002.stderr)")
     rows+=("$name|$summary")
   done
 done

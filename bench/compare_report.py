@@ -80,17 +80,19 @@ def main() -> None:
     for s in a.seeds:
         d = sb3[s]
         rows.append([s, g(d, "solved"), g(d, "env_steps"), g(d, "train_wall_s"), g(d, "eval_wall_s"),
-                     g(d, "total_wall_s"), g(d, "eval_mean_return"), g(d, "torch_threads")])
+                     g(d, "total_wall_s"), g(d, "eval_mean_return"), g(d, "heldout_mean_return"),
+                     g(d, "heldout_solved"), g(d, "torch_threads")])
     ok = [d for d in sb3.values() if d]
     rows.append(["**median**", f"{sum(bool(d['solved']) for d in ok)}/{len(a.seeds)}",
                  med([g(d, "env_steps") for d in ok]), med([g(d, "train_wall_s") for d in ok]),
                  med([g(d, "eval_wall_s") for d in ok]), med([g(d, "total_wall_s") for d in ok]),
-                 med([g(d, "eval_mean_return") for d in ok]), ""])
+                 med([g(d, "eval_mean_return") for d in ok]), med([g(d, "heldout_mean_return") for d in ok]),
+                 f"{sum(bool(d.get('heldout_solved')) for d in ok)}/{len(a.seeds)}", ""])
     v = next((d["versions"] for d in ok), {})
     lines += ["## SB3 PPO (RL Zoo Pendulum-v1 hyperparameters)", "",
               "versions: " + ", ".join(f"{k} {x}" for k, x in v.items()), "",
               table(["seed", "solved", "env steps", "train s (no eval)", "eval s", "total s (train+eval)",
-                     "eval return", "torch threads"], rows), ""]
+                     "eval return (stop set)", "held-out return", "held-out solved", "torch threads"], rows), ""]
 
     # polyc
     rows = []
@@ -99,7 +101,8 @@ def main() -> None:
         cvf = g(d, "certified_volume_fraction")
         rows.append([s, g(d, "solved"), g(d, "solved_at_env_steps"), g(d, "env_steps"),
                      g(d, "solved_at_wall_s"), g(d, "wall_s"), pp[s].get("process_wall_s"),
-                     g(d, "eval_mean_return"), g(d, "verdict") or "–",
+                     g(d, "eval_mean_return"), g(d, "heldout_mean_return"), g(d, "heldout_solved"),
+                     g(d, "verdict") or "–",
                      None if cvf is None else 100 * cvf])
     ok = [d for d in pc.values() if d]
     cvfs = [100 * d["certified_volume_fraction"] for d in ok if d.get("certified_volume_fraction") is not None]
@@ -107,10 +110,12 @@ def main() -> None:
                  med([g(d, "solved_at_env_steps") for d in ok]), med([g(d, "env_steps") for d in ok]),
                  med([g(d, "solved_at_wall_s") for d in ok]), med([g(d, "wall_s") for d in ok]),
                  med([pp[s].get("process_wall_s") for s in a.seeds]),
-                 med([g(d, "eval_mean_return") for d in ok]), "", med(cvfs)])
+                 med([g(d, "eval_mean_return") for d in ok]), med([g(d, "heldout_mean_return") for d in ok]),
+                 f"{sum(bool(d.get('heldout_solved')) for d in ok)}/{len(a.seeds)}", "", med(cvfs)])
     lines += ["## polyc up --env pendulum", "",
               table(["seed", "solved", "solved at env steps", "env steps", "solved at wall s", "wall_s",
-                     "process s", "eval return", "verdict", "certified vol %"], rows), ""]
+                     "process s", "eval return (stop set)", "held-out return", "held-out solved", "verdict",
+                     "sound certified vol %"], rows), ""]
 
     # Ratios of medians.
     sb_steps = med([g(d, "env_steps") for d in sb3.values() if d])
@@ -138,6 +143,9 @@ def main() -> None:
         "- Both sides call an update solved when the deterministic policy's mean return over "
         "100 episodes (a fixed set of initial states from the reset distribution) is >= -200, "
         "evaluated after every update of 4096 env steps, and stop there.",
+        "- The stop set decides when to stop, so its figure favours the luckiest update. Both sides "
+        "also run the final policy on 100 held-out episodes (other seeds from the same reset "
+        "distribution, never used for the stop decision): `held-out return` and `held-out solved`.",
         "- SB3 `train s` excludes the evaluations; `total s` includes them (about 0.3-0.5 s per "
         "evaluation in Python). Model construction and imports are in neither.",
         "- polyc `wall_s` is reported as polyc writes it: from the start of training to the "

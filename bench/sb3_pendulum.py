@@ -17,6 +17,11 @@ on --eval-episodes episodes of a separate set of Pendulum-v1 envs stepped in loc
 of initial states drawn from the reset distribution (env i is reset with seed
 1_000_000 + seed * 1000 + i every time), so successive evaluations are comparable.
 
+Held out: the stop set picks the luckiest update, so the final policy is also run on
+--heldout-episodes episodes from other seeds (7_000_000_000 + seed * 1000 + i), never
+used for the stop decision, as polyc's summary does; heldout_mean_return and
+heldout_solved report it beside the stop-set figure.
+
 Timing: train_wall_s is the wall time of model.learn() minus the time spent in the
 evaluations (eval_wall_s); total_wall_s = train_wall_s + eval_wall_s. Model
 construction (setup_wall_s) is reported but in neither.
@@ -43,6 +48,8 @@ def parse_args() -> argparse.Namespace:
     p.add_argument("--max-steps", type=int, default=300_000, help="env-step budget")
     p.add_argument("--eval-episodes", type=int, default=100)
     p.add_argument("--solved-return", type=float, default=-200.0)
+    p.add_argument("--heldout-episodes", type=int, default=100,
+                   help="episodes of the held-out evaluation of the final policy")
     p.add_argument(
         "--torch-threads",
         default="1",
@@ -202,6 +209,10 @@ def main() -> int:
     model.learn(total_timesteps=a.max_steps, callback=cb)
     learn_wall_s = time.perf_counter() - t_learn[0]
 
+    t0 = time.perf_counter()
+    heldout_mean, heldout_std = LockstepEval(a.heldout_episodes, 7_000_000_000 + a.seed * 1000)(model)
+    heldout_wall_s = time.perf_counter() - t0
+
     solved = cb.solved_at is not None
     env_steps = cb.solved_at if solved else cb.evaluated_at
     mean, std = cb.last if cb.last is not None else (float("-inf"), 0.0)
@@ -219,6 +230,11 @@ def main() -> int:
         eval_mean_return=mean,
         eval_std_return=std,
         eval_episodes=a.eval_episodes,
+        heldout_mean_return=heldout_mean,
+        heldout_std_return=heldout_std,
+        heldout_episodes=a.heldout_episodes,
+        heldout_solved=heldout_mean >= a.solved_return,
+        heldout_wall_s=round(heldout_wall_s, 3),
         evaluations=len(cb.history),
         max_steps=a.max_steps,
         torch_threads=threads,
@@ -241,7 +257,7 @@ def main() -> int:
             f.write(text + "\n")
     print(
         f"sb3-ppo seed {a.seed}: {'SOLVED' if solved else 'NOT SOLVED'} at {env_steps} env steps, "
-        f"eval {mean:.1f}, train {res['train_wall_s']:.1f}s + eval {res['eval_wall_s']:.1f}s "
+        f"eval {mean:.1f} (held out {heldout_mean:.1f}), train {res['train_wall_s']:.1f}s + eval {res['eval_wall_s']:.1f}s "
         f"= {res['total_wall_s']:.1f}s (torch threads {threads})",
         file=sys.stderr,
     )

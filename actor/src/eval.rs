@@ -6,6 +6,7 @@ use nn::{Mat, Policy};
 use rand::rngs::StdRng;
 use rand::SeedableRng;
 use std::io::Write;
+use std::path::Path;
 use std::sync::Arc;
 
 /// Returns of deterministic evaluation episodes.
@@ -101,5 +102,41 @@ pub fn evaluate(
         min_return: returns.iter().cloned().fold(f64::INFINITY, f64::min),
         returns,
         steps,
+    })
+}
+
+/// A checkpoint's evaluation: what `polyc eval` prints.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct CheckpointEval {
+    pub env: String,
+    pub version: u64,
+    pub report: EvalReport,
+}
+
+/// Loads the checkpoint at `path` and evaluates its policy as [`evaluate`] does. The
+/// per-step CSV, if asked for, is written whole (temp file, then rename) once every
+/// episode has run, so a failed evaluation leaves no half file.
+pub fn evaluate_checkpoint(
+    path: &Path,
+    episodes: usize,
+    seed: u64,
+    csv: Option<&Path>,
+) -> Result<CheckpointEval> {
+    let ckpt = runfiles::load(path)?;
+    let env = envs::make(&ckpt.env)?;
+    let policy = runfiles::policy_from_checkpoint(&ckpt)?;
+    let report = match csv {
+        Some(out) => {
+            let mut rows = Vec::new();
+            let r = evaluate(&env, &policy, episodes, seed, Some(&mut rows))?;
+            runfiles::write_atomic(out, &rows)?;
+            r
+        }
+        None => evaluate(&env, &policy, episodes, seed, None)?,
+    };
+    Ok(CheckpointEval {
+        env: ckpt.env,
+        version: ckpt.version,
+        report,
     })
 }

@@ -26,7 +26,8 @@ pub struct ActorConfig {
     pub env: String,
     /// Environments simulated in this process.
     pub n_envs: usize,
-    /// Steps per environment in one segment.
+    /// Steps per environment in one segment, at most: a segment is cut to what is left
+    /// of this worker's share of the batch at the policy version in hand.
     pub n_steps: usize,
     pub seed: u64,
     /// Once this worker has sent its share of a batch (the learner's batch size over
@@ -48,6 +49,12 @@ pub struct ActorConfig {
     /// Return once the learner says the run is done (otherwise idle until stopped).
     #[serde(default)]
     pub exit_when_done: bool,
+}
+
+/// Steps per environment for the next segment: at most `n_steps`, and no more than
+/// `share_left` transitions over `n_envs` environments need (at least one step).
+fn segment_steps(n_steps: usize, n_envs: usize, share_left: usize) -> usize {
+    n_steps.min(share_left.div_ceil(n_envs.max(1))).max(1)
 }
 
 /// The run's status from a sample on `status`, if it is this run's and well formed.
@@ -318,12 +325,20 @@ pub async fn run(
                 }
             }
             // Still none: the learner waits for data (a worker it counted is gone), so
-            // one more segment with the weights in hand.
-            sent_at_version = sent_at_version.saturating_sub(segment_len);
+            // one more share with the weights in hand.
+            sent_at_version = sent_at_version.saturating_sub(segment_len.min(quota));
         }
         let p = policy.clone().expect("weights present");
+        // A segment never overshoots this worker's share of the version: with many
+        // workers (or a large --n-steps) whole segments would give each update several
+        // times the batch, spending the env-step budget on data of one policy.
+        let share_left = if sent_version == Some(p.version) {
+            quota.saturating_sub(sent_at_version)
+        } else {
+            quota
+        };
+        let n_steps = segment_steps(cfg.n_steps, cfg.n_envs, share_left);
         let (mut ro, mut r) = (rollout.take().expect("rollout"), rng.take().expect("rng"));
-        let n_steps = cfg.n_steps;
         let (ro, r, mut batch) = tokio::task::spawn_blocking(move || {
             let b = ro.collect(&p, n_steps, &mut r);
             (ro, r, b)
@@ -371,4 +386,22 @@ pub async fn run(
         batches_sent: seq,
         last_policy_version: last_sent_version.unwrap_or(0),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::segment_steps;
+
+    #[test]
+    fn a_segment_is_cut_to_the_share_left() {
+        // One worker on a 4096 batch: whole 2 × 1024 segments.
+        assert_eq!(segment_steps(1024, 2, 4096), 1024);
+        // Four workers: 1024 transitions each, 512 steps of 2 envs.
+        assert_eq!(segment_steps(1024, 2, 1024), 512);
+        // Three: 1366 rounds up to 683 steps (1366 transitions).
+        assert_eq!(segment_steps(1024, 2, 4096usize.div_ceil(3)), 683);
+        // Never empty, never above --n-steps.
+        assert_eq!(segment_steps(1024, 2, 0), 1);
+        assert_eq!(segment_steps(64, 3, 1_000_000), 64);
+    }
 }

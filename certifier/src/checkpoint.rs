@@ -7,6 +7,7 @@ use crate::config::CertifyConfig;
 use crate::grid::certify;
 use crate::landscape::Landscape;
 use anyhow::Result;
+use std::path::Path;
 use proto::status::Certificate;
 use proto::Checkpoint;
 
@@ -42,5 +43,47 @@ pub fn certify_checkpoint_with(
             certify(&env, &policy, &q, cfg, &ckpt.run, ckpt.version)
         }
         other => anyhow::bail!("unknown candidate {other:?}; known: critic, lqr"),
+    }
+}
+
+/// A checkpoint file certified: what `polyc certify` prints and draws.
+pub struct CertifiedFile {
+    /// Carries `checkpoint_sha256`, the digest of the bytes certified.
+    pub certificate: Certificate,
+    pub landscape: Landscape,
+    pub checkpoint: Checkpoint,
+}
+
+/// Reads the checkpoint at `path` and certifies it as [`certify_checkpoint_with`] does,
+/// stamping the certificate with the SHA-256 of the file's bytes (so a reader can tell
+/// which file it describes after the run directory changed).
+pub fn certify_file(path: &Path, cfg: &CertifyConfig, candidate: &str) -> Result<CertifiedFile> {
+    let (checkpoint, sha256) = runfiles::load_with_digest(path)?;
+    let (mut certificate, landscape) = certify_checkpoint_with(&checkpoint, cfg, candidate)?;
+    certificate.checkpoint_sha256 = Some(sha256);
+    Ok(CertifiedFile {
+        certificate,
+        landscape,
+        checkpoint,
+    })
+}
+
+impl CertifiedFile {
+    /// When the landscape is a display grid rather than the cells certified (the
+    /// sampling method), a sentence that says so, for whoever shows or writes it.
+    pub fn display_grid_note(&self) -> Option<String> {
+        match self.landscape.kind {
+            crate::LandscapeKind::Display { samples } => Some(format!(
+                "the {} method certified from {samples} samples; the landscape drawn and written is V and L V on a {} display grid",
+                self.certificate.method,
+                self.landscape
+                    .grid
+                    .iter()
+                    .map(|n| n.to_string())
+                    .collect::<Vec<_>>()
+                    .join("x")
+            )),
+            _ => None,
+        }
     }
 }

@@ -65,6 +65,15 @@ impl Landscape {
         out
     }
 
+    /// [`Landscape::write_csv`] into the file at `path`, written whole (temp, rename).
+    pub fn write_csv_file(&self, path: &std::path::Path) -> anyhow::Result<()> {
+        let mut bytes = Vec::new();
+        self.write_csv(&mut bytes)
+            .map_err(anyhow::Error::from)
+            .and_then(|()| runfiles::write_atomic(path, &bytes))
+            .map_err(|e| e.context(format!("writing {}", path.display())))
+    }
+
     /// The landscape as CSV: one row per cell centre.
     pub fn write_csv(&self, w: &mut dyn std::io::Write) -> std::io::Result<()> {
         self.check()

@@ -306,7 +306,8 @@ pub struct WorkerArgs {
     /// Environments simulated by each worker.
     #[arg(long = "n-envs", visible_alias = "envs-per-actor", default_value_t = 2, value_parser = positive_usize)]
     pub n_envs: usize,
-    /// Steps per environment in one segment.
+    /// Steps per environment in one segment, at most (a segment is cut to the worker's
+    /// share of the learner's batch: batch size over live workers).
     #[arg(long, default_value_t = 1024, value_parser = positive_usize)]
     pub n_steps: usize,
     /// Once a worker has sent its share of a batch at one policy version, wait at most

@@ -375,69 +375,49 @@ async fn dispatch(cmd: Cmd) -> Result<()> {
             Ok(())
         }
         Cmd::Eval(a) => {
-            let ckpt = runfiles::load(&a.checkpoint)?;
-            let env = envs::make(&ckpt.env)?;
-            let policy = runfiles::policy_from_checkpoint(&ckpt)?;
-            let report = match &a.out {
-                Some(path) => {
-                    let f = std::fs::File::create(path)
-                        .with_context(|| format!("creating {}", path.display()))?;
-                    let mut w = std::io::BufWriter::new(f);
-                    let r = actor::evaluate(&env, &policy, a.episodes, a.seed, Some(&mut w))?;
-                    use std::io::Write;
-                    w.flush()
-                        .with_context(|| format!("writing {}", path.display()))?;
-                    r
-                }
-                None => actor::evaluate(&env, &policy, a.episodes, a.seed, None)?,
-            };
+            let e = actor::evaluate_checkpoint(&a.checkpoint, a.episodes, a.seed, a.out.as_deref())?;
             println!(
                 "mean return {:.2} ± {:.2} over {} episodes (env {}, checkpoint version {})",
-                report.mean_return, report.std_return, report.episodes, ckpt.env, ckpt.version
+                e.report.mean_return, e.report.std_return, e.report.episodes, e.env, e.version
             );
             Ok(())
         }
         Cmd::Certify(a) => {
-            let (ckpt, sha256) = runfiles::load_with_digest(&a.checkpoint)?;
             let cfg = a.cert.config();
-            let candidate = a.candidate.clone();
             let opts = a.picture_opts.options();
             if a.pictures.is_some() {
-                opts.validate(envs::make(&ckpt.env)?.spec())
+                // Refused before a certification that could take minutes.
+                let env = runfiles::load(&a.checkpoint)?.env;
+                opts.validate(envs::make(&env)?.spec())
                     .context("picture settings")?;
             }
-            let (mut cert, land, ckpt) = tokio::task::spawn_blocking(move || {
-                certifier::checkpoint::certify_checkpoint_with(&ckpt, &cfg, &candidate)
-                    .map(|(cert, land)| (cert, land, ckpt))
+            let (path, candidate) = (a.checkpoint.clone(), a.candidate.clone());
+            let done = tokio::task::spawn_blocking(move || {
+                certifier::checkpoint::certify_file(&path, &cfg, &candidate)
             })
             .await??;
-            cert.checkpoint_sha256 = Some(sha256);
             // The certificate first: an output that cannot be written does not cost it.
-            println!("{}", serde_json::to_string_pretty(&cert)?);
-            if let certifier::LandscapeKind::Display { samples } = land.kind {
-                if a.ascii || a.landscape_csv.is_some() || a.pictures.is_some() {
-                    eprintln!(
-                        "note: the {} method certified from {samples} samples; the landscape drawn and written is V and L V on a {} display grid",
-                        cert.method,
-                        land.grid.iter().map(|n| n.to_string()).collect::<Vec<_>>().join("x")
-                    );
+            println!("{}", serde_json::to_string_pretty(&done.certificate)?);
+            if a.ascii || a.landscape_csv.is_some() || a.pictures.is_some() {
+                if let Some(note) = done.display_grid_note() {
+                    eprintln!("note: {note}");
                 }
             }
             if a.ascii {
-                eprint!("{}", land.ascii(100, 40));
+                eprint!("{}", done.landscape.ascii(100, 40));
             }
             if let Some(p) = &a.landscape_csv {
-                let f = std::fs::File::create(p)
-                    .with_context(|| format!("creating {}", p.display()))?;
-                let mut w = std::io::BufWriter::new(f);
-                land.write_csv(&mut w)
-                    .and_then(|()| std::io::Write::flush(&mut w))
-                    .with_context(|| format!("writing {}", p.display()))?;
+                done.landscape.write_csv_file(p)?;
                 eprintln!("wrote {}", p.display());
             }
             if let Some(dir) = &a.pictures {
                 let pics = tokio::task::spawn_blocking(move || {
-                    certifier::plot::checkpoint_pictures_of(&ckpt, &cert, &land, &opts)
+                    certifier::plot::checkpoint_pictures_of(
+                        &done.checkpoint,
+                        &done.certificate,
+                        &done.landscape,
+                        &opts,
+                    )
                 })
                 .await??;
                 for p in pics.write_to(dir)? {
