@@ -40,6 +40,7 @@ impl Rollout {
         let mut b = TransitionBatch {
             worker: String::new(),
             seq: 0,
+            incarnation: 0,
             policy_version: policy.version,
             env: spec.id.to_string(),
             n_envs: n as u32,

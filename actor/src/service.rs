@@ -69,6 +69,11 @@ fn parse_status(s: &zenoh::sample::Sample, run: &str) -> Option<RunStatus> {
     }
 }
 
+/// How long a starting worker waits for its claim on its id to reach the other
+/// sessions, and then for other claims of the same id to answer.
+const CLAIM_SETTLE: Duration = Duration::from_millis(300);
+const CLAIM_TIMEOUT: Duration = Duration::from_secs(2);
+
 /// Follows a liveliness sample on `alive/actor/*`: a token appears or goes.
 fn track_alive(alive: &mut BTreeSet<String>, s: &zenoh::sample::Sample) {
     let key = s.key_expr().as_str().to_string();
@@ -174,9 +179,43 @@ pub async fn run(
             cfg.n_steps
         );
     }
+    let joined = Instant::now();
     let env = envs::make(&cfg.env)?;
     let spec = env.spec().clone();
     let wkey = keys::weights(&cfg.run);
+    // A worker id names one live process: two with the same id would interleave their
+    // sequence numbers on one key. Of two, the older keeps the id.
+    // Also stamped on every batch: with `seq` it names each one (see TransitionBatch).
+    let incarnation: u64 = {
+        use rand::Rng;
+        rand::thread_rng().gen_range(1..=u64::MAX)
+    };
+    let claim = proto::status::Claim::new(&cfg.run, "actor", &cfg.worker, incarnation);
+    let (_claim_server, rivals) = proto::net::declare_claim(
+        &session,
+        &claim,
+        &keys::claim(&cfg.run, "actor", &cfg.worker),
+        CLAIM_SETTLE,
+        CLAIM_TIMEOUT,
+    )
+    .await?;
+    if let Some(older) = rivals.iter().find(|r| r.precedes(&claim)) {
+        bail!(
+            "worker id {:?} is taken in run {}: {} already uses it. Give this worker \
+             (pid {}) another --worker",
+            cfg.worker,
+            cfg.run,
+            older.describe(),
+            claim.pid
+        );
+    }
+    for younger in &rivals {
+        tracing::warn!(
+            "another actor started with worker id {:?}: {}; it is younger and must refuse",
+            cfg.worker,
+            younger.describe()
+        );
+    }
     let _token = session
         .liveliness()
         .declare_token(keys::alive(&cfg.run, "actor", &cfg.worker))
@@ -208,8 +247,16 @@ pub async fn run(
 
     // Late joiners start at once from the learner's latest weights.
     let mut policy = get_weights(&session, &wkey, Duration::from_secs(3), &cfg, &spec).await?;
-    if policy.is_none() {
-        tracing::info!(worker = %cfg.worker, "no learner answered yet; waiting for weights on {wkey}");
+    match &policy {
+        Some(p) => tracing::info!(
+            worker = %cfg.worker,
+            version = p.version,
+            ms = joined.elapsed().as_millis() as u64,
+            "joined the run with its current weights"
+        ),
+        None => {
+            tracing::info!(worker = %cfg.worker, "no learner answered yet; waiting for weights on {wkey}")
+        }
     }
 
     let mut rollout = Some(Rollout::new(
@@ -349,6 +396,7 @@ pub async fn run(
         rng = Some(r);
         batch.worker = cfg.worker.clone();
         batch.seq = seq;
+        batch.incarnation = incarnation;
         env_steps += batch.len() as u64;
         episodes += batch.episode_returns.len() as u64;
         for &x in &batch.episode_returns {

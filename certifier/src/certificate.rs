@@ -67,6 +67,7 @@ impl Subject<'_> {
             checkpoint_version: self.version,
             // Set by whoever holds the bytes (the service, `polyc certify`).
             checkpoint_sha256: None,
+            checkpoint_incarnation: None,
             created: rfc3339_now(),
             mode: self.cfg.mode.name().into(),
             method: f.method.into(),

@@ -7,9 +7,9 @@ use crate::config::CertifyConfig;
 use crate::grid::certify;
 use crate::landscape::Landscape;
 use anyhow::Result;
-use std::path::Path;
 use proto::status::Certificate;
 use proto::Checkpoint;
+use std::path::Path;
 
 /// Certifies one checkpoint with the learned critic.
 pub fn certify_checkpoint(ckpt: &Checkpoint, cfg: &CertifyConfig) -> Result<Certificate> {
@@ -61,6 +61,8 @@ pub fn certify_file(path: &Path, cfg: &CertifyConfig, candidate: &str) -> Result
     let (checkpoint, sha256) = runfiles::load_with_digest(path)?;
     let (mut certificate, landscape) = certify_checkpoint_with(&checkpoint, cfg, candidate)?;
     certificate.checkpoint_sha256 = Some(sha256);
+    certificate.checkpoint_incarnation =
+        Some(proto::status::incarnation_hex(checkpoint.incarnation));
     Ok(CertifiedFile {
         certificate,
         landscape,

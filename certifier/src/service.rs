@@ -211,6 +211,7 @@ pub async fn run(
         }
         let ckpt = Arc::new(ckpt);
         for c in passes {
+            let incarnation = ckpt.incarnation;
             let ck = ckpt.clone();
             // The final certificate's pictures (landscape and phase plane) go into the
             // run directory beside summary.json.
@@ -258,6 +259,7 @@ pub async fn run(
             };
             last_certified = Some((version, sha256.clone()));
             cert.checkpoint_sha256 = Some(sha256.clone());
+            cert.checkpoint_incarnation = Some(proto::status::incarnation_hex(incarnation));
             let json = serde_json::to_string(&cert)?;
             writeln!(log, "{json}").context("appending certificates.jsonl")?;
             let key = keys::certificate(&cfg.run, version);

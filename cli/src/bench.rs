@@ -1,5 +1,7 @@
 //! `polyc bench transport`: transitions per second between two OS processes over
 //! loopback Zenoh, with the real message type, codec and validation on both ends.
+//! `polyc bench flood`: a stranger publishing garbage on a run's transitions key as fast
+//! as the link takes it (bench/flood.sh measures the learner's throughput beside it).
 
 use anyhow::{bail, Context, Result};
 use proto::{keys, TransitionBatch};
@@ -23,6 +25,24 @@ enum BenchWhat {
         #[arg(long, default_value_t = 5.0)]
         seconds: f64,
     },
+    /// Publish garbage on `polyc/<run>/transitions/<worker>` as fast as the link takes
+    /// it, for `--seconds`: in turn random bytes, a valid header and checksum over a
+    /// random body (the body decoder runs), and a well-formed batch with a NaN (the
+    /// whole decode and validation run). Prints messages/s sent.
+    Flood {
+        #[arg(long, value_parser = crate::args::run_id)]
+        run: String,
+        #[arg(long, default_value = "flood", value_parser = crate::args::run_id)]
+        worker: String,
+        /// The endpoint to connect to (the learner's or a router's).
+        #[arg(long)]
+        connect: String,
+        #[arg(long, default_value_t = 10.0)]
+        seconds: f64,
+        /// Bytes of each random message, and transitions of each NaN batch / 4.
+        #[arg(long, default_value_t = 16384, value_parser = crate::args::positive_usize)]
+        bytes: usize,
+    },
     /// The subscriber side (started by `transport`).
     #[command(hide = true)]
     TransportSink {
@@ -43,6 +63,7 @@ fn batch(n: usize) -> TransitionBatch {
     TransitionBatch {
         worker: "bench".into(),
         seq: 0,
+        incarnation: 1,
         policy_version: 0,
         env: "pendulum".into(),
         n_envs: 1,
@@ -64,6 +85,13 @@ fn batch(n: usize) -> TransitionBatch {
 pub async fn run(a: BenchArgs) -> Result<()> {
     match a.what {
         BenchWhat::TransportSink { listen, seconds } => sink(listen, seconds).await,
+        BenchWhat::Flood {
+            run,
+            worker,
+            connect,
+            seconds,
+            bytes,
+        } => flood(run, worker, connect, seconds, bytes).await,
         BenchWhat::Transport { batch: n, seconds } => {
             let port = std::net::TcpListener::bind("127.0.0.1:0")?
                 .local_addr()?
@@ -172,4 +200,65 @@ async fn sink(listen: String, seconds: f64) -> Result<()> {
             return Ok(());
         }
     }
+}
+
+async fn flood(
+    run: String,
+    worker: String,
+    connect: String,
+    seconds: f64,
+    bytes: usize,
+) -> Result<()> {
+    let session = proto::net::Endpoints {
+        connect: vec![connect.clone()],
+        ..Default::default()
+    }
+    .open()
+    .await?;
+    let publisher = session
+        .declare_publisher(keys::transitions(&run, &worker))
+        .congestion_control(CongestionControl::Block)
+        .await
+        .map_err(proto::net::zerr)?;
+    let mut x: u64 = 0x9e37_79b9_7f4a_7c15;
+    let mut random = |n: usize| -> Vec<u8> {
+        (0..n)
+            .map(|_| {
+                x ^= x << 13;
+                x ^= x >> 7;
+                x ^= x << 17;
+                x as u8
+            })
+            .collect()
+    };
+    let mut nan = batch((bytes / 4).max(1));
+    nan.rewards[0] = f32::NAN;
+    let nan = proto::encode(&nan);
+    let header = &nan[..proto::codec::HEADER_LEN];
+    let started = Instant::now();
+    let (mut sent, mut sent_bytes) = (0u64, 0u64);
+    while started.elapsed().as_secs_f64() < seconds {
+        let msg = match sent % 3 {
+            0 => random(bytes),
+            1 => {
+                let mut m = header.to_vec();
+                let body = random(bytes);
+                m[8..12].copy_from_slice(&crc32fast::hash(&body).to_le_bytes());
+                m.extend_from_slice(&body);
+                m
+            }
+            _ => nan.clone(),
+        };
+        sent_bytes += msg.len() as u64;
+        publisher.put(msg).await.map_err(proto::net::zerr)?;
+        sent += 1;
+    }
+    let s = started.elapsed().as_secs_f64();
+    println!(
+        "{{\"messages\": {sent}, \"messages_per_s\": {:.0}, \"mb_per_s\": {:.1}, \"seconds\": {s:.1}}}",
+        sent as f64 / s,
+        sent_bytes as f64 / s / 1e6
+    );
+    session.close().await.map_err(proto::net::zerr)?;
+    Ok(())
 }

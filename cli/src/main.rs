@@ -375,7 +375,8 @@ async fn dispatch(cmd: Cmd) -> Result<()> {
             Ok(())
         }
         Cmd::Eval(a) => {
-            let e = actor::evaluate_checkpoint(&a.checkpoint, a.episodes, a.seed, a.out.as_deref())?;
+            let e =
+                actor::evaluate_checkpoint(&a.checkpoint, a.episodes, a.seed, a.out.as_deref())?;
             println!(
                 "mean return {:.2} ± {:.2} over {} episodes (env {}, checkpoint version {})",
                 e.report.mean_return, e.report.std_return, e.report.episodes, e.env, e.version

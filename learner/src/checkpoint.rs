@@ -28,21 +28,29 @@ fn opt_from_wire(o: &OptimizerState, base_lr: f32) -> Adam {
     a
 }
 
-/// Everything but the counters and config, which the service owns.
+/// Which weights a checkpoint holds and of which run: what the learner stamps on it.
+pub struct Stamp<'a> {
+    pub run: &'a str,
+    pub env: &'a str,
+    /// With `version`, the weights' name ([`Checkpoint::incarnation`]).
+    pub incarnation: u64,
+    pub version: u64,
+    pub env_steps: u64,
+}
+
+/// The agent's state as a checkpoint; the counters and config are the service's.
 pub fn to_checkpoint(
     p: &Polyc,
-    run: &str,
-    env: &str,
-    version: u64,
-    env_steps: u64,
+    stamp: Stamp<'_>,
     config_json: String,
     counters_json: String,
 ) -> Checkpoint {
     Checkpoint {
-        run: run.to_string(),
-        env: env.to_string(),
-        version,
-        env_steps,
+        run: stamp.run.to_string(),
+        env: stamp.env.to_string(),
+        incarnation: stamp.incarnation,
+        version: stamp.version,
+        env_steps: stamp.env_steps,
         created_unix_ms: std::time::SystemTime::now()
             .duration_since(std::time::UNIX_EPOCH)
             .map(|d| d.as_millis() as u64)

@@ -84,10 +84,15 @@ pub fn fit_critic(
     }
     let checkpoint = checkpoint::to_checkpoint(
         &agent,
-        &ckpt.run,
-        &ckpt.env,
-        ckpt.version,
-        ckpt.env_steps,
+        checkpoint::Stamp {
+            run: &ckpt.run,
+            env: &ckpt.env,
+            // The policy's identity: fit-critic refits the critic of a copy, which it
+            // writes to another file and never publishes.
+            incarnation: ckpt.incarnation,
+            version: ckpt.version,
+            env_steps: ckpt.env_steps,
+        },
         config_json,
         ckpt.counters_json.clone(),
     );
@@ -129,10 +134,13 @@ mod tests {
         let p = Polyc::new(cfg.algo.clone(), &spec, eq, cfg.seed);
         checkpoint::to_checkpoint(
             &p,
-            "fit",
-            "pendulum",
-            7,
-            1234,
+            checkpoint::Stamp {
+                run: "fit",
+                env: "pendulum",
+                incarnation: 1,
+                version: 7,
+                env_steps: 1234,
+            },
             serde_json::to_string(&cfg).unwrap(),
             "{}".into(),
         )

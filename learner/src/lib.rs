@@ -24,6 +24,7 @@ pub mod checkpoint;
 pub mod fit;
 pub mod lifecycle;
 pub mod ppo;
+pub mod sequence;
 pub mod service;
 
 pub use algo::{Counterexamples, Polyc, PolycConfig, Segment, UpdateStats};

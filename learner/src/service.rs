@@ -5,10 +5,11 @@
 use crate::algo::{Counterexamples, Polyc, PolycConfig, Segment, UpdateStats};
 use crate::checkpoint;
 use crate::lifecycle::{self, FinalCertificates, LifecycleState, RunPlan};
+use crate::sequence::SeqFilter;
 use anyhow::{bail, Context, Result};
 use proto::net::LatestValue;
 use proto::status::{
-    Certificate, CheckpointPhase, CounterexampleSet, EvalMetrics, LearnerMetrics, RunPhase,
+    Certificate, CheckpointPhase, Claim, CounterexampleSet, EvalMetrics, LearnerMetrics, RunPhase,
     RunStatus, RunSummary,
 };
 use proto::{keys, Checkpoint, DecodeError, PolicyWeights, TransitionBatch};
@@ -96,6 +97,8 @@ pub struct Counters {
     pub transitions_trained: u64,
     pub dropped_stale: u64,
     pub dropped_malformed: u64,
+    #[serde(default)]
+    pub dropped_duplicate: u64,
     pub episodes: u64,
     pub updates: u64,
     /// Failed writes to the run directory (see [`LearnerMetrics::write_errors`]).
@@ -126,17 +129,33 @@ enum Refused {
     Malformed(String),
     /// Too old; carries its length, since its steps were still simulated.
     Stale(usize),
+    /// Applied before (or older than its worker's sequence window).
+    Duplicate,
 }
 
 struct Learner {
     cfg: LearnerConfig,
     agent: Polyc,
+    /// Drawn at this start ([`proto::Checkpoint::incarnation`]); never restored.
+    incarnation: u64,
+    /// The incarnation that trained the current weights, which with `version` names
+    /// them: this one's, except for a run resumed after its policy is final (certifying,
+    /// done), which serves the checkpoint's weights under their own name.
+    weights_incarnation: u64,
     version: u64,
+    /// The run's highest published version, as recorded in the run directory
+    /// ([`runfiles::high_water_path`]).
+    high_water: Option<u64>,
     counters: Counters,
     pending: Vec<TransitionBatch>,
     pending_len: usize,
+    /// Which (worker, incarnation, seq) were applied.
+    sequences: SeqFilter,
     returns: VecDeque<f32>,
+    /// Workers whose batches were accepted.
     workers: BTreeSet<String>,
+    /// Workers whose liveliness token (`alive/actor/<worker>`) is up.
+    actors_alive: BTreeSet<String>,
     obs_dim: usize,
     act_dim: usize,
     warned: u64,
@@ -170,9 +189,6 @@ impl Learner {
                 "batch from {} claims policy version {} but the newest is {}",
                 b.worker, b.policy_version, self.version
             )));
-        }
-        if self.version - b.policy_version > self.cfg.max_policy_lag {
-            return Err(Refused::Stale(b.len()));
         }
         Ok(b)
     }
@@ -291,7 +307,18 @@ impl Learner {
     }
 
     fn ingest(&mut self, bytes: &[u8]) {
-        match self.check(bytes) {
+        // A batch is applied (trained on, or counted as stale) at most once, and only a
+        // well-formed one takes a place in the sequence windows.
+        let checked = self.check(bytes).and_then(|b| {
+            if !self.sequences.first_time(&b.worker, b.incarnation, b.seq) {
+                Err(Refused::Duplicate)
+            } else if self.version - b.policy_version > self.cfg.max_policy_lag {
+                Err(Refused::Stale(b.len()))
+            } else {
+                Ok(b)
+            }
+        });
+        match checked {
             Ok(b) => {
                 self.counters.env_steps += b.len() as u64;
                 self.counters.episodes += b.episode_returns.len() as u64;
@@ -309,6 +336,13 @@ impl Learner {
                 // Stale data was still simulated: count its steps, do not train on it.
                 self.counters.env_steps += len as u64;
                 self.counters.dropped_stale += 1;
+            }
+            Err(Refused::Duplicate) => {
+                self.counters.dropped_duplicate += 1;
+                tracing::debug!(
+                    dropped = self.counters.dropped_duplicate,
+                    "dropped a batch already applied (same worker, incarnation and seq)"
+                );
             }
             Err(Refused::Malformed(why)) => {
                 self.counters.dropped_malformed += 1;
@@ -337,6 +371,7 @@ impl Learner {
         PolicyWeights {
             run: self.cfg.run.clone(),
             env: self.cfg.env.clone(),
+            incarnation: self.weights_incarnation,
             version: self.version,
             policy: mlp_to_wire(&a.policy),
             log_std: a.dist.log_std.as_slice().to_vec(),
@@ -349,10 +384,13 @@ impl Learner {
         let a = &self.agent;
         checkpoint::to_checkpoint(
             a,
-            &self.cfg.run,
-            &self.cfg.env,
-            self.version,
-            self.counters.env_steps,
+            checkpoint::Stamp {
+                run: &self.cfg.run,
+                env: &self.cfg.env,
+                incarnation: self.weights_incarnation,
+                version: self.version,
+                env_steps: self.counters.env_steps,
+            },
             serde_json::to_string(&self.cfg).unwrap_or_default(),
             serde_json::to_string(&self.counters).unwrap_or_default(),
         )
@@ -361,13 +399,20 @@ impl Learner {
     fn metrics(&self, s: &UpdateStats, wall: f64, update_s: f64) -> LearnerMetrics {
         LearnerMetrics {
             run: self.cfg.run.clone(),
+            incarnation: proto::status::incarnation_hex(self.incarnation),
             policy_version: self.version,
             env_steps: self.counters.env_steps,
             transitions_trained: self.counters.transitions_trained,
             dropped_stale: self.counters.dropped_stale,
             dropped_malformed: self.counters.dropped_malformed,
+            dropped_duplicate: self.counters.dropped_duplicate,
             write_errors: self.counters.write_errors,
-            workers_seen: self.workers.iter().cloned().collect(),
+            // Only the live ones: a dead worker's id is no one's to count.
+            workers_seen: self
+                .workers
+                .intersection(&self.actors_alive)
+                .cloned()
+                .collect(),
             mean_return: if self.returns.is_empty() {
                 None
             } else {
@@ -403,7 +448,14 @@ struct Io<'a> {
 }
 
 impl Io<'_> {
-    async fn publish_weights(&self, l: &Learner) -> Result<PolicyWeights> {
+    /// Publishes the current weights, after recording their version as the run's
+    /// high-water mark when it is a new one (so no later learner reuses it).
+    async fn publish_weights(&self, l: &mut Learner) -> Result<PolicyWeights> {
+        if l.high_water.is_none_or(|h| l.version > h) {
+            runfiles::write_high_water(&l.cfg.run_dir, l.version, l.weights_incarnation)
+                .context("recording the published version before publishing it")?;
+            l.high_water = Some(l.version);
+        }
         let w = l.weights();
         let bytes = ZBytes::from(proto::encode(&w));
         self.weights.set(keys::weights(&l.cfg.run), bytes.clone());
@@ -446,6 +498,7 @@ impl Io<'_> {
             run: l.cfg.run.clone(),
             env: l.cfg.env.clone(),
             learner: l.cfg.id.clone(),
+            incarnation: proto::status::incarnation_hex(l.incarnation),
             phase: lc.phase,
             policy_version: l.version,
             env_steps: l.counters.env_steps,
@@ -497,11 +550,32 @@ pub async fn run(
     let mut eq_obs = vec![0.0f32; spec.obs_dim];
     env.observe(&spec.equilibrium, &mut eq_obs);
 
+    let incarnation = new_incarnation();
+    tracing::info!(
+        incarnation = %proto::status::incarnation_hex(incarnation),
+        "learner incarnation"
+    );
+    // One learner trains a run: claim it before touching the run directory. (Its
+    // liveliness token comes later, after its subscribers and queryables, as for every
+    // role: a process whose token is up serves `get`s.)
+    let claim = Claim::new(&cfg.run, "learner", &cfg.id, incarnation);
+    let (_claim_server, rivals) = proto::net::declare_claim(
+        &session,
+        &claim,
+        &keys::claims_role(&cfg.run, "learner"),
+        CLAIM_SETTLE,
+        CLAIM_TIMEOUT,
+    )
+    .await?;
+    check_rivals(&claim, &rivals, &cfg.run_dir)?;
+
     std::fs::create_dir_all(&cfg.run_dir)
         .with_context(|| format!("creating run directory {}", cfg.run_dir.display()))?;
     let mut agent = Polyc::new(cfg.algo.clone(), &spec, eq_obs, cfg.seed);
     let mut version = 0;
+    let mut weights_incarnation = incarnation;
     let mut counters = Counters::default();
+    let high_water = runfiles::read_high_water(&cfg.run_dir)?;
     let existing = runfiles::load_latest(&cfg.run_dir)?;
     match (cfg.resume, existing) {
         (true, Some((path, c))) => {
@@ -510,6 +584,7 @@ pub async fn run(
             }
             checkpoint::restore(&mut agent, &c)?;
             version = c.version;
+            weights_incarnation = c.incarnation;
             counters = serde_json::from_str(&c.counters_json).with_context(|| {
                 format!("reading the counters (phase, steps) stored in {}", path.display())
             })?;
@@ -528,6 +603,24 @@ pub async fn run(
         ),
         (false, None) => {}
     }
+    // Versions are never reused: a learner that will publish new weights continues
+    // above both its checkpoint and every version the run has published (a kill after
+    // publishing, before checkpointing, leaves the high-water mark above the
+    // checkpoint). A run whose policy is final keeps serving it under its own name.
+    if matches!(
+        counters.lifecycle.phase,
+        RunPhase::Training | RunPhase::Polishing
+    ) && (high_water.is_some() || weights_incarnation != incarnation)
+    {
+        let next = version.max(high_water.unwrap_or(0)) + 1;
+        tracing::info!(
+            checkpoint_version = version,
+            published_high_water = ?high_water,
+            "continuing at version {next}: no version is published twice"
+        );
+        version = next;
+        weights_incarnation = incarnation;
+    }
     for p in runfiles::remove_temp_files(&cfg.run_dir) {
         tracing::info!("removed {}, left by a writer that was killed", p.display());
     }
@@ -542,6 +635,9 @@ pub async fn run(
         .context("opening metrics.jsonl")?;
 
     let mut l = Learner {
+        incarnation,
+        weights_incarnation,
+        high_water,
         obs_dim: spec.obs_dim,
         act_dim: spec.act_dim,
         agent,
@@ -549,8 +645,10 @@ pub async fn run(
         counters,
         pending: Vec::new(),
         pending_len: 0,
+        sequences: SeqFilter::default(),
         returns: VecDeque::new(),
         workers: BTreeSet::new(),
+        actors_alive: BTreeSet::new(),
         warned: 0,
         env: env.clone(),
         cex: VecDeque::new(),
@@ -581,6 +679,18 @@ pub async fn run(
     let _token = session
         .liveliness()
         .declare_token(keys::alive(&run, "learner", &l.cfg.id))
+        .await
+        .map_err(proto::net::zerr)?;
+    // A learner that appears later (or across a healed partition) is checked again.
+    let learners_alive = session
+        .liveliness()
+        .declare_subscriber(keys::alive_role(&run, "learner"))
+        .await
+        .map_err(proto::net::zerr)?;
+    let actors_alive = session
+        .liveliness()
+        .declare_subscriber(keys::alive_role(&run, "actor"))
+        .history(true)
         .await
         .map_err(proto::net::zerr)?;
     let io = Io {
@@ -623,7 +733,7 @@ pub async fn run(
     }
     let metrics_key = keys::metrics(&run, "learner", &l.cfg.id);
     let eval_key = keys::metrics(&run, "eval", &l.cfg.id);
-    let mut weights = io.publish_weights(&l).await?;
+    let mut weights = io.publish_weights(&mut l).await?;
 
     let started = Instant::now();
     let wall = |l: &Learner| l.counters.lifecycle.wall_s_before + started.elapsed().as_secs_f64();
@@ -689,7 +799,7 @@ pub async fn run(
                 l.version += 1;
                 l.counters.updates += 1;
                 l.counters.transitions_trained += stats.transitions as u64;
-                weights = io.publish_weights(&l).await?;
+                weights = io.publish_weights(&mut l).await?;
                 let w = wall(&l);
                 let mut m = l.metrics(&stats, w, update_s);
                 m.steps_per_s =
@@ -788,6 +898,23 @@ pub async fn run(
             _ = stop.changed() => {
                 if *stop.borrow() {
                     stopping = true;
+                }
+            }
+            s = actors_alive.recv_async() => {
+                let s = s.map_err(|e| anyhow::anyhow!("actor liveliness subscriber closed: {e}"))?;
+                let worker = keys::last_chunk(s.key_expr().as_str()).to_string();
+                match s.kind() {
+                    zenoh::sample::SampleKind::Put => l.actors_alive.insert(worker),
+                    zenoh::sample::SampleKind::Delete => l.actors_alive.remove(&worker),
+                };
+            }
+            s = learners_alive.recv_async() => {
+                let s = s.map_err(|e| anyhow::anyhow!("learner liveliness subscriber closed: {e}"))?;
+                if s.kind() == zenoh::sample::SampleKind::Put {
+                    let pattern = keys::claims_role(&run, "learner");
+                    let rivals = proto::net::other_claims(&session, &claim, &pattern, CLAIM_TIMEOUT).await?;
+                    // An older learner wins: stop at once, writing nothing more.
+                    check_rivals(&claim, &rivals, &l.cfg.run_dir)?;
                 }
             }
         }
@@ -916,6 +1043,7 @@ pub async fn run(
         updates: l.counters.updates,
         dropped_stale: l.counters.dropped_stale,
         dropped_malformed: l.counters.dropped_malformed,
+        dropped_duplicate: l.counters.dropped_duplicate,
         checkpoint: Some(final_path.display().to_string()),
         ..Default::default()
     };
@@ -936,6 +1064,47 @@ pub async fn run(
         phase: RunPhase::Done,
         summary: Some(summary),
     })
+}
+
+/// How long a starting learner waits for its claim to reach the other sessions before
+/// it asks who else claims the run, and how long it waits for their answers.
+const CLAIM_SETTLE: std::time::Duration = std::time::Duration::from_millis(500);
+const CLAIM_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(2);
+
+/// Refuses to go on when an older learner claims the run (it trains, this one must not
+/// write to the run directory); a younger one is only reported, as it refuses itself.
+fn check_rivals(own: &Claim, rivals: &[Claim], run_dir: &std::path::Path) -> Result<()> {
+    // The oldest of them is the one that trains.
+    if let Some(older) = rivals
+        .iter()
+        .filter(|r| r.precedes(own))
+        .min_by_key(|r| (r.started_unix_ms, r.incarnation.clone()))
+    {
+        bail!(
+            "another learner already trains run {}: {}. This learner ({}) refuses to train \
+             it and writes nothing to {}; stop the other one first, or choose another --run",
+            own.run,
+            older.describe(),
+            own.describe(),
+            run_dir.display()
+        );
+    }
+    for younger in rivals {
+        tracing::warn!(
+            "another learner started on run {}: {}; it is younger than this one ({}) and \
+             must refuse to train",
+            own.run,
+            younger.describe(),
+            own.describe()
+        );
+    }
+    Ok(())
+}
+
+/// A random nonzero incarnation for this learner start (0 means "none" on the wire).
+fn new_incarnation() -> u64 {
+    use rand::Rng;
+    rand::thread_rng().gen_range(1..=u64::MAX)
 }
 
 /// Checkpoints the current version with the run's wall time so far.

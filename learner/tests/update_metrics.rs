@@ -42,6 +42,7 @@ fn an_updates_statistics_are_the_published_metrics() {
 
     let metrics = LearnerMetrics {
         run: "r".into(),
+        incarnation: proto::status::incarnation_hex(0x5eed),
         policy_version: 1,
         env_steps: 256,
         transitions_trained: stats.transitions as u64,

@@ -5,12 +5,15 @@ use serde::{de::DeserializeOwned, Serialize};
 /// First four bytes of every binary polyc payload.
 pub const MAGIC: [u8; 4] = *b"PLYC";
 /// Bumped whenever a message layout changes; a mismatch is reported, never decoded.
-pub const PROTOCOL_VERSION: u16 = 2;
+/// v3: the header carries the body's CRC-32; weights and checkpoints carry the
+/// learner's incarnation.
+pub const PROTOCOL_VERSION: u16 = 3;
 /// Payloads larger than this are refused before decoding (a checkpoint of three 64×64
 /// nets with Adam state is ~0.4 MB; transition batches are well under this too).
 pub const MAX_MESSAGE_BYTES: usize = 64 * 1024 * 1024;
-/// Magic (4) + version (2, little endian) + kind (1) + reserved (1).
-pub const HEADER_LEN: usize = 8;
+/// Magic (4) + version (2, little endian) + kind (1) + reserved (1) + CRC-32 of the body
+/// (4, little endian; IEEE polynomial, as zlib and `crc32fast` compute it).
+pub const HEADER_LEN: usize = 12;
 
 /// What a binary payload holds.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -37,6 +40,8 @@ impl MessageKind {
 pub struct Header {
     pub version: u16,
     pub kind: MessageKind,
+    /// CRC-32 of the body (the bytes after the header), checked by [`decode`].
+    pub body_crc32: u32,
 }
 
 /// Why a payload was refused. Every variant is a dropped-and-counted message, never a
@@ -58,6 +63,17 @@ pub enum DecodeError {
         expected: MessageKind,
         got: MessageKind,
     },
+    /// A bit flipped somewhere in the body (disk, memory or a meddler): the bytes are
+    /// not the ones that were encoded, so nothing in them is trusted.
+    #[error(
+        "body checksum mismatch: the header says CRC-32 {expected:08x}, the {len}-byte body \
+         has {actual:08x} (corrupted in storage or transit)"
+    )]
+    ChecksumMismatch {
+        expected: u32,
+        actual: u32,
+        len: usize,
+    },
     #[error("malformed body: {0}")]
     Body(String),
     #[error("{0}")]
@@ -71,14 +87,17 @@ pub trait Message: Serialize + DeserializeOwned {
     fn validate(&self) -> Result<(), DecodeError>;
 }
 
-/// Header followed by the postcard body.
+/// Header followed by the postcard body; the header's checksum covers the body.
 pub fn encode<M: Message>(msg: &M) -> Vec<u8> {
     let mut out = Vec::with_capacity(HEADER_LEN + 64);
     out.extend_from_slice(&MAGIC);
     out.extend_from_slice(&PROTOCOL_VERSION.to_le_bytes());
     out.push(M::KIND as u8);
     out.push(0);
+    out.extend_from_slice(&[0; 4]);
     postcard::to_io(msg, &mut out).expect("writing to a Vec cannot fail");
+    let crc = crc32fast::hash(&out[HEADER_LEN..]);
+    out[8..12].copy_from_slice(&crc.to_le_bytes());
     out
 }
 
@@ -102,10 +121,16 @@ pub fn peek_header(bytes: &[u8]) -> Result<Header, DecodeError> {
         });
     }
     let kind = MessageKind::from_u8(bytes[6]).ok_or(DecodeError::UnknownKind(bytes[6]))?;
-    Ok(Header { version, kind })
+    let body_crc32 = u32::from_le_bytes(bytes[8..12].try_into().expect("length checked"));
+    Ok(Header {
+        version,
+        kind,
+        body_crc32,
+    })
 }
 
-/// Checks the header, decodes the body (which must be consumed exactly) and validates it.
+/// Checks the header and the body's checksum, decodes the body (which must be consumed
+/// exactly) and validates it.
 pub fn decode<M: Message>(bytes: &[u8]) -> Result<M, DecodeError> {
     let header = peek_header(bytes)?;
     if header.kind != M::KIND {
@@ -114,8 +139,17 @@ pub fn decode<M: Message>(bytes: &[u8]) -> Result<M, DecodeError> {
             got: header.kind,
         });
     }
-    let (msg, rest): (M, &[u8]) = postcard::take_from_bytes(&bytes[HEADER_LEN..])
-        .map_err(|e| DecodeError::Body(e.to_string()))?;
+    let body = &bytes[HEADER_LEN..];
+    let actual = crc32fast::hash(body);
+    if actual != header.body_crc32 {
+        return Err(DecodeError::ChecksumMismatch {
+            expected: header.body_crc32,
+            actual,
+            len: body.len(),
+        });
+    }
+    let (msg, rest): (M, &[u8]) =
+        postcard::take_from_bytes(body).map_err(|e| DecodeError::Body(e.to_string()))?;
     if !rest.is_empty() {
         return Err(DecodeError::Body(format!(
             "{} trailing bytes after the message",

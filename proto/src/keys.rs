@@ -11,6 +11,7 @@
 //! | `pictures/landscape` | the latest certificate's landscape picture, PNG (`image/png`); a `get` returns it |
 //! | `status` | [`crate::status::RunStatus`] JSON: the run's phase (and, when done, its summary); a `get` returns the latest |
 //! | `alive/<role>/<id>` | liveliness token |
+//! | `claims/<role>/<id>` | [`crate::status::Claim`] JSON, answered on `get` only: which process holds the id (learners: the run) |
 
 /// Root of every polyc key.
 pub const ROOT: &str = "polyc";
@@ -75,6 +76,13 @@ pub fn alive_all(run: &str) -> String {
 }
 pub fn alive_role(run: &str, role: &str) -> String {
     format!("{ROOT}/{run}/alive/{role}/*")
+}
+
+pub fn claim(run: &str, role: &str, id: &str) -> String {
+    format!("{ROOT}/{run}/claims/{role}/{id}")
+}
+pub fn claims_role(run: &str, role: &str) -> String {
+    format!("{ROOT}/{run}/claims/{role}/*")
 }
 
 /// The last chunk of a key (`polyc/r/transitions/w3` → `w3`).

@@ -6,7 +6,8 @@
 //! one has and that they are finite.
 //!
 //! Key design decision: hot-path messages (transitions, weights, checkpoints) are
-//! [postcard] behind a 8-byte [`Header`] (magic, protocol version, message kind), and
+//! [postcard] behind a 12-byte [`Header`] (magic, protocol version, message kind, CRC-32
+//! of the body), and
 //! every decoder validates lengths, dimensions and finiteness *before* a message reaches
 //! training, returning a [`DecodeError`] that names what was wrong. Messages meant for
 //! people and dashboards (certificates, metrics) are JSON with Zenoh encoding

@@ -22,6 +22,10 @@ pub struct TransitionBatch {
     pub worker: String,
     /// Per-worker sequence number, starting at 0; gaps mean lost batches.
     pub seq: u64,
+    /// The sending worker process's incarnation (random, nonzero, drawn at its start):
+    /// a restarted worker counts `seq` from 0 again, so (worker, incarnation, seq)
+    /// names one batch, and the learner applies none twice.
+    pub incarnation: u64,
     pub policy_version: u64,
     pub env: String,
     pub n_envs: u32,
@@ -58,6 +62,7 @@ impl TransitionBatch {
 impl Message for TransitionBatch {
     const KIND: MessageKind = MessageKind::TransitionBatch;
     fn validate(&self) -> Result<(), DecodeError> {
+        check_incarnation(self.incarnation)?;
         for (name, d) in [("obs_dim", self.obs_dim), ("act_dim", self.act_dim)] {
             if d == 0 || d > MAX_DIM {
                 return Err(DecodeError::Invalid(format!(
@@ -182,6 +187,9 @@ impl Normalizer {
 pub struct PolicyWeights {
     pub run: String,
     pub env: String,
+    /// The publishing learner's incarnation ([`Checkpoint::incarnation`]): with
+    /// `version` it names one set of weights.
+    pub incarnation: u64,
     pub version: u64,
     /// Policy mean network (obs → action mean).
     pub policy: MlpWeights,
@@ -220,9 +228,20 @@ fn check_policy_shapes(
     check_finite("log_std", log_std)
 }
 
+/// Shared check: 0 is no incarnation (every learner start draws a nonzero one).
+fn check_incarnation(incarnation: u64) -> Result<(), DecodeError> {
+    if incarnation == 0 {
+        return Err(DecodeError::Invalid(
+            "incarnation is 0; a learner always draws a nonzero one".into(),
+        ));
+    }
+    Ok(())
+}
+
 impl Message for PolicyWeights {
     const KIND: MessageKind = MessageKind::PolicyWeights;
     fn validate(&self) -> Result<(), DecodeError> {
+        check_incarnation(self.incarnation)?;
         check_policy_shapes(&self.policy, &self.log_std, &self.critic, &self.normalizer)
     }
 }
@@ -251,6 +270,10 @@ impl OptimizerState {
 pub struct Checkpoint {
     pub run: String,
     pub env: String,
+    /// A random nonzero number the learner draws at each start: (incarnation, version)
+    /// names one set of weights, so a reader can tell a resumed learner's version from
+    /// an earlier incarnation's.
+    pub incarnation: u64,
     /// Policy version this checkpoint holds.
     pub version: u64,
     pub env_steps: u64,
@@ -275,6 +298,7 @@ pub struct Checkpoint {
 impl Message for Checkpoint {
     const KIND: MessageKind = MessageKind::Checkpoint;
     fn validate(&self) -> Result<(), DecodeError> {
+        check_incarnation(self.incarnation)?;
         check_policy_shapes(&self.policy, &self.log_std, &self.critic, &self.normalizer)?;
         self.value.validate("value")?;
         if self.value.input_dim() as usize != self.normalizer.mean.len()

@@ -252,6 +252,61 @@ impl LatestValue {
     }
 }
 
+/// A claim being served ([`crate::status::Claim`]): answered on its key for as long as
+/// this lives.
+pub struct ClaimServer {
+    _queryable: LatestValue,
+}
+
+/// Serves `claim` on `polyc/<run>/claims/<role>/<id>`, waits `settle` so that the
+/// declaration reaches the other sessions (two processes starting together then see
+/// each other), and returns the other claims on `rivals` (a key expression: the role's
+/// every id, or the claim's own id) that answer within `timeout` ([`other_claims`]).
+pub async fn declare_claim(
+    session: &zenoh::Session,
+    claim: &crate::status::Claim,
+    rivals: &str,
+    settle: std::time::Duration,
+    timeout: std::time::Duration,
+) -> Result<(ClaimServer, Vec<crate::status::Claim>)> {
+    let key = crate::keys::claim(&claim.run, &claim.role, &claim.id);
+    let server = LatestValue::declare(session, key.clone(), Encoding::APPLICATION_JSON).await?;
+    server.set(key, serde_json::to_vec(claim)?);
+    tokio::time::sleep(settle).await;
+    let others = other_claims(session, claim, rivals, timeout).await?;
+    Ok((ClaimServer { _queryable: server }, others))
+}
+
+/// The claims on `pattern` other than `own` answering a `get` within `timeout`; replies
+/// that do not parse are logged and skipped.
+pub async fn other_claims(
+    session: &zenoh::Session,
+    own: &crate::status::Claim,
+    pattern: &str,
+    timeout: std::time::Duration,
+) -> Result<Vec<crate::status::Claim>> {
+    // Every queryable answers, and every answer is kept: two processes claiming the
+    // same id serve the same key.
+    let replies = session
+        .get(pattern)
+        .target(zenoh::query::QueryTarget::All)
+        .consolidation(zenoh::query::ConsolidationMode::None)
+        .timeout(timeout)
+        .await
+        .map_err(zerr)
+        .with_context(|| format!("asking {pattern} who else holds a claim"))?;
+    let mut others = Vec::new();
+    while let Ok(reply) = replies.recv_async().await {
+        let Ok(sample) = reply.result() else { continue };
+        match serde_json::from_slice::<crate::status::Claim>(&sample.payload().to_bytes()) {
+            Ok(c) if c.incarnation != own.incarnation => others.push(c),
+            Ok(_) => {}
+            Err(e) => tracing::warn!("ignoring a reply on {pattern} that is not a claim: {e}"),
+        }
+    }
+    Ok(others)
+}
+
 /// Turns a zenoh error (a boxed trait object) into anyhow with context.
 pub fn zerr(e: zenoh::Error) -> anyhow::Error {
     anyhow::anyhow!("{e}")

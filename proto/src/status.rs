@@ -7,6 +7,75 @@ use serde::{Deserialize, Serialize};
 
 pub const CERTIFICATE_SCHEMA_VERSION: u32 = 3;
 
+/// A learner incarnation ([`crate::Checkpoint::incarnation`]) as JSON carries it and
+/// logs show it: 16 lower-case hex digits. A string, since a JSON number above 2^53
+/// does not survive JavaScript.
+pub fn incarnation_hex(incarnation: u64) -> String {
+    format!("{incarnation:016x}")
+}
+
+/// Who holds a role's id in a run, answered on `polyc/<run>/claims/<role>/<id>`
+/// ([`crate::keys::claim`]): a learner claims the run (one trains it at a time), an
+/// actor its worker id. Of two claims the one that [`Claim::precedes`] wins; the other
+/// process refuses to go on.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Claim {
+    pub run: String,
+    /// `learner` or `actor`.
+    pub role: String,
+    /// The learner's id, or the actor's worker id.
+    pub id: String,
+    /// A random nonzero number drawn at the process start ([`incarnation_hex`]; for a
+    /// learner, the incarnation its weights and checkpoints carry).
+    pub incarnation: String,
+    /// When the process started, in milliseconds since the Unix epoch.
+    pub started_unix_ms: u64,
+    /// The same, RFC 3339 UTC, for people.
+    pub started: String,
+    pub host: String,
+    pub pid: u32,
+}
+
+impl Claim {
+    /// A claim for this process, started now.
+    pub fn new(run: &str, role: &str, id: &str, incarnation: u64) -> Self {
+        let host = std::fs::read_to_string("/proc/sys/kernel/hostname")
+            .map(|h| h.trim().to_string())
+            .ok()
+            .filter(|h| !h.is_empty())
+            .or_else(|| std::env::var("HOSTNAME").ok())
+            .unwrap_or_else(|| "unknown-host".into());
+        Claim {
+            run: run.into(),
+            role: role.into(),
+            id: id.into(),
+            incarnation: incarnation_hex(incarnation),
+            started_unix_ms: std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map(|d| d.as_millis() as u64)
+                .unwrap_or(0),
+            started: rfc3339_now(),
+            host,
+            pid: std::process::id(),
+        }
+    }
+
+    /// Whether this claim is older than `other`: it started earlier, or at the same
+    /// millisecond with the smaller incarnation. A total order both processes agree on,
+    /// so of any two exactly one goes on.
+    pub fn precedes(&self, other: &Claim) -> bool {
+        (self.started_unix_ms, &self.incarnation) < (other.started_unix_ms, &other.incarnation)
+    }
+
+    /// `learner learner-7 (pid 7 on host-a, incarnation …, started …)`, for messages.
+    pub fn describe(&self) -> String {
+        format!(
+            "{} {} (pid {} on {}, incarnation {}, started {})",
+            self.role, self.id, self.pid, self.host, self.incarnation, self.started
+        )
+    }
+}
+
 /// The current UTC time as RFC 3339 with whole seconds (`2026-12-17T08:09:32Z`), the
 /// form every time stamp in certificates, metrics and status takes.
 pub fn rfc3339_now() -> String {
@@ -82,6 +151,10 @@ pub struct Certificate {
     /// a reader can tell which content a version's certificate is about.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub checkpoint_sha256: Option<String>,
+    /// The incarnation of the learner that wrote the checkpoint ([`incarnation_hex`]):
+    /// with `checkpoint_version` it names the weights certified.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub checkpoint_incarnation: Option<String>,
     /// RFC 3339 UTC.
     pub created: String,
     /// `almost` or `strict`.
@@ -296,12 +369,18 @@ pub struct EvalMetrics {
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct LearnerMetrics {
     pub run: String,
+    /// The learner's incarnation, [`incarnation_hex`].
+    pub incarnation: String,
     pub policy_version: u64,
     /// Transitions received (trained on or dropped as stale).
     pub env_steps: u64,
     pub transitions_trained: u64,
     pub dropped_stale: u64,
     pub dropped_malformed: u64,
+    /// Batches already applied once (the same worker, incarnation and sequence number:
+    /// a network duplicate or a replay), or older than the last 128 of their worker.
+    #[serde(default)]
+    pub dropped_duplicate: u64,
     /// Writes to the run directory that failed (metrics.jsonl, checkpoints): each is
     /// logged as an error; training goes on from memory (a full disk must not cost the
     /// run), but a reader can see the files are behind.
@@ -407,6 +486,8 @@ pub struct RunStatus {
     pub env: String,
     /// The learner's id.
     pub learner: String,
+    /// The learner's incarnation, [`incarnation_hex`].
+    pub incarnation: String,
     pub phase: RunPhase,
     pub policy_version: u64,
     pub env_steps: u64,
@@ -468,6 +549,8 @@ pub struct RunSummary {
     pub updates: u64,
     pub dropped_stale: u64,
     pub dropped_malformed: u64,
+    #[serde(default)]
+    pub dropped_duplicate: u64,
     pub checkpoint: Option<String>,
     /// The final certificate (the mode the learner waits for, sound by default): its
     /// verdict, whether it is a proof (`sound`) or `heuristic`, its levels and the

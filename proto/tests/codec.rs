@@ -3,14 +3,32 @@
 use polyc_proto as proto;
 
 use proto::{
-    decode, encode, DecodeError, MlpWeights, Normalizer, PolicyWeights, TransitionBatch,
-    PROTOCOL_VERSION,
+    codec::HEADER_LEN, decode, encode, DecodeError, MlpWeights, Normalizer, PolicyWeights,
+    TransitionBatch, PROTOCOL_VERSION,
 };
+
+/// The IEEE CRC-32 written out bit by bit (what zlib computes), so the tests check the
+/// header against the documented checksum rather than against the codec's own call.
+fn crc32(bytes: &[u8]) -> u32 {
+    let mut crc = !0u32;
+    for &b in bytes {
+        crc ^= b as u32;
+        for _ in 0..8 {
+            crc = if crc & 1 != 0 {
+                (crc >> 1) ^ 0xedb8_8320
+            } else {
+                crc >> 1
+            };
+        }
+    }
+    !crc
+}
 
 fn batch() -> TransitionBatch {
     let n = 2 * 3;
     TransitionBatch {
         worker: "w0".into(),
+        incarnation: 7,
         seq: 4,
         policy_version: 7,
         env: "pendulum".into(),
@@ -39,6 +57,43 @@ fn round_trip() {
 }
 
 #[test]
+fn header_is_magic_version_kind_reserved_and_the_body_crc() {
+    let bytes = encode(&batch());
+    assert_eq!(HEADER_LEN, 12);
+    assert_eq!(&bytes[0..4], b"PLYC");
+    assert_eq!(u16::from_le_bytes([bytes[4], bytes[5]]), PROTOCOL_VERSION);
+    assert_eq!(PROTOCOL_VERSION, 3);
+    assert_eq!(bytes[6], 1, "kind 1 = transition batch");
+    assert_eq!(bytes[7], 0, "reserved");
+    let crc = u32::from_le_bytes(bytes[8..12].try_into().unwrap());
+    assert_eq!(crc, crc32(&bytes[HEADER_LEN..]));
+    // The known answer of the IEEE CRC-32, so `crc32` above is the documented one.
+    assert_eq!(crc32(b"123456789"), 0xcbf4_3926);
+}
+
+#[test]
+fn every_bit_flip_in_the_body_is_a_checksum_error() {
+    let bytes = encode(&batch());
+    for i in HEADER_LEN..bytes.len() {
+        for bit in 0..8 {
+            let mut flipped = bytes.clone();
+            flipped[i] ^= 1 << bit;
+            match decode::<TransitionBatch>(&flipped) {
+                Err(DecodeError::ChecksumMismatch { len, .. }) => {
+                    assert_eq!(len, bytes.len() - HEADER_LEN)
+                }
+                other => panic!("byte {i} bit {bit}: {other:?}"),
+            }
+        }
+    }
+    // So is a flip in the stored checksum itself.
+    let mut flipped = bytes.clone();
+    flipped[9] ^= 0x10;
+    let e = decode::<TransitionBatch>(&flipped).unwrap_err();
+    assert!(e.to_string().contains("checksum mismatch"), "{e}");
+}
+
+#[test]
 fn every_truncation_is_an_error() {
     let bytes = encode(&batch());
     for cut in 0..bytes.len() {
@@ -53,6 +108,9 @@ fn every_truncation_is_an_error() {
 fn trailing_bytes_are_refused() {
     let mut bytes = encode(&batch());
     bytes.push(0);
+    // With a checksum that covers them, so the body decoder is what refuses them.
+    let crc = crc32(&bytes[HEADER_LEN..]);
+    bytes[8..12].copy_from_slice(&crc.to_le_bytes());
     assert!(matches!(
         decode::<TransitionBatch>(&bytes),
         Err(DecodeError::Body(_))
@@ -158,11 +216,14 @@ fn garbage_never_panics() {
             x ^= x << 17;
             g.push(x as u8);
         }
-        // Half the time give it a valid header so the body decoder is exercised.
-        if len >= 8 && len % 2 == 0 {
+        // Half the time give it a valid header
+        // (with the body's checksum) so the body decoder is exercised.
+        if len >= HEADER_LEN && len % 2 == 0 {
             g[0..4].copy_from_slice(b"PLYC");
             g[4..6].copy_from_slice(&PROTOCOL_VERSION.to_le_bytes());
             g[6] = 1;
+            let crc = crc32(&g[HEADER_LEN..]);
+            g[8..12].copy_from_slice(&crc.to_le_bytes());
         }
         let _ = decode::<TransitionBatch>(&g);
         let _ = decode::<PolicyWeights>(&g);
@@ -178,6 +239,7 @@ fn weights_shapes_are_checked() {
     let w = PolicyWeights {
         run: "r".into(),
         env: "pendulum".into(),
+        incarnation: 0x5eed,
         version: 1,
         policy: mlp(vec![3, 4, 1]),
         log_std: vec![0.0],
@@ -199,9 +261,13 @@ fn weights_shapes_are_checked() {
     let mut bad = w.clone();
     bad.normalizer.var[0] = -1.0;
     assert!(decode::<PolicyWeights>(&encode(&bad)).is_err());
-    let mut bad = w;
+    let mut bad = w.clone();
     bad.log_std = vec![0.0, 0.0];
     assert!(decode::<PolicyWeights>(&encode(&bad)).is_err());
+    let mut bad = w;
+    bad.incarnation = 0;
+    let e = decode::<PolicyWeights>(&encode(&bad)).unwrap_err();
+    assert!(e.to_string().contains("incarnation"), "{e}");
 }
 
 #[test]

@@ -98,6 +98,47 @@ pub fn sha256_hex(bytes: &[u8]) -> String {
         .collect()
 }
 
+/// `weights-high-water.json` in the run directory: the highest policy version any
+/// learner of the run has published, and by which incarnation. The learner writes it
+/// (atomically) *before* it publishes a version, so after a `kill -9` it is at least
+/// the newest version anyone saw, and a resumed learner continues above it rather than
+/// publishing a version number again with other weights.
+pub fn high_water_path(run_dir: &Path) -> PathBuf {
+    run_dir.join("weights-high-water.json")
+}
+
+/// The recorded high-water version, `None` when no learner of this run has recorded one
+/// (a new run, or one from before the file existed). A file that does not parse is an
+/// error: it is only ever replaced whole, so it was damaged from outside, and guessing
+/// could reuse a version.
+pub fn read_high_water(run_dir: &Path) -> Result<Option<u64>> {
+    let path = high_water_path(run_dir);
+    let bytes = match std::fs::read(&path) {
+        Ok(b) => b,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+        Err(e) => return Err(e).with_context(|| format!("reading {}", path.display())),
+    };
+    let json: serde_json::Value = serde_json::from_slice(&bytes).with_context(|| {
+        format!(
+            "parsing {} (delete it only if no learner of this run published weights)",
+            path.display()
+        )
+    })?;
+    json.get("version")
+        .and_then(serde_json::Value::as_u64)
+        .map(Some)
+        .with_context(|| format!("{} holds no integer \"version\": {json}", path.display()))
+}
+
+/// Records `version` (published by `incarnation`) as the run's high-water mark.
+pub fn write_high_water(run_dir: &Path, version: u64, incarnation: u64) -> Result<()> {
+    let json = serde_json::json!({
+        "version": version,
+        "incarnation": proto::status::incarnation_hex(incarnation),
+    });
+    write_atomic(&high_water_path(run_dir), json.to_string().as_bytes())
+}
+
 /// Reads and validates a checkpoint file.
 pub fn load(path: &Path) -> Result<Checkpoint> {
     load_with_digest(path).map(|(c, _)| c)
@@ -228,6 +269,90 @@ mod tests {
                 && format!("{e:#}").contains("ckpt-0000000003.bin"),
             "{e:#}"
         );
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    /// A small valid checkpoint whose policy parameters hold `marker` (and nothing else
+    /// in the encoding does), so a test can find those bytes in the file.
+    fn checkpoint(version: u64, marker: f32) -> Checkpoint {
+        let mlp = |sizes: Vec<u32>, fill: f32| proto::MlpWeights {
+            params: vec![fill; proto::MlpWeights::expected_params(&sizes) as usize],
+            sizes,
+        };
+        let opt = |n: usize| proto::OptimizerState {
+            step: 0,
+            lr: 1e-3,
+            m: vec![0.0; n],
+            v: vec![0.0; n],
+        };
+        let policy = mlp(vec![3, 4, 1], marker);
+        let value = mlp(vec![3, 4, 1], 0.0);
+        let critic = mlp(vec![3, 4, 1], 0.0);
+        Checkpoint {
+            run: "r".into(),
+            env: "pendulum".into(),
+            incarnation: 7,
+            version,
+            env_steps: 100 * version,
+            created_unix_ms: 0,
+            policy_opt: opt(policy.params.len() + 1),
+            value_opt: opt(value.params.len()),
+            critic_opt: opt(critic.params.len()),
+            policy,
+            log_std: vec![0.0],
+            value,
+            critic,
+            normalizer: proto::Normalizer {
+                mean: vec![0.0; 3],
+                var: vec![1.0; 3],
+                count: 1.0,
+                clip: 10.0,
+            },
+            beta: 0.5,
+            config_json: "{}".into(),
+            counters_json: "{}".into(),
+        }
+    }
+
+    #[test]
+    fn a_bit_flip_in_the_newest_checkpoint_falls_back_to_the_one_before() {
+        let dir = scratch("flip");
+        let older = checkpoint(4, 0.25);
+        write_atomic(&checkpoint_path(&dir, 4), &proto::encode(&older)).unwrap();
+        let marker = 0.123_f32;
+        let mut bytes = proto::encode(&checkpoint(5, marker));
+        // Flip the lowest mantissa bit of one policy weight: still a finite number of
+        // the right shape, so only the checksum can tell.
+        let at = bytes
+            .windows(4)
+            .position(|w| w == marker.to_le_bytes())
+            .expect("the marker weight is in the encoding");
+        bytes[at] ^= 1;
+        std::fs::write(checkpoint_path(&dir, 5), &bytes).unwrap();
+
+        let e = load(&checkpoint_path(&dir, 5)).unwrap_err();
+        let msg = format!("{e:#}");
+        assert!(
+            msg.contains("checksum mismatch") && msg.contains("ckpt-0000000005.bin"),
+            "{msg}"
+        );
+        let (path, loaded) = load_latest(&dir).unwrap().expect("checkpoint 4 loads");
+        assert_eq!(path, checkpoint_path(&dir, 4));
+        assert_eq!(loaded, older);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn the_high_water_mark_round_trips_and_a_damaged_one_is_an_error() {
+        let dir = scratch("high-water");
+        assert_eq!(read_high_water(&dir).unwrap(), None);
+        write_high_water(&dir, 49, 0xabc).unwrap();
+        assert_eq!(read_high_water(&dir).unwrap(), Some(49));
+        let text = std::fs::read_to_string(high_water_path(&dir)).unwrap();
+        assert!(text.contains("0000000000000abc"), "{text}");
+        std::fs::write(high_water_path(&dir), b"{\"vers").unwrap();
+        let e = format!("{:#}", read_high_water(&dir).unwrap_err());
+        assert!(e.contains("weights-high-water.json"), "{e}");
         std::fs::remove_dir_all(&dir).unwrap();
     }
 

@@ -18,8 +18,9 @@ mod files;
 pub mod wire;
 
 pub use files::{
-    checkpoint_path, checkpoint_version, is_temp_name, load, load_latest, load_with_digest,
-    remove_temp_files, sha256_hex, write_atomic,
+    checkpoint_path, checkpoint_version, high_water_path, is_temp_name, load, load_latest,
+    load_with_digest, read_high_water, remove_temp_files, sha256_hex, write_atomic,
+    write_high_water,
 };
 pub use wire::{
     critic_from_checkpoint, mlp_from_wire, mlp_to_wire, norm_from_wire, norm_to_wire,

@@ -200,15 +200,19 @@ fn eval_of_a_missing_checkpoint_names_the_path() {
 #[test]
 fn eval_of_garbage_says_it_could_not_decode() {
     let dir = TestDir::new("garbage-eval");
-    // Random bytes, a valid header with a garbage body, and a checkpoint of a future
-    // protocol version: each is refused with a decode error naming the file.
+    // Random bytes, a valid header with a garbage body, a body that does not match its
+    // checksum, and a checkpoint of a future protocol version: each is refused with a
+    // decode error naming the file.
     let header = |version: u16, body: &[u8]| {
         let mut b = proto::MAGIC.to_vec();
         b.extend_from_slice(&version.to_le_bytes());
         b.extend_from_slice(&[3, 0]); // kind = checkpoint
+        b.extend_from_slice(&crc32fast::hash(body).to_le_bytes());
         b.extend_from_slice(body);
         b
     };
+    let mut flipped = header(proto::PROTOCOL_VERSION, b"garbage");
+    *flipped.last_mut().unwrap() ^= 1;
     let garbage: Vec<u8> = (0u32..4096)
         .map(|i| (i.wrapping_mul(2_654_435_761) >> 13) as u8)
         .collect();
@@ -219,6 +223,7 @@ fn eval_of_garbage_says_it_could_not_decode() {
             header(proto::PROTOCOL_VERSION, b"garbage"),
             "malformed body",
         ),
+        ("flipped.bin", flipped, "checksum mismatch"),
         (
             "future.bin",
             header(proto::PROTOCOL_VERSION + 1, b"whatever"),

@@ -142,6 +142,42 @@ async fn learner_certifier_and_two_actors() {
     .await
     .unwrap();
 
+    // w1 restarts under its old id (a new process, so a new incarnation): it gets the
+    // current weights as soon as it has joined, and its data is trained on again.
+    let v_restart = after.policy_version;
+    c.start_actor("w1", &[&QUICK_ACTOR[..], &["--seed", "3"]].concat());
+    let (_, back) = wait_json::<LearnerMetrics>(
+        &metrics,
+        Duration::from_secs(40),
+        &mut c.all(),
+        "learner metrics with the restarted w1 among the live workers",
+        |_, m| m.workers_seen.iter().any(|w| w == "w1"),
+    )
+    .await
+    .unwrap();
+    assert_eq!(back.dropped_duplicate, 0, "{back:?}");
+    let log = c.proc("w1").stderr();
+    let joined = log
+        .lines()
+        .find(|l| l.contains("joined the run with its current weights"))
+        .unwrap_or_else(|| panic!("the restarted w1 never had weights:\n{log}"));
+    let field = |name: &str| -> u64 {
+        joined
+            .split_whitespace()
+            .find_map(|t| t.strip_prefix(&format!("{name}=")))
+            .and_then(|v| v.parse().ok())
+            .unwrap_or_else(|| panic!("no {name}= in {joined:?}"))
+    };
+    assert!(
+        field("version") >= v_restart,
+        "w1 rejoined with old weights: {joined}"
+    );
+    // About 0.4 s here on an idle machine (a 0.3 s claim settle is most of it); the
+    // bound leaves room for a loaded CI machine.
+    let ms = field("ms");
+    eprintln!("the restarted actor had the current weights {ms} ms after it started");
+    assert!(ms < 3000, "w1 took {ms} ms to get the weights: {joined}");
+
     // A graceful stop: SIGTERM makes the learner write a final checkpoint and exit 0.
     let learner = c.proc("learner");
     learner.stop_cleanly(Duration::from_secs(30)).await;

@@ -39,6 +39,7 @@ fn pendulum_batch(worker: &str, n_envs: usize, n_steps: usize, seed: u64) -> Tra
     let mut b = TransitionBatch {
         worker: worker.into(),
         seq: 0,
+        incarnation: 1,
         policy_version: 0,
         env: "pendulum".into(),
         n_envs: n_envs as u32,
@@ -176,6 +177,14 @@ async fn hostile_transitions_are_dropped_and_counted() {
     for (_, bytes) in &bad {
         publisher.put(bytes.clone()).await.unwrap();
     }
+    // The good worker is a live one, as a real actor is: `workers_seen` lists only
+    // workers whose liveliness token is up.
+    let _good_alive = session
+        .liveliness()
+        .declare_token(c.key("alive/actor/good"))
+        .await
+        .unwrap();
+    c.wait_alive(&session, "actor", 1).await;
     let valid = pendulum_batch("good", 2, 1024, 42);
     assert_eq!(valid.len(), 2048);
     // The batch we built must itself be valid, or the test proves nothing.
@@ -221,12 +230,13 @@ async fn hostile_transitions_are_dropped_and_counted() {
 
     // Stale data: with the default --max-policy-lag 1, a batch collected with version 0
     // is dropped once the learner is at version 2, counted, and never trained on.
-    let stamped = |version: u64, seed: u64| {
-        let mut b = pendulum_batch("good", 2, 1024, seed);
+    let stamped = |version: u64, seq: u64| {
+        let mut b = pendulum_batch("good", 2, 1024, 42 + seq);
         b.policy_version = version;
+        b.seq = seq;
         proto::encode(&b)
     };
-    publisher.put(stamped(1, 43)).await.unwrap();
+    publisher.put(stamped(1, 1)).await.unwrap();
     wait_json::<LearnerMetrics>(
         &metrics,
         Duration::from_secs(45),
@@ -236,8 +246,8 @@ async fn hostile_transitions_are_dropped_and_counted() {
     )
     .await
     .unwrap();
-    publisher.put(stamped(0, 44)).await.unwrap();
-    publisher.put(stamped(2, 45)).await.unwrap();
+    publisher.put(stamped(0, 2)).await.unwrap();
+    publisher.put(stamped(2, 3)).await.unwrap();
     let (_, m) = wait_json::<LearnerMetrics>(
         &metrics,
         Duration::from_secs(45),
@@ -269,4 +279,76 @@ async fn hostile_transitions_are_dropped_and_counted() {
         "the drops are not logged:\n{}",
         learner.report()
     );
+}
+
+/// The network may deliver a batch twice, late, or out of order, and anyone may replay
+/// one: the learner applies each (worker, incarnation, seq) once, counts the rest in
+/// `dropped_duplicate`, and a restarted worker (a new incarnation) starts afresh.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn duplicated_reordered_and_replayed_batches_are_applied_once() {
+    let mut c = Cluster::builder("duplicates")
+        .learner(&["--batch-size", "1024"])
+        .start()
+        .await;
+    let session = c.client().await;
+    let metrics = c.subscribe(&session, "metrics/learner/*").await;
+    c.wait_alive(&session, "learner", 1).await;
+    let _ = get_messages::<PolicyWeights>(&session, &c.key("weights"))
+        .await
+        .unwrap();
+    let publisher = session
+        .declare_publisher(c.key("transitions/w"))
+        .congestion_control(CongestionControl::Block)
+        .await
+        .unwrap();
+    // 256 transitions each: the update at version 0 needs four distinct ones.
+    let batch = |incarnation: u64, seq: u64| {
+        let mut b = pendulum_batch("w", 2, 128, 1000 * incarnation + seq);
+        b.incarnation = incarnation;
+        b.seq = seq;
+        proto::encode(&b)
+    };
+    // Out of order, with a duplicate of 2 and of 0 in between: four distinct batches.
+    for (inc, seq) in [(1, 0), (1, 2), (1, 2), (1, 1), (1, 0), (1, 3)] {
+        publisher.put(batch(inc, seq)).await.unwrap();
+    }
+    let (_, m) = wait_json::<LearnerMetrics>(
+        &metrics,
+        Duration::from_secs(45),
+        &mut c.all(),
+        "the first update",
+        |_, m| m.policy_version >= 1,
+    )
+    .await
+    .unwrap();
+    assert_eq!(m.dropped_duplicate, 2, "{m:?}");
+    assert_eq!(m.env_steps, 4 * 256, "{m:?}");
+    assert_eq!(m.transitions_trained, 4 * 256, "{m:?}");
+
+    // A replay of all four after the update, then a restarted worker (incarnation 2)
+    // whose numbers start at 0 again: only the new worker's four are applied.
+    for seq in 0..4 {
+        publisher.put(batch(1, seq)).await.unwrap();
+    }
+    for seq in 0..4 {
+        publisher.put(batch(2, seq)).await.unwrap();
+    }
+    let (_, m) = wait_json::<LearnerMetrics>(
+        &metrics,
+        Duration::from_secs(45),
+        &mut c.all(),
+        "the second update",
+        |_, m| m.policy_version >= 2,
+    )
+    .await
+    .unwrap();
+    assert_eq!(m.policy_version, 2, "{m:?}");
+    assert_eq!(
+        m.dropped_duplicate,
+        2 + 4,
+        "the replay must be dropped: {m:?}"
+    );
+    assert_eq!(m.transitions_trained, 8 * 256, "{m:?}");
+    assert_eq!(m.env_steps, 8 * 256, "{m:?}");
+    assert_eq!(m.dropped_malformed, 0, "{m:?}");
 }

@@ -60,6 +60,46 @@ fn actors_on_other_networks_train_through_the_router() {
     assert_eq!(networks("actor-c").1, [net("c")]);
     assert_eq!(networks("router").1, [net("a"), net("b"), net("c")]);
 
+    // A partition: actor-b loses its network for longer than Zenoh's 10 s lease, so
+    // the router and the learner drop it (its token goes), while actor-c trains on.
+    // Healed, actor-b reconnects by itself, with no restart: its token is back and the
+    // learner lists it among the live workers again.
+    let metrics_sse =
+        http::open_sse(&rest, &format!("/polyc/{run}/metrics/learner/**"), long).unwrap();
+    let next_metrics = |what: &str, timeout: Duration, want: &dyn Fn(&LearnerMetrics) -> bool| {
+        http::wait_learner(&metrics_sse, &run, timeout, what, want)
+    };
+    let both = |m: &LearnerMetrics| m.workers_seen == ["actor-b", "actor-c"];
+    next_metrics("an update with both actors", long, &both);
+    let (actor_b, _) = networks("actor-b");
+    let docker_network = |verb: &str| {
+        let mut c = Command::new("docker");
+        c.args(["network", verb, &net("b"), &actor_b]);
+        check(run_timeout(c, Duration::from_secs(60)).unwrap(), verb).unwrap();
+    };
+    docker_network("disconnect");
+    let cut = next_metrics(
+        "an update after actor-b's lease expired (actor-c alone)",
+        Duration::from_secs(60),
+        &|m| m.workers_seen == ["actor-c"],
+    );
+    let during = next_metrics(
+        "another update during the partition",
+        Duration::from_secs(60),
+        &|m| m.policy_version > cut.policy_version,
+    );
+    assert_eq!(during.workers_seen, ["actor-c"], "{during:?}");
+    docker_network("connect");
+    let healed = next_metrics(
+        "an update after the heal with actor-b back",
+        Duration::from_secs(90),
+        &both,
+    );
+    assert!(healed.policy_version > during.policy_version, "{healed:?}");
+    assert_eq!(healed.dropped_malformed, 0, "{healed:?}");
+    assert_eq!(healed.dropped_duplicate, 0, "{healed:?}");
+    drop(metrics_sse);
+
     // The run trains on both actors' data to its end (solved, polished, certified), as
     // on one machine: its status says done, and its metrics show both actors, version
     // after version.

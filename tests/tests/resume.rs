@@ -107,6 +107,15 @@ async fn killed_learner_resumes_from_its_checkpoint() {
         "the refused learner touched the checkpoints"
     );
 
+    // The highest version the first life published, recorded before it published it.
+    let high_water = runfiles::read_high_water(&run_dir)
+        .unwrap()
+        .expect("the first learner recorded its published versions");
+    assert!(
+        high_water >= k,
+        "high water {high_water} below checkpoint {k}"
+    );
+
     // Second life, same port and run directory.
     c.start_learner("learner-2", &[&LEARNER[..], &["--resume"]].concat())
         .await;
@@ -120,11 +129,13 @@ async fn killed_learner_resumes_from_its_checkpoint() {
         "temp files left after the resume: {:?}",
         list_dir(&ckpt_dir)
     );
-    // Its weights continue from the checkpoint, before any new data.
+    // Its weights continue from the checkpoint, before any new data, under a version
+    // above every one published before.
+    let resumed_at = high_water + 1;
     let w: Vec<PolicyWeights> = get_messages(&session, &c.key("weights")).await.unwrap();
     assert_eq!(
         w.iter().map(|w| w.version).collect::<Vec<_>>(),
-        [k],
+        [resumed_at],
         "the resumed learner serves weights of the wrong version"
     );
 
@@ -138,7 +149,11 @@ async fn killed_learner_resumes_from_its_checkpoint() {
     )
     .await
     .unwrap();
-    assert_eq!(first.policy_version, k + 1, "versions restarted: {first:?}");
+    assert_eq!(
+        first.policy_version,
+        resumed_at + 1,
+        "versions restarted: {first:?}"
+    );
     assert_eq!(
         first.transitions_trained,
         at_k.transitions_trained + 2048,
@@ -154,7 +169,7 @@ async fn killed_learner_resumes_from_its_checkpoint() {
         Duration::from_secs(40),
         &mut c.all(),
         "a second update of the resumed learner",
-        |_, m| m.policy_version >= k + 2,
+        |_, m| m.policy_version >= resumed_at + 2,
     )
     .await
     .unwrap();
@@ -174,9 +189,14 @@ async fn killed_learner_resumes_from_its_checkpoint() {
         Vec::<String>::new(),
         "temp files left in the run dir"
     );
+    // One per version up to k, then one per version the resumed learner trained.
     let versions: Vec<u64> = files.iter().filter_map(|n| checkpoint_version(n)).collect();
+    let (first_life, second_life): (Vec<u64>, Vec<u64>) = versions.iter().partition(|&&v| v <= k);
     assert!(
-        versions.windows(2).all(|w| w[1] == w[0] + 1) && versions.contains(&(k + 2)),
-        "checkpoints are not one per version from 1 on: {files:?}"
+        first_life.windows(2).all(|w| w[1] == w[0] + 1)
+            && second_life.first() == Some(&(resumed_at + 1))
+            && second_life.windows(2).all(|w| w[1] == w[0] + 1)
+            && second_life.contains(&(resumed_at + 2)),
+        "checkpoints are not one per trained version: {files:?}"
     );
 }
