@@ -9,17 +9,10 @@
 #   bench/actors.sh                    # ACTORS="1 2 4", STEPS=150000
 #   ACTORS="1 2" STEPS=60000 bench/actors.sh
 set -euo pipefail
-here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
-root="$(cd "$here/.." && pwd)"
 ACTORS="${ACTORS:-1 2 4}"
 STEPS="${STEPS:-150000}"
-polyc="${POLYC:-$root/target/release/polyc}"
-[ -x "$polyc" ] || { echo "build first: cargo build --release" >&2; exit 1; }
-work="$(mktemp -d)"
-pids=()
-cleanup() { for p in "${pids[@]:-}"; do kill "$p" 2>/dev/null || true; done; rm -rf "$work"; }
-trap cleanup EXIT
-port() { python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1",0)); print(s.getsockname()[1])'; }
+# shellcheck source=bench/common.sh
+. "$(dirname "${BASH_SOURCE[0]}")/common.sh"
 
 measure() { # topology n_actors
   local topo="$1" n="$2" run="bench-$1-$2" lport rport ep
@@ -57,7 +50,7 @@ PY
   sleep 1
 }
 
-echo "machine: $(nproc) cores, $(lscpu | sed -n 's/^Model name:[[:space:]]*//p' | head -1); load before $(cut -d' ' -f1-3 /proc/loadavg)"
+machine
 echo "command: ACTORS=\"$ACTORS\" STEPS=$STEPS bench/actors.sh"
 echo
 echo "| topology | actors | updates | env steps | env steps/s (learner, first→last update) | stale batches dropped |"

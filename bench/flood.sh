@@ -9,23 +9,17 @@
 #
 #   bench/flood.sh                      # STEPS=150000 BYTES=16384
 set -euo pipefail
-here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
-root="$(cd "$here/.." && pwd)"
 STEPS="${STEPS:-150000}"
 BYTES="${BYTES:-16384}"
-polyc="${POLYC:-$root/target/release/polyc}"
-[ -x "$polyc" ] || { echo "build first: cargo build --release" >&2; exit 1; }
-work="$(mktemp -d)"
-pids=()
-cleanup() { for p in "${pids[@]:-}"; do kill "$p" 2>/dev/null || true; done; rm -rf "$work"; }
-trap cleanup EXIT
-port() { python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1",0)); print(s.getsockname()[1])'; }
+# shellcheck source=bench/common.sh
+. "$(dirname "${BASH_SOURCE[0]}")/common.sh"
 
 measure() { # with_flood (0|1)
   local flood="$1" run="flood-$1" lport ep
   lport="$(port)"
   ep="tcp/127.0.0.1:$lport"
-  "$polyc" learner --run "$run" --runs-dir "$work" --listen "$ep" \
+  # CPU seconds (user + system) of the learner: what decoding the garbage costs it.
+  /usr/bin/time -f "%U %S" -o "$work/$run-learner.cpu" "$polyc" learner --run "$run" --runs-dir "$work" --listen "$ep" \
     --no-early-stop --max-env-steps "$STEPS" --critic-polish-updates 0 --certify-timeout-s 0 \
     > "$work/$run-learner.out" 2> "$work/$run-learner.log" &
   local lpid=$!
@@ -54,22 +48,23 @@ print(f"{rows[-1]['dropped_malformed'] / max(rows[-1]['wall_s'], 1e-9):,.0f} msg
 PY
 )"
   fi
-  python3 - "$work/$run/metrics.jsonl" "$flood" "$rate" <<'PY'
+  python3 - "$work/$run/metrics.jsonl" "$flood" "$rate" "$work/$run-learner.cpu" <<'PY'
 import json, sys
 rows = [json.loads(l) for l in open(sys.argv[1])]
 a, b = rows[0], rows[-1]
 rate = (b["env_steps"] - a["env_steps"]) / max(b["wall_s"] - a["wall_s"], 1e-9)
-print(f"| {'yes' if sys.argv[2] == '1' else 'no'} | {sys.argv[3]} | {len(rows)} | {b['env_steps']} | {rate:,.0f} | {b['dropped_malformed']} | {b['dropped_stale']} |")
+cpu = sum(float(x) for x in open(sys.argv[4]).read().split()[:2])
+print(f"| {'yes' if sys.argv[2] == '1' else 'no'} | {sys.argv[3]} | {len(rows)} | {b['env_steps']} | {rate:,.0f} | {b['wall_s']:.1f} | {cpu:.1f} | {b['dropped_malformed']} | {b['dropped_stale']} |")
 PY
   for p in "${pids[@]}"; do kill "$p" 2>/dev/null || true; done
   pids=()
   sleep 1
 }
 
-echo "machine: $(nproc) cores, $(lscpu | sed -n 's/^Model name:[[:space:]]*//p' | head -1); load before $(cut -d' ' -f1-3 /proc/loadavg)"
+machine
 echo "command: STEPS=$STEPS BYTES=$BYTES bench/flood.sh ($(cd "$root" && git rev-parse --short HEAD))"
 echo
-echo "| flood | garbage received by the learner | updates | env steps | env steps/s | dropped_malformed | dropped_stale |"
-echo "|---|---|---|---|---|---|---|"
+echo "| flood | garbage received by the learner | updates | env steps | env steps/s | learner wall s | learner CPU s | dropped_malformed | dropped_stale |"
+echo "|---|---|---|---|---|---|---|---|---|"
 measure 0
 measure 1

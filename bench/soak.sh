@@ -12,18 +12,11 @@
 # Each actor runs one environment (--n-envs 1) so 32 of them fit on a small machine;
 # the learner's batch stays the default 4096 (128 transitions per actor per version).
 set -euo pipefail
-here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
-root="$(cd "$here/.." && pwd)"
 ACTORS="${ACTORS:-32}"
 DURATION_S="${DURATION_S:-600}"
 SAMPLE_S="${SAMPLE_S:-30}"
-polyc="${POLYC:-$root/target/release/polyc}"
-[ -x "$polyc" ] || { echo "build first: cargo build --release" >&2; exit 1; }
-work="$(mktemp -d)"
-pids=()
-cleanup() { for p in "${pids[@]:-}"; do kill "$p" 2>/dev/null || true; done; rm -rf "$work"; }
-trap cleanup EXIT
-port() { python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1",0)); print(s.getsockname()[1])'; }
+# shellcheck source=bench/common.sh
+. "$(dirname "${BASH_SOURCE[0]}")/common.sh"
 rss_kib() { awk '/^VmRSS:/ {print $2}' "/proc/$1/status" 2>/dev/null || echo 0; }
 
 rport="$(port)"
@@ -43,7 +36,7 @@ for i in $(seq 1 "$ACTORS"); do
   pids+=($!)
 done
 
-echo "machine: $(nproc) cores, $(lscpu | sed -n 's/^Model name:[[:space:]]*//p' | head -1); load before $(cut -d' ' -f1-3 /proc/loadavg)"
+machine
 echo "command: ACTORS=$ACTORS DURATION_S=$DURATION_S SAMPLE_S=$SAMPLE_S bench/soak.sh ($(cd "$root" && git rev-parse --short HEAD))"
 echo
 samples="$work/samples.jsonl"

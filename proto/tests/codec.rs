@@ -2,6 +2,9 @@
 
 use polyc_proto as proto;
 
+mod common;
+use common::batch;
+
 use proto::{
     codec::HEADER_LEN, decode, encode, DecodeError, MlpWeights, Normalizer, PolicyWeights,
     TransitionBatch, PROTOCOL_VERSION,
@@ -22,30 +25,6 @@ fn crc32(bytes: &[u8]) -> u32 {
         }
     }
     !crc
-}
-
-fn batch() -> TransitionBatch {
-    let n = 2 * 3;
-    TransitionBatch {
-        worker: "w0".into(),
-        incarnation: 7,
-        seq: 4,
-        policy_version: 7,
-        env: "pendulum".into(),
-        n_envs: 2,
-        n_steps: 3,
-        obs_dim: 3,
-        act_dim: 1,
-        obs: (0..n * 3).map(|i| i as f32 * 0.1).collect(),
-        actions: vec![0.5; n],
-        log_probs: vec![-1.0; n],
-        rewards: vec![-2.0; n],
-        next_obs: vec![0.25; n * 3],
-        terminated: vec![false; n],
-        truncated: vec![false, false, false, false, true, true],
-        episode_returns: vec![-150.0],
-        next_obs_mean: vec![0.5; n * 3],
-    }
 }
 
 #[test]

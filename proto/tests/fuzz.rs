@@ -12,6 +12,9 @@
 //! run in BENCHMARKS.md/README used 1 000 000.
 
 use polyc_proto as proto;
+
+mod common;
+use common::batch;
 use proto::codec::HEADER_LEN;
 use proto::status::{Certificate, CounterexampleSet, RunStatus};
 use proto::{decode, encode, Checkpoint, MlpWeights, Normalizer, PolicyWeights, TransitionBatch};
@@ -56,30 +59,6 @@ impl Rng {
 }
 
 const CHECKPOINT: &[u8] = include_bytes!("../../certifier/tests/data/pendulum-seed0-v93.bin");
-
-fn batch() -> TransitionBatch {
-    let n = 2 * 5;
-    TransitionBatch {
-        worker: "w0".into(),
-        seq: 4,
-        incarnation: 9,
-        policy_version: 7,
-        env: "pendulum".into(),
-        n_envs: 2,
-        n_steps: 5,
-        obs_dim: 3,
-        act_dim: 1,
-        obs: (0..n * 3).map(|i| i as f32 * 0.1).collect(),
-        actions: vec![0.5; n],
-        log_probs: vec![-1.0; n],
-        rewards: vec![-2.0; n],
-        next_obs: vec![0.25; n * 3],
-        terminated: vec![false; n],
-        truncated: (0..n).map(|i| i % 4 == 3).collect(),
-        episode_returns: vec![-150.0, -20.5],
-        next_obs_mean: vec![0.5; n * 3],
-    }
-}
 
 fn weights() -> PolicyWeights {
     let mlp = |sizes: Vec<u32>| MlpWeights {
