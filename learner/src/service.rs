@@ -569,8 +569,6 @@ pub async fn run(
     .await?;
     check_rivals(&claim, &rivals, &cfg.run_dir)?;
 
-    std::fs::create_dir_all(&cfg.run_dir)
-        .with_context(|| format!("creating run directory {}", cfg.run_dir.display()))?;
     let mut agent = Polyc::new(cfg.algo.clone(), &spec, eq_obs, cfg.seed);
     let mut version = 0;
     let mut weights_incarnation = incarnation;
@@ -621,6 +619,10 @@ pub async fn run(
         version = next;
         weights_incarnation = incarnation;
     }
+    // The first write to the run directory. Before it, the run directory's lock, for a
+    // rival the claims cannot reach (another Zenoh network on a shared disk); held
+    // until this process ends. (What was read before it is only read.)
+    let _run_lock = runfiles::lock_run_dir(&cfg.run_dir, &claim.describe())?;
     for p in runfiles::remove_temp_files(&cfg.run_dir) {
         tracing::info!("removed {}, left by a writer that was killed", p.display());
     }

@@ -1,7 +1,7 @@
 //! Files of a run directory: checkpoints under `checkpoints/`, and one atomic writer
 //! for everything (checkpoints, `summary.json`, `config.json`, pictures).
 
-use anyhow::{Context, Result};
+use anyhow::{bail, Context, Result};
 use proto::Checkpoint;
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -96,6 +96,55 @@ pub fn sha256_hex(bytes: &[u8]) -> String {
         .iter()
         .map(|b| format!("{b:02x}"))
         .collect()
+}
+
+/// The lock a learner holds on its run directory for as long as it runs: an advisory
+/// `flock` on `learner.lock`, which the kernel releases when the process ends however it
+/// ends (a `kill -9` included), so a stale lock never blocks a resume. It catches two
+/// learners on one directory that cannot see each other's Zenoh claims (different
+/// networks, a shared disk).
+#[derive(Debug)]
+pub struct RunLock {
+    _file: std::fs::File,
+}
+
+/// Takes [`RunLock`] on `run_dir` (created if missing), recording `holder` (who this
+/// learner is) in the file once it holds it. If another process holds it, the error
+/// names the file and that holder; nothing in the directory is changed.
+pub fn lock_run_dir(run_dir: &Path, holder: &str) -> Result<RunLock> {
+    std::fs::create_dir_all(run_dir)
+        .with_context(|| format!("creating run directory {}", run_dir.display()))?;
+    let path = run_dir.join("learner.lock");
+    let mut file = std::fs::OpenOptions::new()
+        .read(true)
+        .write(true)
+        .create(true)
+        .truncate(false)
+        .open(&path)
+        .with_context(|| format!("opening {}", path.display()))?;
+    match file.try_lock() {
+        Ok(()) => {}
+        Err(std::fs::TryLockError::WouldBlock) => {
+            let other = std::fs::read_to_string(&path).unwrap_or_default();
+            bail!(
+                "another learner holds the lock on run directory {} ({}: {}); stop it first, \
+                 or choose another --run",
+                run_dir.display(),
+                path.display(),
+                other.trim()
+            );
+        }
+        Err(std::fs::TryLockError::Error(e)) => {
+            return Err(e).with_context(|| format!("locking {}", path.display()));
+        }
+    }
+    use std::io::Seek;
+    file.set_len(0)
+        .and_then(|()| file.seek(std::io::SeekFrom::Start(0)).map(|_| ()))
+        .and_then(|()| file.write_all(holder.as_bytes()))
+        .and_then(|()| file.sync_all())
+        .with_context(|| format!("writing {}", path.display()))?;
+    Ok(RunLock { _file: file })
 }
 
 /// `weights-high-water.json` in the run directory: the highest policy version any

@@ -314,3 +314,48 @@ async fn a_duplicate_worker_id_is_refused_and_dead_workers_are_not_listed() {
     .await
     .unwrap();
 }
+
+/// A learner that cannot see the running one's claim (its own Zenoh network: another
+/// port, no scouting) but shares its run directory is refused by the directory's lock,
+/// names the holder, and writes nothing; the first trains on.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_learner_on_another_network_is_refused_by_the_run_directory_lock() {
+    let mut c = Cluster::builder("lock").learner(&LEARNER).start().await;
+    let session = c.client().await;
+    c.wait_alive(&session, "learner", 1).await;
+    let first_pid = c.proc("learner").pid();
+    let lock = c.run_dir().join("learner.lock");
+    assert!(lock.is_file(), "no {}", lock.display());
+    let before = std::fs::read(&lock).unwrap();
+
+    let other = endpoint(free_port());
+    let run = c.run.clone();
+    let args = [
+        &[
+            "learner",
+            "--run",
+            &run,
+            "--listen",
+            &other,
+            "--runs-dir",
+            c.runs_str(),
+            "--resume",
+        ][..],
+        &LEARNER,
+    ]
+    .concat();
+    let out = run_polyc(c.dir.path(), &args, Duration::from_secs(60));
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "the second learner ran:\n{stderr}");
+    assert!(
+        stderr.contains("another learner holds the lock on run directory")
+            && stderr.contains(&format!("pid {first_pid}")),
+        "the refusal does not name the lock's holder (pid {first_pid}):\n{stderr}"
+    );
+    assert_eq!(
+        std::fs::read(&lock).unwrap(),
+        before,
+        "the lock file changed"
+    );
+    c.proc("learner").check_alive().unwrap();
+}
