@@ -21,12 +21,14 @@
 
 pub mod algo;
 pub mod checkpoint;
+pub mod cost_to_go;
 pub mod fit;
 pub mod lifecycle;
 pub mod ppo;
 pub mod service;
 
 pub use algo::{Counterexamples, Polyc, PolycConfig, Segment, UpdateStats};
+pub use cost_to_go::{fit_cost_to_go, CostToGoConfig, CostToGoReport};
 pub use fit::{fit_critic, FitCriticConfig, FittedCritic};
 pub use lifecycle::RunPlan;
 pub use service::{run, Counters, LearnerConfig, LearnerSummary, DEFAULT_COUNTEREXAMPLE_BUFFER};
