@@ -107,7 +107,7 @@ impl CostToGoConfig {
         if self.samples == 0 || self.horizon == 0 || self.epochs == 0 || self.minibatch == 0 {
             bail!("cost-to-go fit: samples, horizon, epochs and minibatch must be positive");
         }
-        if self.weights.len() != state_dim || self.weights.iter().any(|&w| !(w >= 0.0)) {
+        if self.weights.len() != state_dim || self.weights.iter().any(|&w| w.is_nan() || w < 0.0) {
             bail!(
                 "cost-to-go weights {:?}: need {state_dim} non-negative numbers",
                 self.weights
@@ -116,7 +116,7 @@ impl CostToGoConfig {
         if !(self.cap_quantile > 0.0 && self.cap_quantile <= 1.0) {
             bail!("cap quantile {} must be in (0, 1]", self.cap_quantile);
         }
-        if !(self.power > 0.0) {
+        if self.power.is_nan() || self.power <= 0.0 {
             bail!("power {} must be positive", self.power);
         }
         if !(self.rate >= 0.0 && self.hinge_rate >= 0.0 && self.relative >= 0.0) {
@@ -164,7 +164,7 @@ pub fn closed_loop_equilibrium(env: &dyn Env, policy: &Policy) -> Result<Vec<f64
     let moved = wrapped_diff(sp, &y, &x);
     let r = moved.iter().map(|d| d * d).sum::<f64>().sqrt();
     // The f32 policy leaves a jitter of about 1e-8 per step.
-    if !(r < 1e-6) {
+    if r.is_nan() || r >= 1e-6 {
         bail!(
             "the closed loop started at the equilibrium {:?} does not settle (still moving {r:.2e} per step at {x:?})",
             sp.equilibrium
