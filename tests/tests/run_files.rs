@@ -214,3 +214,70 @@ async fn a_certifier_alone_certifies_the_run_directory_and_again_when_a_version_
     .unwrap_or_else(|e| panic!("{e:#}\n{}", c.reports()));
     assert_ne!(first.checkpoint_sha256, second.checkpoint_sha256);
 }
+
+/// Garbage planted at the paths of checkpoints the learner has not written yet (a disk
+/// error, a meddler) is replaced by the real checkpoint when its version comes, never
+/// kept in its place — periodic checkpoints and the final one a stop writes alike.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn garbage_at_a_future_checkpoint_path_is_replaced_by_the_checkpoint() {
+    for (every, what) in [("1", "periodic"), ("1000", "final")] {
+        let mut c = Cluster::builder("planted")
+            .learner(&[
+                "--batch-size",
+                "2048",
+                "--no-early-stop",
+                "--checkpoint-every",
+                every,
+            ])
+            .start()
+            .await;
+        let session = c.client().await;
+        let metrics = c.subscribe(&session, "metrics/learner/*").await;
+        c.start_actor("w0", &QUICK_ACTOR);
+        let (_, m) = wait_json::<LearnerMetrics>(
+            &metrics,
+            Duration::from_secs(60),
+            &mut c.all(),
+            "a first update",
+            |_, _| true,
+        )
+        .await
+        .unwrap_or_else(|e| panic!("{e:#}\n{}", c.reports()));
+        let planted: Vec<u64> = (m.policy_version + 2..m.policy_version + 200).collect();
+        for &v in &planted {
+            let path = runfiles::checkpoint_path(&c.run_dir(), v);
+            std::fs::create_dir_all(path.parent().unwrap()).unwrap();
+            std::fs::write(&path, b"PLYC not a checkpoint").unwrap();
+        }
+        wait_json::<LearnerMetrics>(
+            &metrics,
+            Duration::from_secs(120),
+            &mut c.all(),
+            "updates into the planted versions",
+            |_, m| m.policy_version >= planted[0] + 5,
+        )
+        .await
+        .unwrap_or_else(|e| panic!("{e:#}\n{}", c.reports()));
+        // A stop writes the final checkpoint at the version reached.
+        let learner = c.proc("learner");
+        learner.stop_cleanly(Duration::from_secs(30)).await;
+        let summary: serde_json::Value = serde_json::from_str(learner.stdout().trim()).unwrap();
+        let last = summary["version"].as_u64().expect("summary.version");
+        assert!(
+            planted.contains(&last),
+            "{what}: stopped at {last}, outside {planted:?}"
+        );
+        let written: Vec<u64> = if what == "periodic" {
+            (planted[0]..=last).collect()
+        } else {
+            vec![last]
+        };
+        for v in written {
+            let path = runfiles::checkpoint_path(&c.run_dir(), v);
+            let ckpt = runfiles::load(&path).unwrap_or_else(|e| {
+                panic!("{what}: the planted file at version {v} was kept: {e:#}")
+            });
+            assert_eq!(ckpt.version, v, "{}", path.display());
+        }
+    }
+}
