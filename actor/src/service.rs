@@ -271,6 +271,8 @@ pub async fn run(
     let mut episodes = 0u64;
     let started = Instant::now();
     let mut last_sent_version: Option<u64> = None;
+    // Seconds since joining after which a worker still without weights says so (doubling).
+    let mut next_no_weights_warning = 10u64;
 
     // What the learner says of the run (its batch size, its phase), and which workers
     // are alive: together they say how much data one version needs from this worker.
@@ -330,11 +332,18 @@ pub async fn run(
             Some(p) => sent_version == Some(p.version) && sent_at_version >= quota,
         };
         if paused || need_new {
-            let deadline = if policy.is_some() && !paused {
-                Some(tokio::time::Instant::now() + Duration::from_millis(cfg.max_wait_ms))
-            } else {
-                None
+            // Without weights, ask again every second rather than wait for a publication:
+            // the learner publishes its first weights once, and if that put came before
+            // our subscription reached it (a peer actor whose session opened before the
+            // learner listened), the learner would wait for data and we for weights, for
+            // ever — one start in ten of `deploy/zenoh/peer.json5`, every start with the
+            // actors first.
+            let wait = match &policy {
+                _ if paused => None,
+                Some(_) => Some(Duration::from_millis(cfg.max_wait_ms)),
+                None => Some(Duration::from_secs(1)),
             };
+            let deadline = wait.map(|w| tokio::time::Instant::now() + w);
             let timed_out = tokio::select! {
                 s = weights_sub.recv_async() => {
                     let s = s.map_err(|e| anyhow::anyhow!("weights subscriber closed: {e}"))?;
@@ -367,9 +376,29 @@ pub async fn run(
             let timeout = Duration::from_millis(cfg.max_wait_ms.clamp(100, 1000));
             if let Some(p) = get_weights(&session, &wkey, timeout, &cfg, &spec).await? {
                 if policy.as_ref().is_none_or(|q| q.version != p.version) {
+                    if policy.is_none() {
+                        tracing::info!(
+                            worker = %cfg.worker,
+                            version = p.version,
+                            ms = joined.elapsed().as_millis() as u64,
+                            "has its first weights"
+                        );
+                    }
                     adopt(&mut policy, &mut last_sent_version, p, &cfg.worker);
                     continue;
                 }
+            }
+            if policy.is_none() {
+                let waited = joined.elapsed().as_secs();
+                if waited >= next_no_weights_warning {
+                    tracing::warn!(
+                        worker = %cfg.worker,
+                        "no weights on {wkey} after {waited} s; is a learner of run {} up and reachable?",
+                        cfg.run
+                    );
+                    next_no_weights_warning = waited * 2;
+                }
+                continue;
             }
             // Still none: the learner waits for data (a worker it counted is gone), so
             // one more share with the weights in hand.

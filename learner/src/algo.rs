@@ -856,7 +856,11 @@ impl Polyc {
         let mut pgrads = self.policy.zero_grads();
         let mut vgrads = self.value.zero_grads();
         let (mut pl, mut vl, mut kl, mut cf, mut steps) = (0.0f64, 0.0f64, 0.0f64, 0.0f64, 0usize);
-        for _ in 0..self.cfg.epochs {
+        for epoch in 0..self.cfg.epochs {
+            if epoch == 1 {
+                // The nets in memory are half updated: a kill test's moment.
+                proto::failpoint::hit("update");
+            }
             idx.shuffle(&mut self.rng);
             for chunk in idx.chunks(mb) {
                 let m = chunk.len();

@@ -630,10 +630,19 @@ pub async fn run(
         &cfg.run_dir.join("config.json"),
         serde_json::to_string_pretty(&cfg)?.as_bytes(),
     )?;
+    let metrics_path = cfg.run_dir.join("metrics.jsonl");
+    if let Some(cut) = runfiles::drop_torn_last_line(&metrics_path)
+        .with_context(|| format!("checking {}", metrics_path.display()))?
+    {
+        tracing::warn!(
+            "dropped {cut} bytes of a half-written last line of {}, left by a learner that was killed",
+            metrics_path.display()
+        );
+    }
     let mut metrics_log = std::fs::OpenOptions::new()
         .create(true)
         .append(true)
-        .open(cfg.run_dir.join("metrics.jsonl"))
+        .open(&metrics_path)
         .context("opening metrics.jsonl")?;
 
     let mut l = Learner {
@@ -806,7 +815,11 @@ pub async fn run(
                 let mut m = l.metrics(&stats, w, update_s);
                 m.steps_per_s =
                     (l.counters.env_steps - start_steps) as f64 / started.elapsed().as_secs_f64().max(1e-9);
-                if let Err(e) = writeln!(metrics_log, "{}", serde_json::to_string(&m)?)
+                // One write of the whole line: a kill between pieces would glue the
+                // next life's first line onto half of this one.
+                let line = format!("{}\n", serde_json::to_string(&m)?);
+                if let Err(e) = metrics_log
+                    .write_all(line.as_bytes())
                     .and_then(|()| metrics_log.flush())
                 {
                     l.counters.write_errors += 1;

@@ -19,6 +19,7 @@
 //! endpoints; publishing and subscribing belong to the roles.
 
 pub mod codec;
+pub mod failpoint;
 pub mod keys;
 pub mod messages;
 #[cfg(feature = "net")]

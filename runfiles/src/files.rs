@@ -24,8 +24,19 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     let written = (|| {
         let mut f =
             std::fs::File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
-        f.write_all(bytes)
-            .with_context(|| format!("writing {}", tmp.display()))?;
+        if proto::failpoint::armed_for("torn-write:") {
+            // A kill here leaves a temp file holding half the bytes: the torn write.
+            let half = bytes.len() / 2;
+            f.write_all(&bytes[..half])
+                .and_then(|()| f.sync_all())
+                .with_context(|| format!("writing {}", tmp.display()))?;
+            proto::failpoint::hit(&format!("torn-write:{name}"));
+            f.write_all(&bytes[half..])
+                .with_context(|| format!("writing {}", tmp.display()))?;
+        } else {
+            f.write_all(bytes)
+                .with_context(|| format!("writing {}", tmp.display()))?;
+        }
         // Without it a power loss after the rename can leave an empty file in place.
         f.sync_all()
             .with_context(|| format!("syncing {}", tmp.display()))?;
@@ -68,6 +79,28 @@ pub fn remove_temp_files(run_dir: &Path) -> Vec<PathBuf> {
         }
     }
     removed
+}
+
+/// Cuts an append-only log of lines (`metrics.jsonl`) back to its last complete line,
+/// returning how many bytes of a half-written last line it dropped (`None` when the
+/// file is whole or missing). A writer killed mid-line leaves such a tail; appending
+/// after it would glue two records into one line no reader can parse.
+pub fn drop_torn_last_line(path: &Path) -> Result<Option<u64>> {
+    let bytes = match std::fs::read(path) {
+        Ok(b) => b,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+        Err(e) => return Err(e).with_context(|| format!("reading {}", path.display())),
+    };
+    if bytes.last().is_none_or(|&b| b == b'\n') {
+        return Ok(None);
+    }
+    let keep = bytes.iter().rposition(|&b| b == b'\n').map_or(0, |i| i + 1);
+    std::fs::OpenOptions::new()
+        .write(true)
+        .open(path)
+        .and_then(|f| f.set_len(keep as u64).and_then(|()| f.sync_all()))
+        .with_context(|| format!("truncating {}", path.display()))?;
+    Ok(Some((bytes.len() - keep) as u64))
 }
 
 /// `checkpoints/ckpt-<version, 10 digits>.bin` under the run directory: the names sort
@@ -274,6 +307,23 @@ mod tests {
         assert_eq!(removed, expected);
         assert!(checkpoint_path(&dir, 1).is_file());
         assert!(dir.join(".hidden").is_file());
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn a_half_written_last_line_is_dropped_and_whole_lines_kept() {
+        let dir = scratch("torn-line");
+        std::fs::create_dir_all(&dir).unwrap();
+        let p = dir.join("metrics.jsonl");
+        assert_eq!(drop_torn_last_line(&p).unwrap(), None, "missing file");
+        std::fs::write(&p, b"{\"v\":1}\n{\"v\":2}\n").unwrap();
+        assert_eq!(drop_torn_last_line(&p).unwrap(), None, "whole file");
+        std::fs::write(&p, b"{\"v\":1}\n{\"v\":2}\n{\"v\":").unwrap();
+        assert_eq!(drop_torn_last_line(&p).unwrap(), Some(5));
+        assert_eq!(std::fs::read(&p).unwrap(), b"{\"v\":1}\n{\"v\":2}\n");
+        std::fs::write(&p, b"{\"v\"").unwrap();
+        assert_eq!(drop_torn_last_line(&p).unwrap(), Some(4));
+        assert_eq!(std::fs::read(&p).unwrap(), b"");
         std::fs::remove_dir_all(&dir).unwrap();
     }
 

@@ -226,13 +226,25 @@ impl Cluster {
     /// Starts `polyc <role>` as process `name` (for an actor, also its worker id), and
     /// if it listens, waits until it does.
     pub async fn start(&mut self, role: Role, name: &str, extra: &[&str]) -> &mut Proc {
+        self.start_env(role, name, extra, &[]).await
+    }
+
+    /// [`Cluster::start`] with `env` added to the process's environment.
+    pub async fn start_env(
+        &mut self,
+        role: Role,
+        name: &str,
+        extra: &[&str],
+        env: &[(&str, &str)],
+    ) -> &mut Proc {
         let listens = self.listens(role);
         let args = self.args(role, name, extra);
         assert!(
             self.procs.iter().all(|p| p.name != name),
             "two processes named {name}"
         );
-        self.procs.push(Proc::spawn(name, self.dir.path(), &args));
+        self.procs
+            .push(Proc::spawn_env(name, self.dir.path(), &args, env));
         if listens {
             let port = self.port;
             let waited =
@@ -339,6 +351,16 @@ impl Cluster {
             .iter_mut()
             .filter(|p| names.contains(&p.name.as_str()))
             .collect()
+    }
+
+    /// The end of a fault test: stops `learner` gracefully (it must exit 0 and write its
+    /// final checkpoint) and checks the run directory is whole
+    /// ([`crate::assert_run_dir_whole`]) after `what`.
+    pub async fn stop_and_check_whole(&mut self, learner: &str, what: &str) {
+        self.proc(learner)
+            .stop_cleanly(Duration::from_secs(30))
+            .await;
+        crate::assert_run_dir_whole(&self.run_dir(), what);
     }
 
     /// Every process's report, for failure messages.

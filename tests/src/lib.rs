@@ -156,10 +156,21 @@ pub struct Proc {
 impl Proc {
     /// Spawns `polyc <args>` with `dir` as working directory; `name` labels its logs.
     pub fn spawn<S: AsRef<str> + std::fmt::Debug>(name: &str, dir: &Path, args: &[S]) -> Self {
+        Self::spawn_env(name, dir, args, &[])
+    }
+
+    /// [`Proc::spawn`] with `env` added to its environment (e.g. `POLYC_FAILPOINT`).
+    pub fn spawn_env<S: AsRef<str> + std::fmt::Debug>(
+        name: &str,
+        dir: &Path,
+        args: &[S],
+        env: &[(&str, &str)],
+    ) -> Self {
         let stdout = dir.join(format!("{name}.stdout"));
         let stderr = dir.join(format!("{name}.stderr"));
         let child = Command::new(polyc_bin())
             .args(args.iter().map(AsRef::<str>::as_ref))
+            .envs(env.iter().copied())
             .current_dir(dir)
             .env("NO_COLOR", "1")
             .env("RUST_BACKTRACE", "1")
@@ -236,6 +247,27 @@ impl Proc {
             }
             if Instant::now() >= deadline {
                 return None;
+            }
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+    }
+
+    /// Waits up to `timeout` until its stderr holds `needle` (e.g. a failpoint's line);
+    /// fails with its report if it exits first or the time runs out.
+    pub async fn wait_stderr(&mut self, needle: &str, timeout: Duration) -> Result<()> {
+        let deadline = Instant::now() + timeout;
+        loop {
+            if self.stderr().contains(needle) {
+                return Ok(());
+            }
+            self.check_alive()
+                .with_context(|| format!("before it logged {needle:?}"))?;
+            if Instant::now() >= deadline {
+                bail!(
+                    "{} did not log {needle:?} within {timeout:?}\n{}",
+                    self.name,
+                    self.report()
+                );
             }
             tokio::time::sleep(Duration::from_millis(50)).await;
         }
@@ -516,4 +548,88 @@ pub fn png_size(bytes: &[u8]) -> (u32, u32) {
     let mut buf = vec![0; reader.output_buffer_size().expect("sized")];
     let info = reader.next_frame(&mut buf).expect("PNG image data");
     (info.width, info.height)
+}
+
+/// What is torn or left half-done in a run directory, one line each (empty: whole).
+/// Every checkpoint decodes (header, checksum, dimensions), every `.json` parses, every
+/// line of every `.jsonl` parses and the last one ends, every `.png` decodes, and no
+/// temp file of a killed writer is left (anywhere below `run_dir`).
+pub fn run_dir_problems(run_dir: &Path) -> Vec<String> {
+    let mut problems = Vec::new();
+    let mut dirs = vec![run_dir.to_path_buf()];
+    if !run_dir.is_dir() {
+        return vec![format!("{} is not a directory", run_dir.display())];
+    }
+    while let Some(dir) = dirs.pop() {
+        let Ok(rd) = std::fs::read_dir(&dir) else {
+            problems.push(format!("cannot list {}", dir.display()));
+            continue;
+        };
+        for p in rd.filter_map(|e| e.ok().map(|e| e.path())) {
+            if p.is_dir() {
+                dirs.push(p);
+                continue;
+            }
+            let name = p.file_name().and_then(|n| n.to_str()).unwrap_or_default();
+            let shown = p.strip_prefix(run_dir).unwrap_or(&p).display().to_string();
+            if runfiles::is_temp_name(name) {
+                problems.push(format!("{shown}: a temp file left by a killed writer"));
+                continue;
+            }
+            let bytes = match std::fs::read(&p) {
+                Ok(b) => b,
+                Err(e) => {
+                    problems.push(format!("{shown}: unreadable: {e}"));
+                    continue;
+                }
+            };
+            if checkpoint_version(name).is_some() {
+                if let Err(e) = runfiles::load(&p) {
+                    problems.push(format!("{shown}: {e:#}"));
+                }
+            } else if name.ends_with(".jsonl") {
+                if bytes.last().is_some_and(|&b| b != b'\n') {
+                    problems.push(format!("{shown}: the last line is half written"));
+                }
+                for (i, line) in bytes.split(|&b| b == b'\n').enumerate() {
+                    if !line.is_empty()
+                        && serde_json::from_slice::<serde_json::Value>(line).is_err()
+                    {
+                        problems.push(format!("{shown}: line {} is not JSON", i + 1));
+                    }
+                }
+            } else if name.ends_with(".json") {
+                if let Err(e) = serde_json::from_slice::<serde_json::Value>(&bytes) {
+                    problems.push(format!("{shown}: not JSON: {e}"));
+                }
+            } else if name.ends_with(".png") {
+                let decoded = png::Decoder::new(std::io::Cursor::new(&bytes))
+                    .read_info()
+                    .map_err(|e| e.to_string())
+                    .and_then(|mut r| {
+                        let mut buf = vec![0; r.output_buffer_size().unwrap_or(0)];
+                        r.next_frame(&mut buf)
+                            .map(|_| ())
+                            .map_err(|e| e.to_string())
+                    });
+                if let Err(e) = decoded {
+                    problems.push(format!("{shown}: not a whole PNG: {e}"));
+                }
+            }
+        }
+    }
+    problems.sort();
+    problems
+}
+
+/// Panics naming every problem [`run_dir_problems`] finds: after a fault, the run
+/// directory is still whole.
+pub fn assert_run_dir_whole(run_dir: &Path, after: &str) {
+    let problems = run_dir_problems(run_dir);
+    assert!(
+        problems.is_empty(),
+        "after {after}, {} is not whole:\n  {}",
+        run_dir.display(),
+        problems.join("\n  ")
+    );
 }

@@ -195,4 +195,5 @@ async fn learner_certifier_and_two_actors() {
         Some(final_version),
         "the final checkpoint is not the stopped learner's version"
     );
+    assert_run_dir_whole(&c.run_dir(), "an actor kill and restart");
 }

@@ -279,6 +279,8 @@ async fn hostile_transitions_are_dropped_and_counted() {
         "the drops are not logged:\n{}",
         learner.report()
     );
+    c.stop_and_check_whole("learner", "hostile, stale and malformed transitions")
+        .await;
 }
 
 /// The network may deliver a batch twice, late, or out of order, and anyone may replay
@@ -351,4 +353,6 @@ async fn duplicated_reordered_and_replayed_batches_are_applied_once() {
     assert_eq!(m.transitions_trained, 8 * 256, "{m:?}");
     assert_eq!(m.env_steps, 8 * 256, "{m:?}");
     assert_eq!(m.dropped_malformed, 0, "{m:?}");
+    c.stop_and_check_whole("learner", "duplicated, reordered and replayed batches")
+        .await;
 }

@@ -141,6 +141,8 @@ async fn a_resumed_learner_never_publishes_a_version_again() {
             .map(|k| (k.version, k.incarnation))
             .collect::<Vec<_>>()
     );
+    c.stop_and_check_whole("learner-2", "a learner kill and resume")
+        .await;
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -204,6 +206,8 @@ async fn a_second_learner_beside_a_running_one_is_refused() {
         ckpts.iter().all(|k| k.incarnation == survivor),
         "a checkpoint of another incarnation"
     );
+    c.stop_and_check_whole("learner", "two refused learners")
+        .await;
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -263,6 +267,8 @@ async fn of_two_learners_started_half_a_second_apart_one_trains() {
         ckpts.iter().all(|k| k.incarnation == survivor),
         "a checkpoint of the refused learner's incarnation"
     );
+    c.stop_and_check_whole(survivor_name, "a learner refused at the start")
+        .await;
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -358,4 +364,6 @@ async fn a_learner_on_another_network_is_refused_by_the_run_directory_lock() {
         "the lock file changed"
     );
     c.proc("learner").check_alive().unwrap();
+    c.stop_and_check_whole("learner", "a learner refused by the lock")
+        .await;
 }

@@ -142,12 +142,8 @@ async fn a_learner_killed_again_and_again_loses_nothing() {
     )
     .await
     .unwrap();
-    c.proc(&name).stop_cleanly(Duration::from_secs(30)).await;
-    let leftovers: Vec<String> = list_dir(&ckpt_dir)
-        .into_iter()
-        .filter(|n| n.starts_with('.') || n.contains(".tmp"))
-        .collect();
-    assert!(leftovers.is_empty(), "temp files left: {leftovers:?}");
+    c.stop_and_check_whole(&name, &format!("{LIVES} kills"))
+        .await;
 
     // Training went on across the kills: the policy's evaluation improved.
     assert!(evaluations.len() >= 4, "{evaluations:?}");

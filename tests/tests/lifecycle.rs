@@ -138,4 +138,5 @@ async fn separate_roles_solve_polish_survive_a_learner_kill_and_certify() {
     assert!(out.status.success(), "{stderr}");
     assert!(stderr.contains("is finished"), "{stderr}");
     assert_eq!(before, list_dir(&run_dir.join("checkpoints")));
+    assert_run_dir_whole(&run_dir, "a solved run with a learner kill");
 }

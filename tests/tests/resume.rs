@@ -199,4 +199,5 @@ async fn killed_learner_resumes_from_its_checkpoint() {
             && second_life.contains(&(resumed_at + 2)),
         "checkpoints are not one per trained version: {files:?}"
     );
+    assert_run_dir_whole(&run_dir, "a learner kill and resume");
 }

@@ -54,4 +54,6 @@ async fn surviving_actor_follows_a_resumed_learner() {
     .await
     .unwrap();
     assert!(m.workers_seen.contains(&"a0".to_string()), "{m:?}");
+    c.stop_and_check_whole("learner-2", "a learner kill under a live actor")
+        .await;
 }

@@ -1,0 +1,70 @@
+//! Failpoints: named places where a process can be told to stop dead, so a fault test
+//! can `kill -9` it at exactly that moment instead of at a random one.
+//!
+//! `POLYC_FAILPOINT=<name>[@<n>]` makes the `n`-th arrival (default the first) at the
+//! failpoint `name` print `polyc failpoint <name> reached (pid <pid>); holding until
+//! killed` on stderr and block the calling thread for ever. The test waits for that line
+//! and sends SIGKILL: whatever the process had half done at that point (a checkpoint half
+//! written, an update half applied) is what the next life finds. Unset, a failpoint costs
+//! one relaxed load.
+//!
+//! The failpoints there are:
+//! - `torn-write:<file name>` — in `runfiles::write_atomic`, after half the bytes of
+//!   `<file name>` (e.g. `ckpt-0000000003.bin`) are in its temp file, synced;
+//! - `update` — in the learner, after the first epoch of an update has changed the nets
+//!   in memory and before the update is published or checkpointed.
+
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::OnceLock;
+
+/// The armed failpoint, if any: its name and on which arrival it fires.
+struct Armed {
+    name: String,
+    fire_at: u64,
+    arrivals: AtomicU64,
+}
+
+fn armed() -> Option<&'static Armed> {
+    static ARMED: OnceLock<Option<Armed>> = OnceLock::new();
+    ARMED
+        .get_or_init(|| {
+            let spec = std::env::var("POLYC_FAILPOINT").ok()?;
+            let (name, fire_at) = match spec.rsplit_once('@') {
+                Some((name, n)) => match n.parse::<u64>() {
+                    Ok(n) if n >= 1 => (name.to_string(), n),
+                    _ => {
+                        eprintln!("polyc: ignoring POLYC_FAILPOINT={spec:?}: {n:?} is not a count ≥ 1");
+                        return None;
+                    }
+                },
+                None => (spec, 1),
+            };
+            Some(Armed {
+                name,
+                fire_at,
+                arrivals: AtomicU64::new(0),
+            })
+        })
+        .as_ref()
+}
+
+/// Whether `name` is the armed failpoint (so a caller may skip building a costly name).
+pub fn armed_for(prefix: &str) -> bool {
+    armed().is_some_and(|a| a.name.starts_with(prefix))
+}
+
+/// Arrives at failpoint `name`: returns at once unless it is armed and this is the
+/// arrival it fires on, in which case it never returns.
+pub fn hit(name: &str) {
+    let Some(a) = armed() else { return };
+    if a.name != name || a.arrivals.fetch_add(1, Ordering::Relaxed) + 1 != a.fire_at {
+        return;
+    }
+    eprintln!(
+        "polyc failpoint {name} reached (pid {}); holding until killed",
+        std::process::id()
+    );
+    loop {
+        std::thread::sleep(std::time::Duration::from_secs(3600));
+    }
+}
