@@ -152,11 +152,21 @@ pub async fn run(
     // The (version, content digest) last certified: a version whose content changed
     // (a learner that rewrote it) is certified again.
     let mut last_certified: Option<(u64, String)> = None;
+    let log_path = cfg.run_dir.join("certificates.jsonl");
+    if let Some(cut) = runfiles::drop_torn_last_line(&log_path)? {
+        tracing::warn!(
+            "dropped {cut} bytes of a half-written last line of {}, left by a certifier that was killed",
+            log_path.display()
+        );
+    }
     let mut log = std::fs::OpenOptions::new()
         .create(true)
         .append(true)
-        .open(cfg.run_dir.join("certificates.jsonl"))
+        .open(&log_path)
         .context("opening certificates.jsonl")?;
+    // Failed appends to certificates.jsonl: logged and counted, and the certificate is
+    // still published (the topic, not the file, is what dashboards read).
+    let mut write_errors = 0u64;
     loop {
         let (ckpt, sha256) = match pending.take() {
             Some(c) => c,
@@ -257,11 +267,25 @@ pub async fn run(
                     continue;
                 }
             };
+            // Computed, not yet recorded or published: a kill test's moment.
+            proto::failpoint::hit("certify");
             last_certified = Some((version, sha256.clone()));
             cert.checkpoint_sha256 = Some(sha256.clone());
             cert.checkpoint_incarnation = Some(proto::status::incarnation_hex(incarnation));
             let json = serde_json::to_string(&cert)?;
-            writeln!(log, "{json}").context("appending certificates.jsonl")?;
+            // One write of the whole line, so a kill cannot glue two records together.
+            if let Err(e) = log
+                .write_all(format!("{json}\n").as_bytes())
+                .and_then(|()| log.flush())
+            {
+                write_errors += 1;
+                tracing::error!(
+                    version,
+                    write_errors,
+                    "could not append to {}: {e}",
+                    log_path.display()
+                );
+            }
             let key = keys::certificate(&cfg.run, version);
             let rank = (version, cert.mode == cfg.certify.mode.name());
             if latest_rank.is_none_or(|r| rank >= r) {

@@ -12,7 +12,9 @@
 //! - `torn-write:<file name>` — in `runfiles::write_atomic`, after half the bytes of
 //!   `<file name>` (e.g. `ckpt-0000000003.bin`) are in its temp file, synced;
 //! - `update` — in the learner, after the first epoch of an update has changed the nets
-//!   in memory and before the update is published or checkpointed.
+//!   in memory and before the update is published or checkpointed;
+//! - `certify` — in the certifier, when a certificate is computed and not yet recorded
+//!   in `certificates.jsonl` or published (each pass, heuristic or sound, arrives once).
 
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::OnceLock;

@@ -86,21 +86,47 @@ pub fn remove_temp_files(run_dir: &Path) -> Vec<PathBuf> {
 /// file is whole or missing). A writer killed mid-line leaves such a tail; appending
 /// after it would glue two records into one line no reader can parse.
 pub fn drop_torn_last_line(path: &Path) -> Result<Option<u64>> {
-    let bytes = match std::fs::read(path) {
-        Ok(b) => b,
+    use std::io::{Read, Seek, SeekFrom};
+    let meta = match std::fs::metadata(path) {
+        Ok(m) => m,
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
         Err(e) => return Err(e).with_context(|| format!("reading {}", path.display())),
     };
-    if bytes.last().is_none_or(|&b| b == b'\n') {
+    // Only a regular file can hold a torn line: a device in its place (`/dev/full`,
+    // `/dev/null`) is left alone, and never read (`/dev/full` reads zeros for ever).
+    if !meta.is_file() || meta.len() == 0 {
         return Ok(None);
     }
-    let keep = bytes.iter().rposition(|&b| b == b'\n').map_or(0, |i| i + 1);
-    std::fs::OpenOptions::new()
+    let mut f = std::fs::OpenOptions::new()
+        .read(true)
         .write(true)
         .open(path)
-        .and_then(|f| f.set_len(keep as u64).and_then(|()| f.sync_all()))
+        .with_context(|| format!("opening {}", path.display()))?;
+    let len = meta.len();
+    // Back from the end in blocks until a newline: the last line is short, so one
+    // block read is the usual cost however long the log is.
+    let mut end = len;
+    let mut keep = 0u64;
+    let mut buf = vec![0u8; 4096];
+    while end > 0 {
+        let start = end.saturating_sub(buf.len() as u64);
+        let block = &mut buf[..(end - start) as usize];
+        f.seek(SeekFrom::Start(start))
+            .and_then(|_| f.read_exact(block))
+            .with_context(|| format!("reading {}", path.display()))?;
+        if end == len && block.last() == Some(&b'\n') {
+            return Ok(None);
+        }
+        if let Some(i) = block.iter().rposition(|&b| b == b'\n') {
+            keep = start + i as u64 + 1;
+            break;
+        }
+        end = start;
+    }
+    f.set_len(keep)
+        .and_then(|()| f.sync_all())
         .with_context(|| format!("truncating {}", path.display()))?;
-    Ok(Some((bytes.len() - keep) as u64))
+    Ok(Some(len - keep))
 }
 
 /// `checkpoints/ckpt-<version, 10 digits>.bin` under the run directory: the names sort
@@ -324,6 +350,19 @@ mod tests {
         std::fs::write(&p, b"{\"v\"").unwrap();
         assert_eq!(drop_torn_last_line(&p).unwrap(), Some(4));
         assert_eq!(std::fs::read(&p).unwrap(), b"");
+        // A long log whose torn tail is longer than one read block.
+        let mut long = b"{\"v\":1}\n".repeat(2000);
+        let whole = long.len();
+        long.extend(std::iter::repeat_n(b'x', 10_000));
+        std::fs::write(&p, &long).unwrap();
+        assert_eq!(drop_torn_last_line(&p).unwrap(), Some(10_000));
+        assert_eq!(std::fs::read(&p).unwrap().len(), whole);
+        // A device in the log's place is not read (`/dev/full` never ends) nor cut.
+        for dev in ["/dev/full", "/dev/null"] {
+            if Path::new(dev).exists() {
+                assert_eq!(drop_torn_last_line(Path::new(dev)).unwrap(), None, "{dev}");
+            }
+        }
         std::fs::remove_dir_all(&dir).unwrap();
     }
 

@@ -353,13 +353,11 @@ impl Cluster {
             .collect()
     }
 
-    /// The end of a fault test: stops `learner` gracefully (it must exit 0 and write its
-    /// final checkpoint) and checks the run directory is whole
+    /// The end of a fault test: stops process `name` gracefully (it must exit 0; a
+    /// learner writes its final checkpoint) and checks the run directory is whole
     /// ([`crate::assert_run_dir_whole`]) after `what`.
-    pub async fn stop_and_check_whole(&mut self, learner: &str, what: &str) {
-        self.proc(learner)
-            .stop_cleanly(Duration::from_secs(30))
-            .await;
+    pub async fn stop_and_check_whole(&mut self, name: &str, what: &str) {
+        self.proc(name).stop_cleanly(Duration::from_secs(30)).await;
         crate::assert_run_dir_whole(&self.run_dir(), what);
     }
 
