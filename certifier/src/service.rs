@@ -11,7 +11,6 @@ use proto::net::LatestValue;
 use proto::status::{Certificate, CheckpointPhase, CounterexampleSet, RunPhase};
 use proto::{keys, Checkpoint};
 use serde::{Deserialize, Serialize};
-use std::io::Write;
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Duration;
@@ -152,18 +151,7 @@ pub async fn run(
     // The (version, content digest) last certified: a version whose content changed
     // (a learner that rewrote it) is certified again.
     let mut last_certified: Option<(u64, String)> = None;
-    let log_path = cfg.run_dir.join("certificates.jsonl");
-    if let Some(cut) = runfiles::drop_torn_last_line(&log_path)? {
-        tracing::warn!(
-            "dropped {cut} bytes of a half-written last line of {}, left by a certifier that was killed",
-            log_path.display()
-        );
-    }
-    let mut log = std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(&log_path)
-        .context("opening certificates.jsonl")?;
+    let mut log = runfiles::JsonLines::open(&cfg.run_dir.join("certificates.jsonl"))?;
     // Failed appends to certificates.jsonl: logged and counted, and the certificate is
     // still published (the topic, not the file, is what dashboards read).
     let mut write_errors = 0u64;
@@ -273,18 +261,9 @@ pub async fn run(
             cert.checkpoint_sha256 = Some(sha256.clone());
             cert.checkpoint_incarnation = Some(proto::status::incarnation_hex(incarnation));
             let json = serde_json::to_string(&cert)?;
-            // One write of the whole line, so a kill cannot glue two records together.
-            if let Err(e) = log
-                .write_all(format!("{json}\n").as_bytes())
-                .and_then(|()| log.flush())
-            {
+            if let Err(e) = log.append(&json) {
                 write_errors += 1;
-                tracing::error!(
-                    version,
-                    write_errors,
-                    "could not append to {}: {e}",
-                    log_path.display()
-                );
+                tracing::error!(version, write_errors, "{e:#}");
             }
             let key = keys::certificate(&cfg.run, version);
             let rank = (version, cert.mode == cfg.certify.mode.name());

@@ -16,7 +16,6 @@ use proto::{keys, Checkpoint, DecodeError, PolicyWeights, TransitionBatch};
 use runfiles::{mlp_to_wire, norm_to_wire};
 use serde::{Deserialize, Serialize};
 use std::collections::{BTreeSet, VecDeque};
-use std::io::Write;
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Instant;
@@ -630,20 +629,7 @@ pub async fn run(
         &cfg.run_dir.join("config.json"),
         serde_json::to_string_pretty(&cfg)?.as_bytes(),
     )?;
-    let metrics_path = cfg.run_dir.join("metrics.jsonl");
-    if let Some(cut) = runfiles::drop_torn_last_line(&metrics_path)
-        .with_context(|| format!("checking {}", metrics_path.display()))?
-    {
-        tracing::warn!(
-            "dropped {cut} bytes of a half-written last line of {}, left by a learner that was killed",
-            metrics_path.display()
-        );
-    }
-    let mut metrics_log = std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(&metrics_path)
-        .context("opening metrics.jsonl")?;
+    let mut metrics_log = runfiles::JsonLines::open(&cfg.run_dir.join("metrics.jsonl"))?;
 
     let mut l = Learner {
         incarnation,
@@ -815,16 +801,10 @@ pub async fn run(
                 let mut m = l.metrics(&stats, w, update_s);
                 m.steps_per_s =
                     (l.counters.env_steps - start_steps) as f64 / started.elapsed().as_secs_f64().max(1e-9);
-                // One write of the whole line: a kill between pieces would glue the
-                // next life's first line onto half of this one.
-                let line = format!("{}\n", serde_json::to_string(&m)?);
-                if let Err(e) = metrics_log
-                    .write_all(line.as_bytes())
-                    .and_then(|()| metrics_log.flush())
-                {
+                if let Err(e) = metrics_log.append(&serde_json::to_string(&m)?) {
                     l.counters.write_errors += 1;
                     m.write_errors = l.counters.write_errors;
-                    tracing::error!(version = l.version, errors = l.counters.write_errors, "could not append to metrics.jsonl: {e}");
+                    tracing::error!(version = l.version, errors = l.counters.write_errors, "could not append to metrics.jsonl: {e:#}");
                 }
                 proto::net::put_json(&session, &metrics_key, &m).await?;
                 tracing::debug!(version = l.version, ?m.mean_return, risk = stats.metrics.lyapunov_risk, "update");

@@ -50,7 +50,8 @@ fn armed() -> Option<&'static Armed> {
         .as_ref()
 }
 
-/// Whether `name` is the armed failpoint (so a caller may skip building a costly name).
+/// Whether the armed failpoint's name starts with `prefix` (so a caller may skip
+/// building a name it would only compare).
 pub fn armed_for(prefix: &str) -> bool {
     armed().is_some_and(|a| a.name.starts_with(prefix))
 }

@@ -81,6 +81,45 @@ pub fn remove_temp_files(run_dir: &Path) -> Vec<PathBuf> {
     removed
 }
 
+/// An append-only log of one JSON record per line (`metrics.jsonl`,
+/// `certificates.jsonl`). Opening it cuts off a half-written last line a killed writer
+/// left (logged), and each record goes out in one `write`, so a kill cannot glue two
+/// records into one line.
+pub struct JsonLines {
+    file: std::fs::File,
+    path: PathBuf,
+}
+
+impl JsonLines {
+    /// Opens (creating) the log at `path` for appending, after [`drop_torn_last_line`].
+    pub fn open(path: &Path) -> Result<Self> {
+        if let Some(cut) = drop_torn_last_line(path)? {
+            tracing::warn!(
+                "dropped {cut} bytes of a half-written last line of {}, left by a writer that was killed",
+                path.display()
+            );
+        }
+        let file = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(path)
+            .with_context(|| format!("opening {}", path.display()))?;
+        Ok(Self {
+            file,
+            path: path.to_path_buf(),
+        })
+    }
+
+    /// Appends `record` (one line of JSON, no newline) and its newline in one write.
+    pub fn append(&mut self, record: &str) -> Result<()> {
+        let line = format!("{record}\n");
+        self.file
+            .write_all(line.as_bytes())
+            .and_then(|()| self.file.flush())
+            .with_context(|| format!("appending to {}", self.path.display()))
+    }
+}
+
 /// Cuts an append-only log of lines (`metrics.jsonl`) back to its last complete line,
 /// returning how many bytes of a half-written last line it dropped (`None` when the
 /// file is whole or missing). A writer killed mid-line leaves such a tail; appending

@@ -20,7 +20,7 @@ pub mod wire;
 pub use files::{
     checkpoint_path, checkpoint_version, drop_torn_last_line, high_water_path, is_temp_name, load,
     load_latest, load_with_digest, lock_run_dir, read_high_water, remove_temp_files, sha256_hex,
-    write_atomic, write_high_water, RunLock,
+    write_atomic, write_high_water, JsonLines, RunLock,
 };
 pub use wire::{
     critic_from_checkpoint, mlp_from_wire, mlp_to_wire, norm_from_wire, norm_to_wire,

@@ -369,6 +369,17 @@ pub async fn wait_listening(port: u16, timeout: Duration, procs: &mut [&mut Proc
     }
 }
 
+/// A learner for kill tests: small batches, a checkpoint after every update, and no
+/// stop at "solved" (the kills are what such a run is about; a solved run would go on to
+/// polish and certify).
+pub const KILL_TEST_LEARNER: [&str; 5] = [
+    "--batch-size",
+    "2048",
+    "--checkpoint-every",
+    "1",
+    "--no-early-stop",
+];
+
 /// Small, quick segments for an actor in a test: 2 envs × 1024 steps, and at most
 /// 500 ms of waiting for new weights.
 pub const QUICK_ACTOR: [&str; 6] = ["--n-envs", "2", "--n-steps", "1024", "--max-wait-ms", "500"];

@@ -9,15 +9,7 @@ use polyc_tests::*;
 use proto::status::{EvalMetrics, LearnerMetrics};
 use std::time::{Duration, Instant};
 
-/// Small batches, a checkpoint after every update, and no stop at "solved": the kills
-/// are what this run is about (a solved run would go on to polish and certify).
-const LEARNER: [&str; 5] = [
-    "--batch-size",
-    "2048",
-    "--checkpoint-every",
-    "1",
-    "--no-early-stop",
-];
+const LEARNER: [&str; 5] = KILL_TEST_LEARNER;
 const LIVES: usize = 8;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

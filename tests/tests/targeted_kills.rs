@@ -12,13 +12,7 @@ use polyc_tests::*;
 use proto::status::{EvalMetrics, LearnerMetrics};
 use std::time::{Duration, Instant};
 
-const LEARNER: [&str; 5] = [
-    "--batch-size",
-    "2048",
-    "--checkpoint-every",
-    "1",
-    "--no-early-stop",
-];
+const LEARNER: [&str; 5] = KILL_TEST_LEARNER;
 
 type Sub = zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>;
 
