@@ -51,6 +51,8 @@ def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--results", default="/tmp/bench-results")
     p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3, 4])
+    p.add_argument("--algo", choices=["ppo", "sac"], default="ppo",
+                   help="which pair the results are: SB3 PPO vs polyc, or SB3 SAC vs polyc --algo sac")
     a = p.parse_args()
     R = a.results
 
@@ -67,7 +69,8 @@ def main() -> None:
             return None
         return d.get("solved_at_env_steps") if d.get("solved_at_env_steps") is not None else d.get("env_steps")
 
-    lines = ["# SB3 PPO vs polyc on Pendulum-v1", ""]
+    A = a.algo.upper()
+    lines = [f"# SB3 {A} vs polyc{' --algo ' + a.algo if a.algo != 'ppo' else ''} on Pendulum-v1", ""]
     for name in ("machine.txt", "commands.txt"):
         path = os.path.join(R, name)
         if os.path.exists(path):
@@ -89,7 +92,7 @@ def main() -> None:
                  med([g(d, "eval_mean_return") for d in ok]), med([g(d, "heldout_mean_return") for d in ok]),
                  f"{sum(bool(d.get('heldout_solved')) for d in ok)}/{len(a.seeds)}", ""])
     v = next((d["versions"] for d in ok), {})
-    lines += ["## SB3 PPO (RL Zoo Pendulum-v1 hyperparameters)", "",
+    lines += [f"## SB3 {A} (RL Zoo Pendulum-v1 hyperparameters)", "",
               "versions: " + ", ".join(f"{k} {x}" for k, x in v.items()), "",
               table(["seed", "solved", "env steps", "train s (no eval)", "eval s", "total s (train+eval)",
                      "eval return (stop set)", "held-out return", "held-out solved", "torch threads"], rows), ""]
@@ -142,7 +145,9 @@ def main() -> None:
         "steps it used up to the budget); the `solved` median column gives the count solved.",
         "- Both sides call an update solved when the deterministic policy's mean return over "
         "100 episodes (a fixed set of initial states from the reset distribution) is >= -200, "
-        "evaluated after every update of 4096 env steps, and stop there.",
+        ("evaluated after every update of 4096 env steps, and stop there." if a.algo == "ppo" else
+         "evaluated every 256 env steps (SB3) / after every publication of 256 transitions (polyc), "
+         "and stop there."),
         "- The stop set decides when to stop, so its figure favours the luckiest update. Both sides "
         "also run the final policy on 100 held-out episodes (other seeds from the same reset "
         "distribution, never used for the stop decision): `held-out return` and `held-out solved`.",

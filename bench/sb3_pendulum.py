@@ -1,6 +1,12 @@
 #!/usr/bin/env python3
-"""Stable-Baselines3 PPO on gymnasium Pendulum-v1: time to "solved", for comparison
-with `polyc up --env pendulum` (see bench/compare.sh).
+"""Stable-Baselines3 PPO or SAC on gymnasium Pendulum-v1: time to "solved", for
+comparison with `polyc up --env pendulum [--algo sac]` (see bench/compare.sh).
+
+SAC (--algo sac): RL Zoo's hyperparams/sac.yml Pendulum-v1 entry, learning_rate 1e-3,
+everything else SB3's default (one env, buffer 1e6, learning_starts 100, batch 256,
+tau 0.005, gamma 0.99, train_freq 1, gradient_steps 1, ent_coef auto, net_arch
+[256, 256] ReLU unless --net-arch says otherwise). It is evaluated every
+--sac-eval-every env steps (256: polyc's SAC publishes weights every 256 transitions).
 
 Hyperparameters are RL Zoo's tuned Pendulum-v1 entry (rl-baselines3-zoo
 hyperparams/ppo.yml): n_envs 4, MlpPolicy, n_steps 1024, gae_lambda 0.95, gamma 0.9,
@@ -57,6 +63,10 @@ def parse_args() -> argparse.Namespace:
         "1 and with 2 threads first and use the faster (default 1: faster on this "
         "2-core machine, see bench/README.md)",
     )
+    p.add_argument("--algo", choices=["ppo", "sac"], default="ppo")
+    p.add_argument("--net-arch", default=None,
+                   help="SAC only: hidden widths, e.g. 64,64 (default SB3's 256,256)")
+    p.add_argument("--sac-eval-every", type=int, default=256)
     p.add_argument("--out", default=None, help="write the result JSON here")
     p.add_argument("--quiet", action="store_true", help="no per-evaluation lines")
     return p.parse_args()
@@ -76,6 +86,24 @@ ZOO = dict(
     use_sde=True,
     sde_sample_freq=4,
 )
+
+
+# RL Zoo hyperparams/sac.yml, Pendulum-v1.
+ZOO_SAC = dict(policy="MlpPolicy", learning_rate=1e-3)
+
+
+def make_sac(seed: int, net_arch):
+    from stable_baselines3 import SAC
+    import gymnasium as gym
+
+    hp = dict(ZOO_SAC)
+    policy = hp.pop("policy")
+    kwargs = {}
+    if net_arch:
+        kwargs["policy_kwargs"] = dict(net_arch=net_arch)
+    env = gym.make("Pendulum-v1")
+    env.reset(seed=seed)
+    return SAC(policy, env, seed=seed, device="cpu", verbose=0, **hp, **kwargs)
 
 
 def make_model(seed: int):
@@ -116,7 +144,7 @@ class LockstepEval:
         return float(returns.mean()), float(returns.std())
 
 
-def make_callback(evaluate, solved_return: float, quiet: bool, t_learn: list):
+def make_callback(evaluate, solved_return: float, quiet: bool, t_learn: list, eval_every: int = 0):
     from stable_baselines3.common.callbacks import BaseCallback
 
     class SolveCallback(BaseCallback):
@@ -156,10 +184,13 @@ def make_callback(evaluate, solved_return: float, quiet: bool, t_learn: list):
                 self.solved_at = steps
 
         def _on_rollout_start(self) -> None:
-            if self.model.num_timesteps > 0 and self.solved_at is None:
+            if not eval_every and self.model.num_timesteps > 0 and self.solved_at is None:
                 self._evaluate()
 
         def _on_step(self) -> bool:
+            # SAC trains every step: evaluate every `eval_every` env steps instead.
+            if eval_every and self.model.num_timesteps % eval_every == 0 and self.solved_at is None:
+                self._evaluate()
             return self.solved_at is None
 
         def _on_training_end(self) -> None:
@@ -199,10 +230,12 @@ def main() -> int:
     torch.set_num_threads(threads)
 
     t0 = time.perf_counter()
-    model = make_model(a.seed)
+    net_arch = [int(w) for w in a.net_arch.split(",")] if a.net_arch else None
+    model = make_sac(a.seed, net_arch) if a.algo == "sac" else make_model(a.seed)
     evaluate = LockstepEval(a.eval_episodes, 1_000_000 + a.seed * 1000)
     t_learn = [0.0]
-    cb = make_callback(evaluate, a.solved_return, a.quiet, t_learn)
+    cb = make_callback(evaluate, a.solved_return, a.quiet, t_learn,
+                       a.sac_eval_every if a.algo == "sac" else 0)
     setup_wall_s = time.perf_counter() - t0
 
     t_learn[0] = time.perf_counter()
@@ -217,7 +250,7 @@ def main() -> int:
     env_steps = cb.solved_at if solved else cb.evaluated_at
     mean, std = cb.last if cb.last is not None else (float("-inf"), 0.0)
     res = dict(
-        algo="sb3-ppo",
+        algo=f"sb3-{a.algo}",
         env="Pendulum-v1",
         seed=a.seed,
         solved=solved,
@@ -239,7 +272,9 @@ def main() -> int:
         max_steps=a.max_steps,
         torch_threads=threads,
         thread_calibration_s=calibration,
-        hyperparams=dict(ZOO, batch_size=model.batch_size),
+        hyperparams=(dict(ZOO_SAC, net_arch=net_arch or [256, 256], batch_size=model.batch_size,
+                          eval_every=a.sac_eval_every)
+                     if a.algo == "sac" else dict(ZOO, batch_size=model.batch_size)),
         loadavg_start=load_start,
         loadavg_end=os.getloadavg(),
         versions=dict(
@@ -256,7 +291,7 @@ def main() -> int:
         with open(a.out, "w") as f:
             f.write(text + "\n")
     print(
-        f"sb3-ppo seed {a.seed}: {'SOLVED' if solved else 'NOT SOLVED'} at {env_steps} env steps, "
+        f"sb3-{a.algo} seed {a.seed}: {'SOLVED' if solved else 'NOT SOLVED'} at {env_steps} env steps, "
         f"eval {mean:.1f} (held out {heldout_mean:.1f}), train {res['train_wall_s']:.1f}s + eval {res['eval_wall_s']:.1f}s "
         f"= {res['total_wall_s']:.1f}s (torch threads {threads})",
         file=sys.stderr,

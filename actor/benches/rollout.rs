@@ -12,6 +12,7 @@ use rand::SeedableRng;
 fn policy() -> Policy {
     let mut rng = StdRng::seed_from_u64(0);
     Policy {
+        squashed: None,
         version: 0,
         norm: RunningNorm::new(3, 10.0, true),
         mean: Mlp::new(&[3, 64, 64, 1], 0.01, &mut rng),

@@ -18,6 +18,14 @@ pub struct EvalReport {
     pub min_return: f64,
     pub returns: Vec<f64>,
     pub steps: u64,
+    /// Per episode, for an environment with a periodic state axis (Pendulum's θ, kept
+    /// unwrapped in the state): the largest |x| reached on that axis …
+    pub max_abs_angle: Vec<f64>,
+    /// … and whether it left the axis's domain (−π, π], i.e. the pendulum passed the
+    /// bottom and fell over (or went round), the paper's Fig. 2 criterion.
+    pub fell_over: Vec<bool>,
+    /// Fraction of episodes that fell over (None without a periodic axis).
+    pub fell_over_fraction: Option<f64>,
 }
 
 /// Runs `episodes` episodes in parallel with the policy mean (actions clipped to the
@@ -42,6 +50,19 @@ pub fn evaluate(
     let mut done = vec![false; episodes];
     let mut obs = vec![0.0f32; episodes * od];
     let mut steps = 0u64;
+    let angle = spec.periodic.iter().position(|&p| p);
+    let mut max_abs = vec![0.0f64; episodes];
+    let mut fell = vec![false; episodes];
+    let mut track = |e: usize, s: &[f64]| {
+        if let Some(k) = angle {
+            let (lo, hi) = spec.domain[k];
+            max_abs[e] = max_abs[e].max(s[k].abs());
+            fell[e] |= s[k] < lo || s[k] > hi;
+        }
+    };
+    for e in 0..episodes {
+        track(e, &states[e * sd..(e + 1) * sd]);
+    }
     if let Some(w) = csv.as_deref_mut() {
         let mut h = vec!["episode".to_string(), "step".to_string()];
         h.extend(spec.state_names.iter().map(|s| s.to_string()));
@@ -73,6 +94,7 @@ pub fn evaluate(
             let r = env.step(s, &applied);
             returns[e] += r;
             steps += 1;
+            track(e, s);
             if let Some(w) = csv.as_deref_mut() {
                 let mut row = format!("{e},{t}");
                 for x in &before {
@@ -102,6 +124,9 @@ pub fn evaluate(
         min_return: returns.iter().cloned().fold(f64::INFINITY, f64::min),
         returns,
         steps,
+        fell_over_fraction: angle.map(|_| fell.iter().filter(|&&f| f).count() as f64 / n),
+        max_abs_angle: if angle.is_some() { max_abs } else { Vec::new() },
+        fell_over: if angle.is_some() { fell } else { Vec::new() },
     })
 }
 

@@ -62,9 +62,7 @@ impl Rollout {
         for _ in 0..n_steps {
             self.envs.observe(&mut self.obs);
             let raw = Mat::from_column_slice(od, n, &self.obs);
-            let mean = policy.mean.forward(&policy.norm.normalized(&raw));
-            let actions = policy.dist.sample(&mean, rng);
-            let logp = policy.dist.log_prob(&mean, &actions);
+            let (mean, actions, logp) = policy.sample(&raw, rng);
             if self.mean_transitions {
                 self.envs.probe(mean.as_slice(), &mut self.probe);
                 b.next_obs_mean.extend_from_slice(&self.probe);

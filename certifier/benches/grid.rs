@@ -13,6 +13,7 @@ fn bench(c: &mut Criterion) {
     let mut rng = StdRng::seed_from_u64(0);
     let norm = RunningNorm::new(3, 10.0, true);
     let policy = Policy {
+        squashed: None,
         version: 0,
         norm: norm.clone(),
         mean: Mlp::new(&[3, 64, 64, 1], 0.01, &mut rng),

@@ -12,6 +12,7 @@ use rand::SeedableRng;
 fn bench(c: &mut Criterion) {
     let mut rng = StdRng::seed_from_u64(0);
     let policy = Policy {
+        squashed: None,
         version: 0,
         norm: RunningNorm::new(3, 10.0, false),
         mean: Mlp::new(&[3, 64, 64, 1], 0.01, &mut rng),

@@ -352,6 +352,7 @@ mod tests {
         let mut rng = StdRng::seed_from_u64(3);
         let norm = RunningNorm::new(3, 10.0, true);
         let policy = Policy {
+            squashed: None,
             version: 7,
             norm: norm.clone(),
             mean: Mlp::new(&[3, 8, 1], 0.01, &mut rng),

@@ -86,6 +86,7 @@ impl Candidate for Quadratic {
 fn zero_policy() -> Policy {
     let sizes = [2, 4, 1];
     Policy {
+        squashed: None,
         version: 0,
         norm: RunningNorm::new(2, 10.0, false),
         mean: Mlp::from_flat(&sizes, &[0.0; 2 * 4 + 4 + 4 + 1]).unwrap(),

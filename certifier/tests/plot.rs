@@ -14,6 +14,7 @@ use std::sync::Arc;
 fn zero_policy(obs_dim: usize) -> Policy {
     let sizes = [obs_dim, 4, 1];
     Policy {
+        squashed: None,
         version: 0,
         norm: RunningNorm::new(obs_dim, 10.0, false),
         mean: Mlp::from_flat(&sizes, &vec![0.0; obs_dim * 4 + 4 + 4 + 1]).unwrap(),

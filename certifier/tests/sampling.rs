@@ -72,6 +72,7 @@ impl Candidate for Square {
 
 fn zero_policy() -> Policy {
     Policy {
+        squashed: None,
         version: 0,
         norm: RunningNorm::new(2, 10.0, false),
         mean: Mlp::from_flat(&[2, 4, 1], &[0.0; 2 * 4 + 4 + 4 + 1]).unwrap(),

@@ -45,6 +45,7 @@ fn certificate_json_with(mode: polyc_certifier::Mode, method: polyc_certifier::M
     let mut rng = StdRng::seed_from_u64(3);
     let norm = RunningNorm::new(3, 10.0, true);
     let policy = Policy {
+        squashed: None,
         version: 7,
         norm: norm.clone(),
         mean: Mlp::new(&[3, 16, 1], 0.01, &mut rng),

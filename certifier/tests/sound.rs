@@ -119,6 +119,7 @@ fn linear_policy(k: &[[f32; 2]]) -> Policy {
         mean.weights[0][(i, 1)] = row[1];
     }
     Policy {
+        squashed: None,
         version: 0,
         norm: RunningNorm::new(2, 10.0, false),
         mean,
@@ -738,6 +739,7 @@ fn lqr_candidate_certifies_the_pendulum_in_sound_mode() {
     mean.weights[0][(0, 1)] = -10.0;
     mean.weights[0][(0, 2)] = -2.0;
     let policy = Policy {
+        squashed: None,
         version: 0,
         norm: RunningNorm::new(3, 10.0, false),
         mean,

@@ -257,8 +257,59 @@ pub struct RunArgs {
     /// Seconds to wait for the final checkpoint's certificate (0 = do not wait).
     #[arg(long, default_value_t = 600)]
     pub certify_timeout_s: u64,
+    /// Learning algorithm: polyc (PPO with the Lyapunov-shaped advantage), ppo (the
+    /// same with β = 0) or sac (off-policy; its Lyapunov critic is fitted in the polish
+    /// phase).
+    #[arg(long = "algo", default_value = "polyc", value_parser = ["polyc", "ppo", "sac"])]
+    pub algorithm: String,
+    /// SAC: JSON file with any SacConfig fields (see README); flags below override it.
+    #[arg(long)]
+    pub sac_config: Option<PathBuf>,
+    /// SAC: gradient steps per transition received (update-to-data ratio).
+    #[arg(long, value_parser = nonneg_f32, allow_negative_numbers = true)]
+    pub utd: Option<f32>,
+    /// Transitions per polish update (default: the batch size; SAC: 4096, POLYC's
+    /// default batch, so its critic polish sees what POLYC's does).
+    #[arg(long, value_parser = positive_usize)]
+    pub polish_batch_size: Option<usize>,
     #[command(flatten)]
     pub algo: AlgoArgs,
+}
+
+/// SAC's polish batch when none is given: `polyc up`'s default POLYC batch
+/// (2 actors × 2 envs × 1024 steps).
+pub const SAC_POLISH_BATCH: usize = 4096;
+/// `polyc up --algo sac`'s batch (transitions per publication) when none is given.
+pub const SAC_BATCH: usize = 256;
+
+impl RunArgs {
+    /// `--algo sac`'s configuration, or None for the on-policy algorithms.
+    pub fn sac_config(&self) -> anyhow::Result<Option<learner::SacConfig>> {
+        use anyhow::Context;
+        if self.algorithm != "sac" {
+            if self.sac_config.is_some() || self.utd.is_some() {
+                anyhow::bail!(
+                    "--sac-config and --utd are SAC's; pass --algo sac (got --algo {})",
+                    self.algorithm
+                );
+            }
+            return Ok(None);
+        }
+        let mut c = match &self.sac_config {
+            Some(p) => {
+                let text = std::fs::read_to_string(p)
+                    .with_context(|| format!("reading {}", p.display()))?;
+                serde_json::from_str(&text)
+                    .with_context(|| format!("parsing SAC config {}", p.display()))?
+            }
+            None => learner::SacConfig::default(),
+        };
+        if let Some(u) = self.utd {
+            c.utd = u;
+        }
+        c.validate()?;
+        Ok(Some(c))
+    }
 }
 
 impl RunArgs {
@@ -295,7 +346,24 @@ impl RunArgs {
                 final_cert_mode: final_cert_mode.to_string(),
                 certify_timeout_s: self.certify_timeout_s,
             },
-            algo: self.algo.config()?,
+            algo: {
+                let c = self.algo.config()?;
+                if self.algorithm == "ppo" {
+                    if self.algo.beta.is_some_and(|b| b != 0.0) {
+                        anyhow::bail!(
+                            "--algo ppo is POLYC with β = 0; drop --beta {}",
+                            self.algo.beta.unwrap_or(0.0)
+                        );
+                    }
+                    PolycConfig { beta: 0.0, ..c }
+                } else {
+                    c
+                }
+            },
+            polish_batch_size: self
+                .polish_batch_size
+                .or((self.algorithm == "sac").then_some(SAC_POLISH_BATCH)),
+            sac: self.sac_config()?,
         })
     }
 }

@@ -85,9 +85,9 @@ struct LearnerArgs {
     /// Environment id.
     #[arg(long, default_value = "pendulum", value_parser = env_id)]
     env: String,
-    /// Transitions per update, gathered across workers.
-    #[arg(long, default_value_t = 4096, value_parser = positive_usize)]
-    batch_size: usize,
+    /// Transitions per update, gathered across workers (default 4096; SAC: 256).
+    #[arg(long, value_parser = positive_usize)]
+    batch_size: Option<usize>,
     /// Parent of run directories.
     #[arg(long, default_value = "runs")]
     runs_dir: PathBuf,
@@ -213,6 +213,10 @@ struct EvalArgs {
     /// Write one CSV row per step here.
     #[arg(long)]
     out: Option<PathBuf>,
+    /// Also print the whole report (per-episode returns, largest |angle|, fell over)
+    /// as one JSON line.
+    #[arg(long)]
+    json: bool,
 }
 
 #[derive(clap::Args)]
@@ -336,7 +340,11 @@ async fn dispatch(cmd: Cmd) -> Result<()> {
                 a.run.clone(),
                 a.env,
                 format!("learner-{}", std::process::id()),
-                a.batch_size,
+                a.batch_size.unwrap_or(if a.run_args.algorithm == "sac" {
+                    args::SAC_BATCH
+                } else {
+                    4096
+                }),
                 a.runs_dir.join(&a.run),
                 a.resume,
                 a.final_cert_mode.name(),
@@ -381,6 +389,18 @@ async fn dispatch(cmd: Cmd) -> Result<()> {
                 "mean return {:.2} ± {:.2} over {} episodes (env {}, checkpoint version {})",
                 e.report.mean_return, e.report.std_return, e.report.episodes, e.env, e.version
             );
+            if let Some(f) = e.report.fell_over_fraction {
+                let max = e.report.max_abs_angle.iter().cloned().fold(0.0, f64::max);
+                println!(
+                    "fell over (the angle left (−π, π]) in {} of {} episodes ({:.1} %); largest |angle| {max:.3} rad",
+                    e.report.fell_over.iter().filter(|&&x| x).count(),
+                    e.report.episodes,
+                    100.0 * f
+                );
+            }
+            if a.json {
+                println!("{}", serde_json::to_string(&e)?);
+            }
             Ok(())
         }
         Cmd::Certify(a) => {

@@ -66,9 +66,11 @@ pub async fn run(a: UpArgs) -> Result<()> {
     let env = envs::make(&a.env)?;
     let certify = a.cert.config();
     certify.validate(env.spec()).context("certifier settings")?;
-    let batch_size = a
-        .batch_size
-        .unwrap_or(a.actors * a.workers.n_envs * a.workers.n_steps);
+    let batch_size = a.batch_size.unwrap_or(if a.run_args.algorithm == "sac" {
+        SAC_BATCH
+    } else {
+        a.actors * a.workers.n_envs * a.workers.n_steps
+    });
     let lcfg = a.run_args.learner_config(
         run.clone(),
         a.env.clone(),

@@ -31,6 +31,7 @@ fn bench(c: &mut Criterion) {
     ] {
         let agent = Polyc::new(cfg, &spec, eq.clone(), 0);
         let policy = Policy {
+            squashed: None,
             version: 0,
             norm: agent.norm.clone(),
             mean: agent.policy.clone(),

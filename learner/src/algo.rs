@@ -1346,6 +1346,7 @@ mod tests {
     fn batch(a: &Polyc, seed: u64) -> proto::TransitionBatch {
         let (env, _, _) = pendulum();
         let policy = nn::Policy {
+            squashed: None,
             version: 0,
             norm: a.norm.clone(),
             mean: a.policy.clone(),

@@ -3,9 +3,10 @@
 //! checkpoint files is `runfiles`' (no role owns the files).
 
 use crate::algo::{Polyc, PolycConfig};
-use anyhow::{bail, Result};
-use nn::{Adam, AdamState, DiagGaussian, Vector};
-use proto::{Checkpoint, OptimizerState};
+use crate::sac::Sac;
+use anyhow::{bail, Context, Result};
+use nn::{Activation, Adam, AdamState, DiagGaussian, Mlp, SquashedPolicy, Vector};
+use proto::{Checkpoint, OffPolicyState, OptimizerState, SquashedHead};
 use runfiles::{mlp_from_wire, mlp_to_wire, norm_from_wire, norm_to_wire};
 
 fn opt_to_wire(a: &Adam) -> OptimizerState {
@@ -66,6 +67,8 @@ pub fn to_checkpoint(
         beta: p.beta,
         config_json,
         counters_json,
+        squashed: None,
+        off_policy: None,
     }
 }
 
@@ -93,5 +96,80 @@ pub fn restore(p: &mut Polyc, c: &Checkpoint) -> Result<()> {
     p.value_opt = opt_from_wire(&c.value_opt, cfg.lr);
     p.critic_opt = opt_from_wire(&c.critic_opt, cfg.critic_lr);
     p.beta = c.beta;
+    Ok(())
+}
+
+/// A SAC learner's state: its Lyapunov learner's fields (whose policy is SAC's
+/// deterministic net), the squashed head, and the off-policy nets and optimisers. The
+/// replay buffer is not stored.
+pub fn sac_to_checkpoint(
+    s: &Sac,
+    stamp: Stamp<'_>,
+    config_json: String,
+    counters_json: String,
+) -> Checkpoint {
+    let mut c = to_checkpoint(&s.lyapunov, stamp, config_json, counters_json);
+    c.squashed = Some(SquashedHead {
+        log_std: mlp_to_wire(&s.log_std),
+    });
+    c.off_policy = Some(OffPolicyState {
+        algo: "sac".into(),
+        critics: s.q.iter().map(mlp_to_wire).collect(),
+        targets: s.q_target.iter().map(mlp_to_wire).collect(),
+        actor_opt: opt_to_wire(&s.actor_opt),
+        critic_opts: s.q_opt.iter().map(opt_to_wire).collect(),
+        log_alpha: s.log_alpha,
+        alpha_opt: opt_to_wire(&s.alpha_opt),
+        log_lambda: 0.0,
+        lambda_opt: opt_to_wire(&Adam::new(1, 0.0)),
+        gradient_steps: s.gradient_steps,
+    });
+    c
+}
+
+/// Restores a SAC learner (built with the same config) from its checkpoint.
+pub fn restore_sac(s: &mut Sac, c: &Checkpoint) -> Result<()> {
+    let (Some(head), Some(off)) = (&c.squashed, &c.off_policy) else {
+        bail!("this checkpoint holds no SAC state (it was written by an on-policy learner)");
+    };
+    if off.algo != "sac" || off.critics.len() != 2 {
+        bail!(
+            "this checkpoint holds {} state with {} critics, not SAC's twin Q nets",
+            off.algo,
+            off.critics.len()
+        );
+    }
+    restore(&mut s.lyapunov, c)?;
+    let (pre_mean, scale) = SquashedPolicy::split(&s.lyapunov.policy)
+        .context("the checkpoint's policy net does not end in a scale layer")?;
+    let relu = |w| -> Result<Mlp> {
+        let m = mlp_from_wire(w)?;
+        Ok(Mlp::from_flat_with(
+            &m.sizes(),
+            &m.to_flat(),
+            Activation::Relu,
+        )?)
+    };
+    let q = [relu(&off.critics[0])?, relu(&off.critics[1])?];
+    if q[0].sizes() != s.q[0].sizes() {
+        bail!(
+            "checkpoint Q sizes {:?} differ from this configuration's {:?}",
+            q[0].sizes(),
+            s.q[0].sizes()
+        );
+    }
+    s.q_target = [relu(&off.targets[0])?, relu(&off.targets[1])?];
+    s.q = q;
+    s.pre_mean = pre_mean;
+    s.scale = scale;
+    s.log_std = mlp_from_wire(&head.log_std)?;
+    s.actor_opt = opt_from_wire(&off.actor_opt, s.cfg.lr);
+    s.q_opt = [
+        opt_from_wire(&off.critic_opts[0], s.cfg.lr),
+        opt_from_wire(&off.critic_opts[1], s.cfg.lr),
+    ];
+    s.log_alpha = off.log_alpha;
+    s.alpha_opt = opt_from_wire(&off.alpha_opt, s.cfg.lr);
+    s.gradient_steps = off.gradient_steps;
     Ok(())
 }

@@ -723,6 +723,7 @@ mod tests {
             s.fill(0.0);
         }
         Policy {
+            squashed: None,
             version: 0,
             norm: RunningNorm::new(2, 10.0, false),
             mean,

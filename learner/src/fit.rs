@@ -130,6 +130,8 @@ mod tests {
                 critic_epochs: 2,
                 ..PolycConfig::default()
             },
+            sac: None,
+            polish_batch_size: None,
         };
         let p = Polyc::new(cfg.algo.clone(), &spec, eq, cfg.seed);
         checkpoint::to_checkpoint(

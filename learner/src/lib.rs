@@ -19,17 +19,21 @@
 //! certifier's counterexample states once under its current policy mean (a counterexample
 //! is a bare state; [`algo::Counterexamples`]).
 
+pub mod agent;
 pub mod algo;
 pub mod checkpoint;
 pub mod cost_to_go;
 pub mod fit;
 pub mod lifecycle;
 pub mod ppo;
+pub mod sac;
 pub mod sequence;
 pub mod service;
 
+pub use agent::Agent;
 pub use algo::{Counterexamples, Polyc, PolycConfig, Segment, UpdateStats};
 pub use cost_to_go::{fit_cost_to_go, CostToGoConfig, CostToGoReport};
 pub use fit::{fit_critic, FitCriticConfig, FittedCritic};
 pub use lifecycle::RunPlan;
+pub use sac::{Sac, SacConfig};
 pub use service::{run, Counters, LearnerConfig, LearnerSummary, DEFAULT_COUNTEREXAMPLE_BUFFER};

@@ -2,9 +2,11 @@
 //! runs [`Polyc::update`], publishes weights and checkpoints, answers `get`s for them,
 //! and keeps the certifier's counterexamples for the critic's risk.
 
-use crate::algo::{Counterexamples, Polyc, PolycConfig, Segment, UpdateStats};
+use crate::agent::Agent;
+use crate::algo::{Counterexamples, PolycConfig, Segment, UpdateStats};
 use crate::checkpoint;
 use crate::lifecycle::{self, FinalCertificates, LifecycleState, RunPlan};
+use crate::sac::SacConfig;
 use crate::sequence::SeqFilter;
 use anyhow::{bail, Context, Result};
 use proto::net::LatestValue;
@@ -61,13 +63,24 @@ pub struct LearnerConfig {
     /// Evaluation, early stop, the final certificate and the summary.
     #[serde(default)]
     pub plan: RunPlan,
+    /// POLYC's hyper-parameters (for SAC: those of the Lyapunov critic it polishes).
     pub algo: PolycConfig,
+    /// Train with SAC instead of POLYC / PPO (off-policy: `max_policy_lag` does not
+    /// apply).
+    #[serde(default)]
+    pub sac: Option<SacConfig>,
+    /// Transitions per polish update (None: `batch_size`); SAC publishes after a few
+    /// hundred transitions, but its critic polish wants POLYC's batches.
+    #[serde(default)]
+    pub polish_batch_size: Option<usize>,
 }
 
 impl LearnerConfig {
-    /// `polyc` (β > 0) or `ppo` (β = 0: plain PPO with a co-trained critic).
+    /// `sac`, `polyc` (β > 0) or `ppo` (β = 0: plain PPO with a co-trained critic).
     pub fn algo_name(&self) -> &'static str {
-        if self.algo.beta == 0.0 {
+        if self.sac.is_some() {
+            "sac"
+        } else if self.algo.beta == 0.0 {
             "ppo"
         } else {
             "polyc"
@@ -134,7 +147,7 @@ enum Refused {
 
 struct Learner {
     cfg: LearnerConfig,
-    agent: Polyc,
+    agent: Agent,
     /// Drawn at this start ([`proto::Checkpoint::incarnation`]); never restored.
     incarnation: u64,
     /// The incarnation that trained the current weights, which with `version` names
@@ -168,6 +181,14 @@ struct Learner {
 }
 
 impl Learner {
+    /// Transitions the next update needs (the polish phase may ask for more).
+    fn batch_size(&self) -> usize {
+        match (self.counters.lifecycle.phase, self.cfg.polish_batch_size) {
+            (RunPhase::Polishing, Some(n)) => n,
+            _ => self.cfg.batch_size,
+        }
+    }
+
     fn check(&self, bytes: &[u8]) -> Result<TransitionBatch, Refused> {
         let b: TransitionBatch =
             proto::decode(bytes).map_err(|e: DecodeError| Refused::Malformed(e.to_string()))?;
@@ -311,7 +332,9 @@ impl Learner {
         let checked = self.check(bytes).and_then(|b| {
             if !self.sequences.first_time(&b.worker, b.incarnation, b.seq) {
                 Err(Refused::Duplicate)
-            } else if self.version - b.policy_version > self.cfg.max_policy_lag {
+            } else if !self.agent.is_off_policy()
+                && self.version - b.policy_version > self.cfg.max_policy_lag
+            {
                 Err(Refused::Stale(b.len()))
             } else {
                 Ok(b)
@@ -358,6 +381,9 @@ impl Learner {
 
     /// Drops pending batches that became too old while an update ran.
     fn prune_stale(&mut self) {
+        if self.agent.is_off_policy() {
+            return;
+        }
         let (v, lag) = (self.version, self.cfg.max_policy_lag);
         let before = self.pending.len();
         self.pending.retain(|b| v - b.policy_version <= lag);
@@ -366,7 +392,7 @@ impl Learner {
     }
 
     fn weights(&self) -> PolicyWeights {
-        let a = &self.agent;
+        let a = self.agent.lyapunov();
         PolicyWeights {
             run: self.cfg.run.clone(),
             env: self.cfg.env.clone(),
@@ -376,13 +402,12 @@ impl Learner {
             log_std: a.dist.log_std.as_slice().to_vec(),
             critic: mlp_to_wire(&a.critic),
             normalizer: norm_to_wire(&a.norm),
+            squashed: self.agent.squashed_head(),
         }
     }
 
     fn checkpoint(&self) -> Checkpoint {
-        let a = &self.agent;
-        checkpoint::to_checkpoint(
-            a,
+        self.agent.to_checkpoint(
             checkpoint::Stamp {
                 run: &self.cfg.run,
                 env: &self.cfg.env,
@@ -502,7 +527,7 @@ impl Io<'_> {
             policy_version: l.version,
             env_steps: l.counters.env_steps,
             updates: l.counters.updates,
-            batch_size: l.cfg.batch_size,
+            batch_size: l.batch_size(),
             wall_s: wall,
             eval_mean_return: lc.last_eval.map(|e| e.0),
             eval_std_return: lc.last_eval.map(|e| e.1),
@@ -568,7 +593,7 @@ pub async fn run(
     .await?;
     check_rivals(&claim, &rivals, &cfg.run_dir)?;
 
-    let mut agent = Polyc::new(cfg.algo.clone(), &spec, eq_obs, cfg.seed);
+    let mut agent = Agent::new(&cfg, &spec, eq_obs)?;
     let mut version = 0;
     let mut weights_incarnation = incarnation;
     let mut counters = Counters::default();
@@ -579,7 +604,7 @@ pub async fn run(
             if c.env != cfg.env {
                 bail!("checkpoint {} is for env {:?}, not {:?}", path.display(), c.env, cfg.env);
             }
-            checkpoint::restore(&mut agent, &c)?;
+            agent.restore(&c)?;
             version = c.version;
             weights_incarnation = c.incarnation;
             counters = serde_json::from_str(&c.counters_json).with_context(|| {
@@ -656,7 +681,7 @@ pub async fn run(
     };
     if l.counters.lifecycle.phase != RunPhase::Training {
         // Polishing (or certifying) a policy that is already final.
-        l.agent.policy_frozen = true;
+        l.agent.freeze_policy();
     }
     let run = l.cfg.run.clone();
     let json = zenoh::bytes::Encoding::APPLICATION_JSON;
@@ -736,7 +761,7 @@ pub async fn run(
     let wall = |l: &Learner| l.counters.lifecycle.wall_s_before + started.elapsed().as_secs_f64();
     let start_steps = l.counters.env_steps;
     let mut last_checkpoint = None;
-    let mut updating: Option<tokio::task::JoinHandle<(Polyc, Result<UpdateStats>, f64)>> = None;
+    let mut updating: Option<tokio::task::JoinHandle<(Agent, Result<UpdateStats>, f64)>> = None;
     let mut stopping = false;
     io.status(&l, wall(&l), None).await?;
     tracing::info!(run = %run, version = l.version, phase = l.counters.lifecycle.phase.name(), "learner up; waiting for transitions");
@@ -754,14 +779,14 @@ pub async fn run(
         }
         if updating.is_none() {
             l.prune_stale();
-            if l.pending_len >= l.cfg.batch_size {
+            if l.pending_len >= l.batch_size() {
                 let mut batches = std::mem::take(&mut l.pending);
                 // Arrival order depends on timing; training order should not.
                 batches.sort_by(|a, b| (&a.worker, a.seq).cmp(&(&b.worker, b.seq)));
                 l.pending_len = 0;
                 // The update works on a copy; `l.agent` keeps serving weights meanwhile.
                 let mut agent = l.agent.clone();
-                agent.counterexamples = l.counterexamples();
+                agent.set_counterexamples(l.counterexamples());
                 agent.anneal(l.counters.env_steps);
                 if l.counters.lifecycle.phase == RunPhase::Polishing && l.cfg.critic_polish_anneal {
                     let left = l.cfg.critic_polish_updates - l.counters.lifecycle.polish_done;
@@ -843,7 +868,7 @@ pub async fn run(
                             } else {
                                 RunPhase::Certifying
                             };
-                            l.agent.policy_frozen = true;
+                            l.agent.freeze_policy();
                             tracing::info!(
                                 version = l.version,
                                 why = if solved { "solved" } else { "step budget spent" },
@@ -1102,7 +1127,6 @@ fn new_incarnation() -> u64 {
     rand::thread_rng().gen_range(1..=u64::MAX)
 }
 
-/// Checkpoints the current version with the run's wall time so far.
 /// Whether two checkpoints hold the same learner state: version, networks, normaliser
 /// and lifecycle phase (timestamps and wall-clock counters may differ).
 fn same_state(a: &Checkpoint, b: &Checkpoint) -> bool {
@@ -1118,10 +1142,13 @@ fn same_state(a: &Checkpoint, b: &Checkpoint) -> bool {
         && a.value == b.value
         && a.critic == b.critic
         && a.normalizer == b.normalizer
+        && a.squashed == b.squashed
+        && a.off_policy == b.off_policy
         && phase(a).is_some()
         && phase(a) == phase(b)
 }
 
+/// Checkpoints the current version with the run's wall time so far.
 async fn save_now(io: &Io<'_>, l: &mut Learner, wall: f64) -> Result<PathBuf> {
     let before = l.counters.lifecycle.wall_s_before;
     l.counters.lifecycle.wall_s_before = wall;

@@ -25,6 +25,7 @@ fn an_updates_statistics_are_the_published_metrics() {
     };
     let mut agent = Polyc::new(cfg, &spec, eq, 3);
     let policy = nn::Policy {
+        squashed: None,
         version: 0,
         norm: agent.norm.clone(),
         mean: agent.policy.clone(),

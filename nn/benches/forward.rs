@@ -3,9 +3,11 @@
 //! Run with `cargo bench -p polyc-nn --bench forward`; throughput is in samples
 //! (matrix columns) per second. The training step is measured both with a fresh tape per
 //! step ([`Mlp::forward_train`]) and with one reused tape ([`Mlp::forward_train_into`]).
+//! The ReLU group is the same training step on the same shape with ReLU hidden layers
+//! (the off-policy algorithms' Q and Lyapunov nets), to compare with tanh.
 
 use criterion::{black_box, criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
-use polyc_nn::{Mat, Mlp, Tape};
+use polyc_nn::{Activation, Mat, Mlp, Tape};
 use rand::{rngs::StdRng, Rng, SeedableRng};
 
 const SIZES: [usize; 4] = [3, 64, 64, 1];
@@ -55,5 +57,25 @@ fn train_step(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, forward, train_step);
+fn relu_train_step(c: &mut Criterion) {
+    let mut rng = StdRng::seed_from_u64(3);
+    let net = Mlp::new_with(&SIZES, 1.0, Activation::Relu, &mut rng);
+    let mut grads = net.zero_grads();
+    let mut tape = Tape::default();
+    let mut group = c.benchmark_group("relu_forward_train_backward_3x64x64x1");
+    for batch in [256usize, 4096] {
+        let x = random_batch(3, batch, &mut rng);
+        let g = random_batch(1, batch, &mut rng);
+        group.throughput(Throughput::Elements(batch as u64));
+        group.bench_with_input(BenchmarkId::new("reused_tape", batch), &x, |b, x| {
+            b.iter(|| {
+                black_box(net.forward_train_into(black_box(x), &mut tape));
+                black_box(net.backward(&tape, &g, &mut grads))
+            })
+        });
+    }
+    group.finish();
+}
+
+criterion_group!(benches, forward, train_step, relu_train_step);
 criterion_main!(benches);

@@ -5,7 +5,7 @@ use rand::Rng;
 use rand_distr::StandardNormal;
 
 /// ½ ln(2π).
-const HALF_LN_2PI: f32 = 0.918_938_5;
+pub(crate) const HALF_LN_2PI: f32 = 0.918_938_5;
 
 /// `a ~ N(mean(s), diag(exp(log_std))²)`; `mean` comes from an [`crate::Mlp`].
 ///

@@ -1,5 +1,5 @@
 //! Low-level building blocks shared by the MLP: a strided GEMM front-end to
-//! `matrixmultiply`, a vectorisable tanh, and the per-column bias/row-sum loops.
+//! `matrixmultiply`, vectorisable tanh and ReLU, and the per-column bias/row-sum loops.
 //!
 //! Why not nalgebra's own `gemm`: it only dispatches to `matrixmultiply` when *every*
 //! dimension exceeds 5, so a 3-input first layer or a 1-output last layer falls back to a
@@ -295,6 +295,30 @@ pub(crate) fn tanh_backward_inplace(d: &mut [f32], a: &[f32]) {
     }
 }
 
+/// In-place ReLU of every element: `x ← max(0, x)`, with NaN passed through (like
+/// [`tanh_inplace`], so a poisoned input shows up in the output instead of vanishing
+/// into a zero) and −0.0 kept as is.
+///
+/// Written as a compare-and-select, which the compiler turns into packed SSE2
+/// instructions on any x86-64 (the loop is bound by memory traffic, so unlike tanh it
+/// gains nothing from a separate AVX2 build). The result is exact, so it is the same on
+/// every machine.
+pub(crate) fn relu_inplace(xs: &mut [f32]) {
+    for x in xs.iter_mut() {
+        *x = if *x < 0.0 { 0.0 } else { *x };
+    }
+}
+
+/// `d ← d ⊙ [a > 0]`: back-propagation through ReLU given its output `a`. The gradient
+/// passes where the unit was active; at the kink (a = 0, whatever the sign of the
+/// pre-activation) the subgradient 0 is used, as PyTorch does.
+pub(crate) fn relu_backward_inplace(d: &mut [f32], a: &[f32]) {
+    assert_eq!(d.len(), a.len());
+    for (d, &a) in d.iter_mut().zip(a) {
+        *d = if a > 0.0 { *d } else { 0.0 };
+    }
+}
+
 /// In-place tanh of every element, via [`fast_tanh`].
 ///
 /// On x86-64 CPUs with AVX2 and FMA the loop is compiled a second time with those
@@ -450,6 +474,34 @@ mod tests {
         let [a, b] = both(&xs);
         for ((x, a), b) in xs.iter().zip(a).zip(b) {
             assert!((a - b).abs() <= 1e-6, "at {x}: {a} vs {b}");
+        }
+    }
+
+    #[test]
+    fn relu_kernels() {
+        let mut xs = vec![
+            -2.0f32,
+            -1e-30,
+            -0.0,
+            0.0,
+            1e-30,
+            3.5,
+            f32::NAN,
+            f32::INFINITY,
+        ];
+        xs.extend((0..37).map(|i| i as f32 - 18.0)); // past any vector width, ragged tail
+        let want: Vec<f32> = xs.iter().map(|&x| if x < 0.0 { 0.0 } else { x }).collect();
+        let mut got = xs.clone();
+        relu_inplace(&mut got);
+        for ((&x, &g), &w) in xs.iter().zip(&got).zip(&want) {
+            assert!(g.to_bits() == w.to_bits(), "relu({x}) = {g}, want {w}");
+        }
+        assert!(got[6].is_nan());
+        assert!(got[2].is_sign_negative(), "−0.0 is kept");
+        let mut d = vec![1.5f32; got.len()];
+        relu_backward_inplace(&mut d, &got);
+        for (&dv, &a) in d.iter().zip(&got) {
+            assert_eq!(dv, if a > 0.0 { 1.5 } else { 0.0 }, "at a = {a}");
         }
     }
 

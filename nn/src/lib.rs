@@ -1,10 +1,15 @@
-//! Small tanh multi-layer perceptrons for polyc, written on nalgebra.
+//! Small multi-layer perceptrons for polyc, written on nalgebra.
 //!
 //! What it is for: the policy mean, the value net V^r and the Lyapunov critic V_θ of
 //! POLYC are all 64×64 tanh MLPs. At that size a deep-learning framework's dispatch
 //! overhead would dominate, so the maths is ours: batched forward and backward passes as
-//! dense matrix products, Adam, global-norm gradient clipping and a diagonal Gaussian
-//! policy head with a state-independent log-std.
+//! dense matrix products (with the input gradient too, which SAC's actor loss needs from
+//! its Q-nets), Adam, global-norm gradient clipping and a diagonal Gaussian policy head
+//! with a state-independent log-std. The off-policy algorithms (SAC, LAC) add three
+//! things: ReLU hidden layers ([`Activation::Relu`]) for their learner-side Q and
+//! Lyapunov nets (policies certified by the sound certifier stay tanh, the default),
+//! Polyak-averaged target copies ([`Mlp::polyak_toward`]) and the tanh-squashed Gaussian
+//! head with a state-dependent log-std ([`squashed`]).
 //!
 //! Key design decision: a batch is a matrix whose **columns are samples**
 //! (`features × batch`, column-major, so one sample is contiguous in memory). Every
@@ -23,10 +28,12 @@ mod adam;
 mod gaussian;
 mod kernels;
 mod mlp;
+pub mod squashed;
 
 pub use adam::{clip_global_norm, global_norm, Adam, AdamState};
 pub use gaussian::DiagGaussian;
-pub use mlp::{Mlp, MlpGrads, ShapeError, Tape};
+pub use mlp::{Activation, Mlp, MlpGrads, ShapeError, Tape};
+pub use squashed::{SquashedGaussian, SquashedSample};
 
 /// A batch: `features × batch`, one sample per column.
 pub type Mat = nalgebra::DMatrix<f32>;
@@ -37,4 +44,4 @@ mod norm;
 mod policy;
 
 pub use norm::RunningNorm;
-pub use policy::{Critic, Policy};
+pub use policy::{Critic, Policy, SquashedPolicy};

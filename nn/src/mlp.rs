@@ -1,7 +1,8 @@
-//! The MLP: tanh hidden layers, linear output.
+//! The MLP: tanh or ReLU hidden layers, linear output.
 
 use crate::kernels::{
-    add_row_sums, fill_columns, gemm, gemm_mat, tanh_backward_inplace, tanh_inplace, MatRef,
+    add_row_sums, fill_columns, gemm, gemm_mat, relu_backward_inplace, relu_inplace,
+    tanh_backward_inplace, tanh_inplace, MatRef,
 };
 use crate::{Mat, Vector};
 use rand::Rng;
@@ -52,13 +53,33 @@ fn reshape_reusing(m: &mut Mat, rows: usize, cols: usize) {
 #[error("MLP shape error: {0}")]
 pub struct ShapeError(pub String);
 
-/// A multi-layer perceptron `x ↦ W_n·tanh(… tanh(W_1·x + b_1) …) + b_n`.
+/// The nonlinearity of an [`Mlp`]'s hidden layers (the output layer is always linear).
+///
+/// Tanh is what POLYC's policy, value and Lyapunov nets use, and the only one the sound
+/// certifier handles, so it is the default. ReLU is for the learner-side nets of the
+/// off-policy algorithms (SAC's Q-nets, LAC's Lyapunov critic), which Stable-Baselines3
+/// builds with ReLU and which are never certified.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Default)]
+pub enum Activation {
+    /// tanh, evaluated with a vectorised rational approximation (|error| < 1e-6) by
+    /// [`Mlp::forward`] and exactly by [`Mlp::forward_f64`].
+    #[default]
+    Tanh,
+    /// max(0, x), exact everywhere.
+    Relu,
+}
+
+/// A multi-layer perceptron `x ↦ W_n·σ(… σ(W_1·x + b_1) …) + b_n`, with σ = tanh or
+/// ReLU (see [`Activation`]).
 #[derive(Clone, Debug, PartialEq)]
 pub struct Mlp {
     /// `weights[i]` has shape `sizes[i+1] × sizes[i]`.
     pub weights: Vec<Mat>,
     /// `biases[i]` has length `sizes[i+1]`.
     pub biases: Vec<Vector>,
+    /// The hidden layers' nonlinearity. Not part of the flat parameter layout
+    /// ([`Mlp::to_flat`]): whoever stores a net stores this next to its sizes.
+    pub activation: Activation,
 }
 
 /// What a training forward pass keeps for the backward pass: the input and every
@@ -91,6 +112,20 @@ impl Mlp {
     ///
     /// Panics if `sizes` has fewer than two entries or contains a zero.
     pub fn new(sizes: &[usize], output_gain: f32, rng: &mut impl Rng) -> Self {
+        Self::new_with(sizes, output_gain, Activation::Tanh, rng)
+    }
+    /// [`Mlp::new`] with a choice of hidden-layer nonlinearity. The init is the same for
+    /// both (and draws the same random numbers): √2 is also PyTorch's recommended gain
+    /// for ReLU (`calculate_gain("relu")`), so orthogonal-√2 keeps a ReLU net's
+    /// activations at a stable scale through depth just as it does for tanh.
+    ///
+    /// Panics if `sizes` has fewer than two entries or contains a zero.
+    pub fn new_with(
+        sizes: &[usize],
+        output_gain: f32,
+        activation: Activation,
+        rng: &mut impl Rng,
+    ) -> Self {
         check_sizes(sizes).unwrap_or_else(|e| panic!("Mlp::new: {e}"));
         let n_layers = sizes.len() - 1;
         let mut weights = Vec::with_capacity(n_layers);
@@ -105,13 +140,27 @@ impl Mlp {
             weights.push(orthogonal(fan_out, fan_in, gain, rng));
             biases.push(Vector::zeros(fan_out));
         }
-        Mlp { weights, biases }
+        Mlp {
+            weights,
+            biases,
+            activation,
+        }
     }
-    /// Rebuild from layer sizes and a flat parameter vector (layout of [`Mlp::to_flat`]).
+    /// Rebuild a tanh net from layer sizes and a flat parameter vector (layout of
+    /// [`Mlp::to_flat`]).
     ///
     /// Fails if `sizes` has fewer than two entries, contains a zero, or implies a
     /// parameter count other than `flat.len()`.
     pub fn from_flat(sizes: &[usize], flat: &[f32]) -> Result<Self, ShapeError> {
+        Self::from_flat_with(sizes, flat, Activation::Tanh)
+    }
+    /// [`Mlp::from_flat`] for a net with the given hidden-layer nonlinearity (which the
+    /// flat layout does not record). Fails in the same cases.
+    pub fn from_flat_with(
+        sizes: &[usize],
+        flat: &[f32],
+        activation: Activation,
+    ) -> Result<Self, ShapeError> {
         check_sizes(sizes)?;
         let expected = Self::n_params_for(sizes);
         if flat.len() != expected {
@@ -132,7 +181,11 @@ impl Mlp {
             rest = r;
         }
         debug_assert!(rest.is_empty());
-        Ok(Mlp { weights, biases })
+        Ok(Mlp {
+            weights,
+            biases,
+            activation,
+        })
     }
     /// All parameters, layer by layer: W_0 (column-major), b_0, W_1, b_1, …
     pub fn to_flat(&self) -> Vec<f32> {
@@ -171,11 +224,11 @@ impl Mlp {
     }
     /// Inference: `x` is `input_dim × batch`; returns `output_dim × batch`.
     ///
-    /// Each layer is one GEMM into a buffer pre-filled with the bias, followed by an
-    /// in-place vectorised tanh (a rational approximation accurate to 1e-6 absolute) on
-    /// hidden layers. Large batches are processed in blocks of 256 columns through two
-    /// per-thread scratch buffers that stay in cache, so in steady state the only
-    /// allocation is the result.
+    /// Each layer is one GEMM into a buffer pre-filled with the bias, followed on hidden
+    /// layers by an in-place vectorised nonlinearity: tanh as a rational approximation
+    /// accurate to 1e-6 absolute, or an exact ReLU. Large batches are processed in
+    /// blocks of 256 columns through two per-thread scratch buffers that stay in cache,
+    /// so in steady state the only allocation is the result.
     /// Panics if `x` has the wrong number of rows.
     pub fn forward(&self, x: &Mat) -> Mat {
         self.check_input(x);
@@ -215,9 +268,9 @@ impl Mlp {
         with_scratch(&FORWARD_SCRATCH, &mut run);
         out
     }
-    /// Reference inference in f64 with the exact `tanh` (for checks and certification,
-    /// where the 1e-6 error of [`Mlp::forward`]'s fast tanh and f32 rounding matter).
-    /// Same shapes and panics as [`Mlp::forward`]; much slower.
+    /// Reference inference in f64 with the exact `tanh` or `max(0, x)` (for checks and
+    /// certification, where the 1e-6 error of [`Mlp::forward`]'s fast tanh and f32
+    /// rounding matter). Same shapes and panics as [`Mlp::forward`]; much slower.
     pub fn forward_f64(&self, x: &nalgebra::DMatrix<f64>) -> nalgebra::DMatrix<f64> {
         assert!(!self.weights.is_empty(), "forward on an MLP without layers");
         assert_eq!(
@@ -237,7 +290,11 @@ impl Mlp {
                 col += &b;
             }
             if i + 1 < n {
-                z.apply(|v| *v = v.tanh());
+                match self.activation {
+                    Activation::Tanh => z.apply(|v| *v = v.tanh()),
+                    // Same NaN and −0.0 behaviour as the f32 kernel.
+                    Activation::Relu => z.apply(|v| *v = if *v < 0.0 { 0.0 } else { *v }),
+                }
             }
             a = z;
         }
@@ -277,8 +334,13 @@ impl Mlp {
     /// pass recorded in `tape`, **adding** parameter gradients into `grads`, and returns
     /// dLoss/dInput (`input_dim × batch`).
     ///
-    /// Uses tanh' = 1 − a² with the recorded post-activations `a`. Panics if the tape,
-    /// `grad_out` or `grads` do not match this net's shapes.
+    /// Uses the recorded post-activations `a`: tanh' = 1 − a², and for ReLU the gradient
+    /// passes where a > 0 (the subgradient 0 at the kink, as in PyTorch). Panics if the
+    /// tape, `grad_out` or `grads` do not match this net's shapes.
+    ///
+    /// The returned input gradient is what SAC's actor loss needs from a Q-net (dQ/da,
+    /// with the action one of the Q-net's inputs) and what a Lyapunov decrease condition
+    /// needs from its critic (dV/ds).
     pub fn backward(&self, tape: &Tape, grad_out: &Mat, grads: &mut MlpGrads) -> Mat {
         let n = self.weights.len();
         assert!(n > 0, "backward on an MLP without layers");
@@ -345,14 +407,18 @@ impl Mlp {
                 gemm_mat(1.0, g_ref, MatRef::of(a_in).t(), 1.0, &mut grads.weights[i]);
                 // db_i += Σ_columns g
                 add_row_sums(g, grads.biases[i].as_mut_slice());
-                // dLoss/d(a_in) = W_iᵀ · g, then through the tanh that produced a_in.
+                // dLoss/d(a_in) = W_iᵀ · g, then through the nonlinearity that produced
+                // a_in.
                 let w_t = MatRef::of(w).t();
                 if i == 0 {
                     gemm_mat(1.0, w_t, g_ref, 0.0, &mut dx);
                 } else {
                     let d = &mut dst[..rows_in * batch];
                     gemm(1.0, w_t, g_ref, 0.0, d, rows_in);
-                    tanh_backward_inplace(d, a_in.as_slice());
+                    match self.activation {
+                        Activation::Tanh => tanh_backward_inplace(d, a_in.as_slice()),
+                        Activation::Relu => relu_backward_inplace(d, a_in.as_slice()),
+                    }
                     in_a = Some(!matches!(in_a, Some(true)));
                 }
             }
@@ -388,13 +454,50 @@ impl Mlp {
             .collect()
     }
     /// Upper bound on the Lipschitz constant w.r.t. the Euclidean norm: the product of the
-    /// layers' spectral norms (tanh is 1-Lipschitz).
+    /// layers' spectral norms (tanh and ReLU are both 1-Lipschitz, elementwise, so the
+    /// bound is the same for either).
     ///
     /// Each spectral norm is the largest singular value from an SVD in f64; the product
     /// is formed in f64 and rounded *up* to f32.
     pub fn lipschitz_bound(&self) -> f32 {
         let prod: f64 = self.weights.iter().map(spectral_norm).product();
         round_up_f32(prod)
+    }
+    /// Moves this (target) net towards `online`: every parameter
+    /// `θ_t ← (1 − τ)·θ_t + τ·θ_online` (Stable-Baselines3's `polyak_update`, which SAC
+    /// and LAC apply to their target Q / Lyapunov nets after each gradient step, usually
+    /// with τ = 0.005). τ = 1 copies `online` exactly and τ = 0 leaves `self` as it is.
+    ///
+    /// Panics if the two nets differ in layer sizes or activation (a target net is a copy
+    /// of its online net, so either is a bug), or if τ is not in [0, 1].
+    pub fn polyak_toward(&mut self, online: &Mlp, tau: f32) {
+        assert!(
+            (0.0..=1.0).contains(&tau),
+            "Mlp::polyak_toward: tau = {tau} is not in [0, 1]"
+        );
+        let shapes = |m: &Mlp| -> Vec<(usize, usize)> {
+            let w = m.weights.iter().map(|w| w.shape());
+            w.chain(m.biases.iter().map(|b| b.shape())).collect()
+        };
+        assert_eq!(
+            shapes(self),
+            shapes(online),
+            "Mlp::polyak_toward: the nets' shapes differ"
+        );
+        assert_eq!(
+            self.activation, online.activation,
+            "Mlp::polyak_toward: the nets' activations differ"
+        );
+        let keep = 1.0 - tau;
+        for (t, o) in self
+            .param_slices_mut()
+            .into_iter()
+            .zip(online.param_slices())
+        {
+            for (t, &o) in t.iter_mut().zip(o) {
+                *t = keep * *t + tau * o;
+            }
+        }
     }
 
     fn check_input(&self, x: &Mat) {
@@ -409,7 +512,7 @@ impl Mlp {
     }
 
     /// Layer `i` applied to `x`, written to `out` (`out_i × cols`): `W_i·x + b_i`, then
-    /// tanh unless it is the last layer.
+    /// the activation unless it is the last layer.
     fn layer_into(&self, i: usize, x: MatRef, out: &mut [f32]) {
         let w = &self.weights[i];
         let b = &self.biases[i];
@@ -417,7 +520,10 @@ impl Mlp {
         fill_columns(out, b.as_slice());
         gemm(1.0, MatRef::of(w), x, 1.0, out, w.nrows());
         if i + 1 < self.weights.len() {
-            tanh_inplace(out);
+            match self.activation {
+                Activation::Tanh => tanh_inplace(out),
+                Activation::Relu => relu_inplace(out),
+            }
         }
     }
 }

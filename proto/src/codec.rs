@@ -6,8 +6,9 @@ use serde::{de::DeserializeOwned, Serialize};
 pub const MAGIC: [u8; 4] = *b"PLYC";
 /// Bumped whenever a message layout changes; a mismatch is reported, never decoded.
 /// v3: the header carries the body's CRC-32; weights and checkpoints carry the
-/// learner's incarnation.
-pub const PROTOCOL_VERSION: u16 = 3;
+/// learner's incarnation. v4: weights and checkpoints may carry a squashed policy head
+/// (SAC, LAC), checkpoints an off-policy learner's state.
+pub const PROTOCOL_VERSION: u16 = 4;
 /// Payloads larger than this are refused before decoding (a checkpoint of three 64×64
 /// nets with Adam state is ~0.4 MB; transition batches are well under this too).
 pub const MAX_MESSAGE_BYTES: usize = 64 * 1024 * 1024;

@@ -30,5 +30,6 @@ pub use codec::{
     decode, encode, DecodeError, Header, MessageKind, MAGIC, MAX_MESSAGE_BYTES, PROTOCOL_VERSION,
 };
 pub use messages::{
-    Checkpoint, MlpWeights, Normalizer, OptimizerState, PolicyWeights, TransitionBatch,
+    Checkpoint, MlpWeights, Normalizer, OffPolicyState, OptimizerState, PolicyWeights,
+    SquashedHead, TransitionBatch,
 };

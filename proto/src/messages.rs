@@ -116,6 +116,13 @@ impl MlpWeights {
             .map(|w| w[0] as u64 * w[1] as u64 + w[1] as u64)
             .sum()
     }
+    /// Parameters of the last layer alone (`sizes` has at least two entries).
+    pub fn last_layer_params(sizes: &[u32]) -> usize {
+        match sizes {
+            [.., a, b] => *a as usize * *b as usize + *b as usize,
+            _ => 0,
+        }
+    }
     pub fn input_dim(&self) -> u32 {
         self.sizes.first().copied().unwrap_or(0)
     }
@@ -199,6 +206,73 @@ pub struct PolicyWeights {
     /// the certifier may.
     pub critic: MlpWeights,
     pub normalizer: Normalizer,
+    /// Present for a tanh-squashed Gaussian policy (SAC, LAC); absent for PPO's
+    /// Gaussian with the state-independent `log_std`.
+    pub squashed: Option<SquashedHead>,
+}
+
+/// A tanh-squashed Gaussian policy with a state-dependent log-std (SAC's and LAC's):
+/// `a = scale ⊙ tanh(μ(s) + σ(s)·ε)`, ε ~ N(0, I).
+///
+/// Key design decision: `policy` stays *the deterministic action network* for every
+/// reader — certifier, evaluation, dashboards — and stays a tanh MLP whose output the
+/// environment clips: for a squashed policy it is μ's net with one more layer,
+/// `diag(scale)` with zero bias, so its former output layer becomes a tanh layer and
+/// the net computes `scale ⊙ tanh(μ(s))` exactly. Dropping that last layer gives μ back
+/// (what sampling needs); the head adds only σ(s)'s net.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SquashedHead {
+    /// log σ(s): normalised obs → one pre-clamp log-std per action dimension.
+    pub log_std: MlpWeights,
+}
+
+impl SquashedHead {
+    /// The action scale, read off the policy net's last layer (validated: square,
+    /// diagonal, positive, zero bias).
+    pub fn scale(policy: &MlpWeights) -> Vec<f32> {
+        let d = policy.output_dim() as usize;
+        let n = policy.params.len();
+        // The last layer is d × d weights (column-major) then d biases.
+        let w = &policy.params[n - d - d * d..n - d];
+        (0..d).map(|i| w[i * d + i]).collect()
+    }
+
+    fn validate(&self, policy: &MlpWeights, obs_dim: u32) -> Result<(), DecodeError> {
+        self.log_std.validate("squashed.log_std")?;
+        let d = policy.output_dim();
+        if self.log_std.input_dim() != obs_dim || self.log_std.output_dim() != d {
+            return Err(DecodeError::Invalid(format!(
+                "squashed.log_std sizes {:?} do not fit obs dim {obs_dim} and act dim {d}",
+                self.log_std.sizes
+            )));
+        }
+        let k = policy.sizes.len();
+        if k < 3 || policy.sizes[k - 2] != d {
+            return Err(DecodeError::Invalid(format!(
+                "a squashed policy's net ends in a {d} × {d} scale layer; sizes {:?} do not",
+                policy.sizes
+            )));
+        }
+        let (d, n) = (d as usize, policy.params.len());
+        let last = &policy.params[n - d - d * d..];
+        for r in 0..d {
+            for c in 0..d {
+                let v = last[c * d + r];
+                if (r == c && v <= 0.0) || (r != c && v != 0.0) {
+                    return Err(DecodeError::Invalid(format!(
+                        "a squashed policy's scale layer must be diagonal and positive; \
+                         entry ({r}, {c}) is {v}"
+                    )));
+                }
+            }
+        }
+        if last[d * d..].iter().any(|&b| b != 0.0) {
+            return Err(DecodeError::Invalid(
+                "a squashed policy's scale layer has a nonzero bias".into(),
+            ));
+        }
+        Ok(())
+    }
 }
 
 fn check_policy_shapes(
@@ -242,7 +316,11 @@ impl Message for PolicyWeights {
     const KIND: MessageKind = MessageKind::PolicyWeights;
     fn validate(&self) -> Result<(), DecodeError> {
         check_incarnation(self.incarnation)?;
-        check_policy_shapes(&self.policy, &self.log_std, &self.critic, &self.normalizer)
+        check_policy_shapes(&self.policy, &self.log_std, &self.critic, &self.normalizer)?;
+        if let Some(h) = &self.squashed {
+            h.validate(&self.policy, self.normalizer.mean.len() as u32)?;
+        }
+        Ok(())
     }
 }
 
@@ -293,6 +371,82 @@ pub struct Checkpoint {
     pub config_json: String,
     /// The learner's counters (steps consumed, dropped messages …), as JSON.
     pub counters_json: String,
+    /// The squashed policy head, as in [`PolicyWeights::squashed`].
+    pub squashed: Option<SquashedHead>,
+    /// An off-policy learner's own nets and optimisers (SAC, LAC); None for POLYC/PPO.
+    pub off_policy: Option<OffPolicyState>,
+}
+
+/// What an off-policy learner (SAC, LAC) needs to resume, beyond the policy. The replay
+/// buffer is not kept: a resumed learner refills it from the actors.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct OffPolicyState {
+    /// `sac` or `lac`.
+    pub algo: String,
+    /// SAC: the twin Q nets; LAC: the Lyapunov critic's net. ReLU hidden layers.
+    pub critics: Vec<MlpWeights>,
+    /// Their Polyak-averaged targets, one per critic.
+    pub targets: Vec<MlpWeights>,
+    /// The actor's optimiser: μ's net (the policy net without its scale layer), then
+    /// the log-std net.
+    pub actor_opt: OptimizerState,
+    /// One per critic.
+    pub critic_opts: Vec<OptimizerState>,
+    /// log α, the entropy temperature, and its optimiser.
+    pub log_alpha: f32,
+    pub alpha_opt: OptimizerState,
+    /// LAC's Lagrange multiplier λ (as log λ) and its optimiser; SAC leaves them at 0.
+    pub log_lambda: f32,
+    pub lambda_opt: OptimizerState,
+    /// Gradient steps taken so far.
+    pub gradient_steps: u64,
+}
+
+impl OffPolicyState {
+    fn validate(&self) -> Result<(), DecodeError> {
+        if self.critics.is_empty()
+            || self.critics.len() > 4
+            || self.targets.len() != self.critics.len()
+            || self.critic_opts.len() != self.critics.len()
+        {
+            return Err(DecodeError::Invalid(format!(
+                "off_policy: {} critics, {} targets, {} critic optimisers",
+                self.critics.len(),
+                self.targets.len(),
+                self.critic_opts.len()
+            )));
+        }
+        for (i, ((c, t), o)) in self
+            .critics
+            .iter()
+            .zip(&self.targets)
+            .zip(&self.critic_opts)
+            .enumerate()
+        {
+            c.validate(&format!("off_policy.critics[{i}]"))?;
+            t.validate(&format!("off_policy.targets[{i}]"))?;
+            if c.sizes != t.sizes {
+                return Err(DecodeError::Invalid(format!(
+                    "off_policy: critic {i} sizes {:?} and its target's {:?} differ",
+                    c.sizes, t.sizes
+                )));
+            }
+            o.validate(&format!("off_policy.critic_opts[{i}]"), c.params.len())?;
+        }
+        for (name, v) in [
+            ("log_alpha", self.log_alpha),
+            ("log_lambda", self.log_lambda),
+        ] {
+            if !v.is_finite() {
+                return Err(DecodeError::Invalid(format!(
+                    "off_policy.{name} {v} is not finite"
+                )));
+            }
+        }
+        self.alpha_opt.validate("off_policy.alpha_opt", 1)?;
+        self.lambda_opt.validate("off_policy.lambda_opt", 1)?;
+        Ok(())
+    }
 }
 
 impl Message for Checkpoint {
@@ -320,6 +474,16 @@ impl Message for Checkpoint {
                 "beta {} is not finite",
                 self.beta
             )));
+        }
+        if let Some(h) = &self.squashed {
+            h.validate(&self.policy, self.normalizer.mean.len() as u32)?;
+        }
+        if let Some(o) = &self.off_policy {
+            o.validate()?;
+            let actor = self.policy.params.len()
+                - MlpWeights::last_layer_params(&self.policy.sizes)
+                + self.squashed.as_ref().map_or(0, |h| h.log_std.params.len());
+            o.actor_opt.validate("off_policy.actor_opt", actor)?;
         }
         Ok(())
     }

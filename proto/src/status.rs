@@ -435,6 +435,12 @@ pub struct UpdateMetrics {
     /// Mean fixed-point hinge max(0, q − V(p)) in this update's last critic epoch.
     #[serde(default)]
     pub fixed_point_risk: Option<f64>,
+    /// Off-policy learners (SAC, LAC): the entropy temperature α after this update.
+    #[serde(default)]
+    pub entropy_coef: Option<f64>,
+    /// Off-policy learners: gradient steps this update took.
+    #[serde(default)]
+    pub gradient_steps: Option<u64>,
 }
 
 /// Where a run is in its lifecycle (train → polish → certify → done), as the learner

@@ -81,6 +81,7 @@ fn weights() -> PolicyWeights {
             count: 100.0,
             clip: 10.0,
         },
+        squashed: None,
     }
 }
 

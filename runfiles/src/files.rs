@@ -488,6 +488,8 @@ mod tests {
             beta: 0.5,
             config_json: "{}".into(),
             counters_json: "{}".into(),
+            squashed: None,
+            off_policy: None,
         }
     }
 

@@ -1,8 +1,8 @@
 //! Between `nn`'s nets and their wire form in `proto`.
 
 use anyhow::{Context, Result};
-use nn::{Critic, DiagGaussian, Mlp, Policy, RunningNorm, Vector};
-use proto::{Checkpoint, MlpWeights, Normalizer, PolicyWeights};
+use nn::{Critic, DiagGaussian, Mlp, Policy, RunningNorm, SquashedPolicy, Vector};
+use proto::{Checkpoint, MlpWeights, Normalizer, PolicyWeights, SquashedHead};
 
 /// An MLP in wire form.
 pub fn mlp_to_wire(m: &Mlp) -> MlpWeights {
@@ -46,28 +46,55 @@ pub fn norm_from_wire(w: &Normalizer) -> RunningNorm {
 
 /// The acting policy of a weights message (what actors receive).
 pub fn policy_from_weights(w: &PolicyWeights) -> Result<Policy> {
-    policy_of(w.version, &w.normalizer, &w.policy, &w.log_std)
+    policy_of(
+        w.version,
+        &w.normalizer,
+        &w.policy,
+        &w.log_std,
+        w.squashed.as_ref(),
+    )
 }
 
 /// The acting policy stored in a checkpoint.
 pub fn policy_from_checkpoint(c: &Checkpoint) -> Result<Policy> {
-    policy_of(c.version, &c.normalizer, &c.policy, &c.log_std)
+    policy_of(
+        c.version,
+        &c.normalizer,
+        &c.policy,
+        &c.log_std,
+        c.squashed.as_ref(),
+    )
 }
 
-/// Weights and checkpoints carry the policy in the same four fields.
+/// Weights and checkpoints carry the policy in the same five fields.
 fn policy_of(
     version: u64,
     normalizer: &Normalizer,
     policy: &MlpWeights,
     log_std: &[f32],
+    squashed: Option<&SquashedHead>,
 ) -> Result<Policy> {
+    let mean = mlp_from_wire(policy).context("policy net")?;
+    let squashed = match squashed {
+        None => None,
+        Some(h) => {
+            let (pre_mean, scale) = SquashedPolicy::split(&mean)
+                .context("a squashed policy's net must end in a diagonal scale layer")?;
+            Some(SquashedPolicy {
+                pre_mean,
+                log_std: mlp_from_wire(&h.log_std).context("log-std net")?,
+                scale,
+            })
+        }
+    };
     Ok(Policy {
         version,
         norm: norm_from_wire(normalizer),
-        mean: mlp_from_wire(policy).context("policy net")?,
+        mean,
         dist: DiagGaussian {
             log_std: Vector::from_column_slice(log_std),
         },
+        squashed,
     })
 }
 

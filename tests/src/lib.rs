@@ -459,7 +459,10 @@ pub async fn wait_json<T: DeserializeOwned>(
     }
 }
 
-/// The keys of the liveliness tokens matching `key_expr`, as one `get` sees them.
+/// The distinct keys of the liveliness tokens matching `key_expr`, as one `get` sees
+/// them. One token can be answered twice — by its owner and by a peer that routes it
+/// (seen in CI: `alive/actor/good` twice with one actor up) — and keys are unique per
+/// process (a duplicate id is refused), so the keys are deduplicated.
 pub async fn alive_tokens(session: &Session, key_expr: &str) -> Result<Vec<String>> {
     let replies = session
         .liveliness()
@@ -474,6 +477,7 @@ pub async fn alive_tokens(session: &Session, key_expr: &str) -> Result<Vec<Strin
         }
     }
     keys.sort();
+    keys.dedup();
     Ok(keys)
 }
 

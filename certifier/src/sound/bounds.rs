@@ -511,6 +511,7 @@ mod tests {
         norm.mean = vec![0.1, -0.2, 0.3];
         norm.var = vec![0.5, 0.4, 9.0];
         let policy = nn::Policy {
+            squashed: None,
             version: 0,
             norm,
             mean: mlp,
