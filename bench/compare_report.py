@@ -145,9 +145,9 @@ def main() -> None:
         "steps it used up to the budget); the `solved` median column gives the count solved.",
         "- Both sides call an update solved when the deterministic policy's mean return over "
         "100 episodes (a fixed set of initial states from the reset distribution) is >= -200, "
-        ("evaluated after every update of 4096 env steps, and stop there." if a.algo == "ppo" else
-         "evaluated every 256 env steps (SB3) / after every publication of 256 transitions (polyc), "
-         "and stop there."),
+        + ("evaluated after every update of 4096 env steps, and stop there." if a.algo == "ppo" else
+           "evaluated every 256 env steps (SB3) / after every publication of 256 transitions "
+           "(polyc), and stop there."),
         "- The stop set decides when to stop, so its figure favours the luckiest update. Both sides "
         "also run the final policy on 100 held-out episodes (other seeds from the same reset "
         "distribution, never used for the stop decision): `held-out return` and `held-out solved`.",
