@@ -268,30 +268,19 @@ pub struct RunArgs {
     /// SAC: gradient steps per transition received (update-to-data ratio).
     #[arg(long, value_parser = nonneg_f32, allow_negative_numbers = true)]
     pub utd: Option<f32>,
-    /// Transitions per polish update (default 4096, whatever the training batch).
+    /// Transitions per polish update (default: the batch size; SAC: 4096, POLYC's
+    /// default batch, so its critic polish sees what POLYC's does).
     #[arg(long, value_parser = positive_usize)]
     pub polish_batch_size: Option<usize>,
     #[command(flatten)]
     pub algo: AlgoArgs,
 }
 
-/// Transitions per polish update when none is given, for every algorithm: the polish
-/// phase certifies best on large batches (80 × 4096 transitions of the frozen policy).
-pub const POLISH_BATCH: usize = 4096;
-/// POLYC's and PPO's batch (transitions per update) when none is given: 1024 with 20
-/// PPO epochs solves Pendulum in a median 18 k env steps where 4096 with 10 took 53 k.
-pub const POLYC_BATCH: usize = 1024;
-/// `--algo sac`'s batch (transitions per publication) when none is given.
+/// SAC's polish batch when none is given: `polyc up`'s default POLYC batch
+/// (2 actors × 2 envs × 1024 steps).
+pub const SAC_POLISH_BATCH: usize = 4096;
+/// `polyc up --algo sac`'s batch (transitions per publication) when none is given.
 pub const SAC_BATCH: usize = 256;
-
-/// The default batch of `algorithm`.
-pub fn default_batch(algorithm: &str) -> usize {
-    if algorithm == "sac" {
-        SAC_BATCH
-    } else {
-        POLYC_BATCH
-    }
-}
 
 impl RunArgs {
     /// `--algo sac`'s configuration, or None for the on-policy algorithms.
@@ -371,7 +360,9 @@ impl RunArgs {
                     c
                 }
             },
-            polish_batch_size: Some(self.polish_batch_size.unwrap_or(POLISH_BATCH)),
+            polish_batch_size: self
+                .polish_batch_size
+                .or((self.algorithm == "sac").then_some(SAC_POLISH_BATCH)),
             sac: self.sac_config()?,
         })
     }

@@ -85,7 +85,7 @@ struct LearnerArgs {
     /// Environment id.
     #[arg(long, default_value = "pendulum", value_parser = env_id)]
     env: String,
-    /// Transitions per update, gathered across workers (default 1024; SAC: 256).
+    /// Transitions per update, gathered across workers (default 4096; SAC: 256).
     #[arg(long, value_parser = positive_usize)]
     batch_size: Option<usize>,
     /// Parent of run directories.
@@ -340,8 +340,11 @@ async fn dispatch(cmd: Cmd) -> Result<()> {
                 a.run.clone(),
                 a.env,
                 format!("learner-{}", std::process::id()),
-                a.batch_size
-                    .unwrap_or(args::default_batch(&a.run_args.algorithm)),
+                a.batch_size.unwrap_or(if a.run_args.algorithm == "sac" {
+                    args::SAC_BATCH
+                } else {
+                    4096
+                }),
                 a.runs_dir.join(&a.run),
                 a.resume,
                 a.final_cert_mode.name(),

@@ -27,7 +27,7 @@ pub struct UpArgs {
     /// Rollout workers.
     #[arg(long, default_value_t = 2, value_parser = positive_usize)]
     actors: usize,
-    /// Transitions per update (default 1024; SAC: 256 per publication).
+    /// Transitions per update (default: actors × n-envs × n-steps).
     #[arg(long, value_parser = positive_usize)]
     batch_size: Option<usize>,
     /// No progress bar (one line per few updates and per phase instead).
@@ -66,7 +66,11 @@ pub async fn run(a: UpArgs) -> Result<()> {
     let env = envs::make(&a.env)?;
     let certify = a.cert.config();
     certify.validate(env.spec()).context("certifier settings")?;
-    let batch_size = a.batch_size.unwrap_or(default_batch(&a.run_args.algorithm));
+    let batch_size = a.batch_size.unwrap_or(if a.run_args.algorithm == "sac" {
+        SAC_BATCH
+    } else {
+        a.actors * a.workers.n_envs * a.workers.n_steps
+    });
     let lcfg = a.run_args.learner_config(
         run.clone(),
         a.env.clone(),

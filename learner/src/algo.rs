@@ -118,7 +118,7 @@ impl Default for PolycConfig {
             gamma: 0.9,
             gae_lambda: 0.95,
             clip: 0.2,
-            epochs: 20,
+            epochs: 10,
             minibatch: 64,
             lr: 1e-3,
             anneal_steps: 0,
