@@ -379,7 +379,8 @@ pub struct Polyc {
     pub rng: StdRng,
 }
 
-fn sizes(input: usize, hidden: &[usize], output: usize) -> Vec<usize> {
+/// Layer sizes `[input, hidden…, output]` (shared with [`crate::sac`]).
+pub(crate) fn sizes(input: usize, hidden: &[usize], output: usize) -> Vec<usize> {
     let mut s = vec![input];
     s.extend_from_slice(hidden);
     s.push(output);

@@ -25,7 +25,7 @@
 //! the policy is final (the polish phase), on the frozen policy's transitions — the
 //! paper's "critic fitted after the fact" for an off-policy controller.
 
-use crate::algo::{Polyc, PolycConfig, Segment, UpdateStats};
+use crate::algo::{sizes, Polyc, PolycConfig, Segment, UpdateStats};
 use anyhow::{bail, Result};
 use nn::{Activation, Adam, Mat, Mlp, MlpGrads, SquashedPolicy, Vector};
 use rand::rngs::StdRng;
@@ -220,13 +220,6 @@ pub struct Sac {
     /// Fractional gradient steps owed (utd × transitions is rarely whole).
     owed: f32,
     rng: StdRng,
-}
-
-fn sizes(input: usize, hidden: &[usize], output: usize) -> Vec<usize> {
-    let mut s = vec![input];
-    s.extend_from_slice(hidden);
-    s.push(output);
-    s
 }
 
 /// `[x; a]`: the Q nets' input, observation rows then action rows.
