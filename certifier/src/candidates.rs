@@ -1,6 +1,7 @@
 //! Lyapunov candidates: the [`Candidate`] trait the certifier checks, the learned critic
 //! V_θ ([`CriticCandidate`]), and for comparison (Fig. 1 of the paper) a quadratic xᵀPx
-//! from LQR on the linearised system ([`lqr`]).
+//! from LQR on the linearised system ([`lqr`]) and LAC's own Lyapunov critic
+//! L(s, π(s)) ([`LacCandidate`]).
 
 use anyhow::{bail, Result};
 use envs::interval::{Iv, Tv};
@@ -65,6 +66,102 @@ impl Candidate for CriticCandidate {
     }
     fn enclose(&self, env: &dyn Env, x: &[Tv], n: usize, nd: usize) -> Option<Vec<Tv>> {
         Some(crate::sound::bounds::CriticBound::new(&self.0).enclose(env, x, n, nd))
+    }
+}
+
+/// LAC's Lyapunov critic along its own policy: V(x) = L(o, π(o)) = Σₖ relu(zₖ)², z the
+/// ReLU net's output on `[o; tanh(μ(o))]`, o the raw observation of x and μ the policy's
+/// pre-squash mean (the input LAC trains L on: actions in the policy's (−1, 1) units).
+/// Evaluated in f64 on the f32 weights, like every candidate: V is a function the
+/// certificate names, so only the closed loop needs the deployed policy's error.
+pub struct LacCandidate {
+    /// The policy's observation normaliser (LAC's is disabled) and μ.
+    norm: nn::RunningNorm,
+    pre_mean: nn::Mlp,
+    /// LAC's Lyapunov net (ReLU hidden layers, linear output z).
+    l: nn::Mlp,
+}
+
+impl LacCandidate {
+    /// From a LAC policy (a squashed one: its net ends in the scale layer) and its
+    /// critic net.
+    pub fn new(policy: &nn::Policy, l: nn::Mlp) -> Result<Self> {
+        let (pre_mean, _) = nn::SquashedPolicy::split(&policy.mean)
+            .ok_or_else(|| anyhow::anyhow!("the LAC candidate needs a squashed policy"))?;
+        let (od, ad) = (pre_mean.input_dim(), pre_mean.output_dim());
+        if l.input_dim() != od + ad {
+            bail!(
+                "LAC's critic takes {} inputs; observation {od} + action {ad} expected",
+                l.input_dim()
+            );
+        }
+        Ok(Self {
+            norm: policy.norm.clone(),
+            pre_mean,
+            l,
+        })
+    }
+}
+
+impl Candidate for LacCandidate {
+    fn name(&self) -> &str {
+        "lac"
+    }
+    fn values(&self, env: &dyn Env, states: &[f64]) -> Vec<f64> {
+        let sp = env.spec();
+        let n = states.len() / sp.state_dim;
+        let mut obs = vec![0.0f32; n * sp.obs_dim];
+        for i in 0..n {
+            env.observe(
+                &states[i * sp.state_dim..(i + 1) * sp.state_dim],
+                &mut obs[i * sp.obs_dim..(i + 1) * sp.obs_dim],
+            );
+        }
+        let raw = Mat::from_vec(sp.obs_dim, n, obs);
+        let to64 =
+            |m: &Mat| DMatrix::from_iterator(m.nrows(), m.ncols(), m.iter().map(|&v| v as f64));
+        let u = self
+            .pre_mean
+            .forward_f64(&to64(&self.norm.normalized(&raw)));
+        let (od, ad) = (sp.obs_dim, sp.act_dim);
+        let mut input = DMatrix::zeros(od + ad, n);
+        input.rows_mut(0, od).copy_from(&to64(&raw));
+        input.rows_mut(od, ad).copy_from(&u.map(f64::tanh));
+        let z = self.l.forward_f64(&input);
+        z.column_iter()
+            .map(|c| c.iter().map(|&v| v.max(0.0) * v.max(0.0)).sum())
+            .collect()
+    }
+    fn enclose(&self, env: &dyn Env, x: &[Tv], n: usize, nd: usize) -> Option<Vec<Tv>> {
+        use crate::sound::bounds::{NetBound, NormBound};
+        let sp = env.spec();
+        let (d, od, ad) = (sp.state_dim, sp.obs_dim, sp.act_dim);
+        let mut obs = vec![Tv::constant(Iv::ZERO, nd); n * od];
+        for b in 0..n {
+            if !env.observe_enclosure(&x[b * d..(b + 1) * d], &mut obs[b * od..(b + 1) * od]) {
+                return None;
+            }
+        }
+        let mut policy_in = obs.clone();
+        NormBound::new(&self.norm).apply(&mut policy_in);
+        let u = NetBound::new(&self.pre_mean).enclose(&policy_in, n, nd);
+        let mut input = Vec::with_capacity(n * (od + ad));
+        for b in 0..n {
+            input.extend_from_slice(&obs[b * od..(b + 1) * od]);
+            input.extend(u[b * ad..(b + 1) * ad].iter().map(|t| t.tanh()));
+        }
+        let l = NetBound::new(&self.l);
+        let k = l.out_dim;
+        let z = l.enclose(&input, n, nd);
+        Some(
+            z.chunks_exact(k)
+                .map(|zb| {
+                    zb.iter().fold(Tv::constant(Iv::ZERO, nd), |acc, zk| {
+                        acc.add(zk.clamp(0.0, f64::INFINITY).sqr())
+                    })
+                })
+                .collect(),
+        )
     }
 }
 
@@ -304,6 +401,60 @@ pub fn lqr(env: &dyn Env) -> Result<Quadratic> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// LAC's candidate L(o, π(o)) on random nets (tanh policy, ReLU critic): V at dense
+    /// samples of random boxes lies in its enclosure and in the mean-value form built
+    /// from it, on small boxes and on boxes across the wrap of θ.
+    #[test]
+    fn lac_candidate_encloses_dense_samples() {
+        use rand::{Rng, SeedableRng};
+        let env = envs::make("pendulum").unwrap();
+        let mut rng = rand::rngs::StdRng::seed_from_u64(21);
+        for trial in 0..12 {
+            let pre_mean = nn::Mlp::new(&[3, 16, 16, 1], 1.0, &mut rng);
+            let policy = nn::Policy {
+                version: 0,
+                norm: nn::RunningNorm::new(3, 10.0, false),
+                mean: nn::SquashedPolicy::deterministic(
+                    &pre_mean,
+                    &nn::Vector::from_element(1, 2.0),
+                ),
+                dist: nn::DiagGaussian::new(1, 0.0),
+                squashed: None,
+            };
+            let l = nn::Mlp::new_with(&[4, 16, 16, 8], 1.0, nn::Activation::Relu, &mut rng);
+            let cand = LacCandidate::new(&policy, l).unwrap();
+            let w = [0.02, 0.3, 1.5][trial % 3];
+            let lo = [rng.gen_range(-3.3..3.0), rng.gen_range(-8.0..7.0)];
+            let hi = [lo[0] + w, lo[1] + 2.0 * w];
+            let c = [0.5 * (lo[0] + hi[0]), 0.5 * (lo[1] + hi[1])];
+            let t = cand
+                .enclose(env.as_ref(), &Tv::box_coordinates(&lo, &hi), 1, 2)
+                .unwrap()[0];
+            let tc = cand
+                .enclose(env.as_ref(), &Tv::box_coordinates(&c, &c), 1, 0)
+                .unwrap()[0];
+            let xs = [Iv::new(lo[0], hi[0]), Iv::new(lo[1], hi[1])];
+            let mv = t.mean_value(tc.v, &xs, &c);
+            let mut states = Vec::new();
+            for _ in 0..2000 {
+                states.push(rng.gen_range(lo[0]..=hi[0]));
+                states.push(rng.gen_range(lo[1]..=hi[1]));
+            }
+            // The point evaluation normalises f32 observations: allow their rounding.
+            for v in cand.values(env.as_ref(), &states) {
+                let slack = 1e-4 * (1.0 + v.abs());
+                assert!(
+                    t.v.widen(slack).contains(v) && mv.widen(slack).contains(v),
+                    "trial {trial}: V = {v} outside {:?} / {mv:?}",
+                    t.v
+                );
+            }
+            if w < 0.1 {
+                assert!(mv.width() <= t.v.width());
+            }
+        }
+    }
 
     #[test]
     fn pendulum_linearisation_matches_the_model() {

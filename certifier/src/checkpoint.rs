@@ -25,7 +25,8 @@ pub fn certify_checkpoint_landscape(
 }
 
 /// Certifies the checkpoint's controller with a named candidate: `critic` (the learned
-/// V_θ) or `lqr` (xᵀPx from LQR on the linearised system, the classical baseline).
+/// V_θ), `lqr` (xᵀPx from LQR on the linearised system, the classical baseline) or `lac`
+/// (a LAC learner's own L(s, π(s))).
 pub fn certify_checkpoint_with(
     ckpt: &Checkpoint,
     cfg: &CertifyConfig,
@@ -42,7 +43,14 @@ pub fn certify_checkpoint_with(
             let q = crate::candidates::lqr(env.as_ref())?;
             certify(&env, &policy, &q, cfg, &ckpt.run, ckpt.version)
         }
-        other => anyhow::bail!("unknown candidate {other:?}; known: critic, lqr"),
+        "lac" => {
+            let l = crate::candidates::LacCandidate::new(
+                &policy,
+                runfiles::lac_critic_from_checkpoint(ckpt)?,
+            )?;
+            certify(&env, &policy, &l, cfg, &ckpt.run, ckpt.version)
+        }
+        other => anyhow::bail!("unknown candidate {other:?}; known: critic, lqr, lac"),
     }
 }
 

@@ -258,57 +258,93 @@ pub struct RunArgs {
     #[arg(long, default_value_t = 600)]
     pub certify_timeout_s: u64,
     /// Learning algorithm: polyc (PPO with the Lyapunov-shaped advantage), ppo (the
-    /// same with β = 0) or sac (off-policy; its Lyapunov critic is fitted in the polish
-    /// phase).
-    #[arg(long = "algo", default_value = "polyc", value_parser = ["polyc", "ppo", "sac"])]
+    /// same with β = 0), sac or lac (off-policy; their controllers' Lyapunov critic V_θ
+    /// is fitted in the polish phase, and LAC's own L(s, π(s)) is certified with
+    /// `polyc certify --candidate lac`).
+    #[arg(long = "algo", default_value = "polyc", value_parser = ["polyc", "ppo", "sac", "lac"])]
     pub algorithm: String,
     /// SAC: JSON file with any SacConfig fields (see README); flags below override it.
     #[arg(long)]
     pub sac_config: Option<PathBuf>,
-    /// SAC: gradient steps per transition received (update-to-data ratio).
+    /// LAC: JSON file with any LacConfig fields (see README); flags below override it.
+    #[arg(long)]
+    pub lac_config: Option<PathBuf>,
+    /// SAC, LAC: gradient steps per transition received (update-to-data ratio).
     #[arg(long, value_parser = nonneg_f32, allow_negative_numbers = true)]
     pub utd: Option<f32>,
-    /// Transitions per polish update (default: the batch size; SAC: 4096, POLYC's
-    /// default batch, so its critic polish sees what POLYC's does).
+    /// Transitions per polish update (default: the batch size; SAC, LAC: 4096, POLYC's
+    /// default batch, so their critic polish sees what POLYC's does).
     #[arg(long, value_parser = positive_usize)]
     pub polish_batch_size: Option<usize>,
     #[command(flatten)]
     pub algo: AlgoArgs,
 }
 
-/// SAC's polish batch when none is given: `polyc up`'s default POLYC batch
-/// (2 actors × 2 envs × 1024 steps).
+/// The off-policy algorithms' polish batch when none is given: `polyc up`'s default
+/// POLYC batch (2 actors × 2 envs × 1024 steps).
 pub const SAC_POLISH_BATCH: usize = 4096;
-/// `polyc up --algo sac`'s batch (transitions per publication) when none is given.
+/// `polyc up --algo sac|lac`'s batch (transitions per publication) when none is given.
 pub const SAC_BATCH: usize = 256;
 
 impl RunArgs {
-    /// `--algo sac`'s configuration, or None for the on-policy algorithms.
+    /// SAC and LAC train on transitions of any policy version.
+    pub fn is_off_policy(&self) -> bool {
+        matches!(self.algorithm.as_str(), "sac" | "lac")
+    }
+
+    /// `--algo sac`'s configuration, or None for the other algorithms.
     pub fn sac_config(&self) -> anyhow::Result<Option<learner::SacConfig>> {
-        use anyhow::Context;
         if self.algorithm != "sac" {
-            if self.sac_config.is_some() || self.utd.is_some() {
+            if self.sac_config.is_some() {
                 anyhow::bail!(
-                    "--sac-config and --utd are SAC's; pass --algo sac (got --algo {})",
+                    "--sac-config is SAC's; pass --algo sac (got --algo {})",
                     self.algorithm
                 );
             }
             return Ok(None);
         }
-        let mut c = match &self.sac_config {
-            Some(p) => {
-                let text = std::fs::read_to_string(p)
-                    .with_context(|| format!("reading {}", p.display()))?;
-                serde_json::from_str(&text)
-                    .with_context(|| format!("parsing SAC config {}", p.display()))?
-            }
-            None => learner::SacConfig::default(),
-        };
+        let mut c: learner::SacConfig = read_config(self.sac_config.as_deref(), "SAC")?;
         if let Some(u) = self.utd {
             c.utd = u;
         }
         c.validate()?;
         Ok(Some(c))
+    }
+
+    /// `--algo lac`'s configuration, or None for the other algorithms.
+    pub fn lac_config(&self) -> anyhow::Result<Option<learner::LacConfig>> {
+        if self.algorithm != "lac" {
+            if self.lac_config.is_some() {
+                anyhow::bail!(
+                    "--lac-config is LAC's; pass --algo lac (got --algo {})",
+                    self.algorithm
+                );
+            }
+            return Ok(None);
+        }
+        let mut c: learner::LacConfig = read_config(self.lac_config.as_deref(), "LAC")?;
+        if let Some(u) = self.utd {
+            c.utd = u;
+        }
+        c.validate()?;
+        Ok(Some(c))
+    }
+}
+
+/// A JSON config file of any of `T`'s fields (the rest default), or the defaults.
+fn read_config<T: serde::de::DeserializeOwned + Default>(
+    path: Option<&std::path::Path>,
+    what: &str,
+) -> anyhow::Result<T> {
+    use anyhow::Context;
+    match path {
+        Some(p) => {
+            let text =
+                std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+            serde_json::from_str(&text)
+                .with_context(|| format!("parsing {what} config {}", p.display()))
+        }
+        None => Ok(T::default()),
     }
 }
 
@@ -325,6 +361,12 @@ impl RunArgs {
         resume: bool,
         final_cert_mode: &str,
     ) -> anyhow::Result<learner::LearnerConfig> {
+        if self.utd.is_some() && !self.is_off_policy() {
+            anyhow::bail!(
+                "--utd is the off-policy algorithms'; pass --algo sac or lac (got --algo {})",
+                self.algorithm
+            );
+        }
         Ok(learner::LearnerConfig {
             run,
             env,
@@ -362,8 +404,9 @@ impl RunArgs {
             },
             polish_batch_size: self
                 .polish_batch_size
-                .or((self.algorithm == "sac").then_some(SAC_POLISH_BATCH)),
+                .or(self.is_off_policy().then_some(SAC_POLISH_BATCH)),
             sac: self.sac_config()?,
+            lac: self.lac_config()?,
         })
     }
 }

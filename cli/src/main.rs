@@ -230,8 +230,9 @@ struct CertifyArgs {
     /// sampling` the cells are a display grid (`--grid`), not the samples certified.
     #[arg(long)]
     landscape_csv: Option<PathBuf>,
-    /// Lyapunov candidate: the learned critic, or LQR's xᵀPx on the linearised system.
-    #[arg(long, default_value = "critic", value_parser = ["critic", "lqr"])]
+    /// Lyapunov candidate: the learned critic, LQR's xᵀPx on the linearised system, or
+    /// (a LAC checkpoint) LAC's own Lyapunov critic L(s, π(s)).
+    #[arg(long, default_value = "critic", value_parser = ["critic", "lqr", "lac"])]
     candidate: String,
     /// Also write the pictures (landscape.png/.svg, phase.png/.svg) into this directory.
     #[arg(long)]
@@ -340,7 +341,7 @@ async fn dispatch(cmd: Cmd) -> Result<()> {
                 a.run.clone(),
                 a.env,
                 format!("learner-{}", std::process::id()),
-                a.batch_size.unwrap_or(if a.run_args.algorithm == "sac" {
+                a.batch_size.unwrap_or(if a.run_args.is_off_policy() {
                     args::SAC_BATCH
                 } else {
                     4096

@@ -65,8 +65,9 @@ pub struct PlotArgs {
     /// Where the pictures go (default: the run directory with --run, else `.`).
     #[arg(long)]
     out: Option<PathBuf>,
-    /// Lyapunov candidate: the learned critic, or LQR's xᵀPx on the linearised system.
-    #[arg(long, default_value = "critic", value_parser = ["critic", "lqr"])]
+    /// Lyapunov candidate: the learned critic, LQR's xᵀPx on the linearised system, or
+    /// (a LAC checkpoint) LAC's own Lyapunov critic L(s, π(s)).
+    #[arg(long, default_value = "critic", value_parser = ["critic", "lqr", "lac"])]
     candidate: String,
     #[command(flatten)]
     pictures: PictureArgs,

@@ -66,7 +66,7 @@ pub async fn run(a: UpArgs) -> Result<()> {
     let env = envs::make(&a.env)?;
     let certify = a.cert.config();
     certify.validate(env.spec()).context("certifier settings")?;
-    let batch_size = a.batch_size.unwrap_or(if a.run_args.algorithm == "sac" {
+    let batch_size = a.batch_size.unwrap_or(if a.run_args.is_off_policy() {
         SAC_BATCH
     } else {
         a.actors * a.workers.n_envs * a.workers.n_steps

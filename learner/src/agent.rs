@@ -1,10 +1,11 @@
-//! Which algorithm a learner runs: POLYC / PPO (on-policy, [`Polyc`]) or SAC
-//! (off-policy, [`Sac`]). The service sees one [`Agent`]: it hands it segments, freezes
+//! Which algorithm a learner runs: POLYC / PPO (on-policy, [`Polyc`]), SAC or LAC
+//! (off-policy, [`Sac`], [`Lac`]). The service sees one [`Agent`]: it hands it segments, freezes
 //! its policy at the end of training, and asks it for weights and checkpoints, which
-//! have one wire form for both (a SAC policy adds a squashed head).
+//! have one wire form for both (an off-policy policy adds a squashed head).
 
 use crate::algo::{Counterexamples, Polyc, Segment, UpdateStats};
 use crate::checkpoint::{self, Stamp};
+use crate::lac::Lac;
 use crate::sac::Sac;
 use crate::service::LearnerConfig;
 use anyhow::Result;
@@ -18,26 +19,37 @@ use runfiles::mlp_to_wire;
 pub enum Agent {
     OnPolicy(Polyc),
     Sac(Box<Sac>),
+    Lac(Box<Lac>),
 }
 
 impl Agent {
     /// The agent `cfg` asks for, fresh.
     pub fn new(cfg: &LearnerConfig, spec: &envs::EnvSpec, eq_obs: Vec<f32>) -> Result<Self> {
-        Ok(match &cfg.sac {
-            None => Agent::OnPolicy(Polyc::new(cfg.algo.clone(), spec, eq_obs, cfg.seed)),
-            Some(s) => Agent::Sac(Box::new(Sac::new(
+        if cfg.sac.is_some() && cfg.lac.is_some() {
+            anyhow::bail!("a learner runs one algorithm: both a SAC and a LAC config given");
+        }
+        Ok(match (&cfg.sac, &cfg.lac) {
+            (Some(s), _) => Agent::Sac(Box::new(Sac::new(
                 s.clone(),
                 cfg.algo.clone(),
                 spec,
                 eq_obs,
                 cfg.seed,
             )?)),
+            (None, Some(l)) => Agent::Lac(Box::new(Lac::new(
+                l.clone(),
+                cfg.algo.clone(),
+                spec,
+                eq_obs,
+                cfg.seed,
+            )?)),
+            (None, None) => Agent::OnPolicy(Polyc::new(cfg.algo.clone(), spec, eq_obs, cfg.seed)),
         })
     }
 
     /// Off-policy agents train on transitions of any policy version.
     pub fn is_off_policy(&self) -> bool {
-        matches!(self, Agent::Sac(_))
+        matches!(self, Agent::Sac(_) | Agent::Lac(_))
     }
 
     /// The POLYC learner whose policy, critic and normaliser the wire carries (SAC's
@@ -46,12 +58,14 @@ impl Agent {
         match self {
             Agent::OnPolicy(p) => p,
             Agent::Sac(s) => &s.lyapunov,
+            Agent::Lac(l) => &l.lyapunov,
         }
     }
     fn lyapunov_mut(&mut self) -> &mut Polyc {
         match self {
             Agent::OnPolicy(p) => p,
             Agent::Sac(s) => &mut s.lyapunov,
+            Agent::Lac(l) => &mut l.lyapunov,
         }
     }
 
@@ -61,6 +75,9 @@ impl Agent {
             Agent::Sac(s) => Some(SquashedHead {
                 log_std: mlp_to_wire(&s.log_std),
             }),
+            Agent::Lac(l) => Some(SquashedHead {
+                log_std: mlp_to_wire(&l.log_std),
+            }),
         }
     }
 
@@ -68,6 +85,7 @@ impl Agent {
         match self {
             Agent::OnPolicy(p) => p.update(segments),
             Agent::Sac(s) => s.update(segments),
+            Agent::Lac(l) => l.update(segments),
         }
     }
 
@@ -80,14 +98,14 @@ impl Agent {
         self.lyapunov_mut().counterexamples = c;
     }
 
-    /// POLYC's learning-rate schedule (SAC keeps SB3's constant rate).
+    /// POLYC's learning-rate schedule (SAC and LAC keep constant rates).
     pub fn anneal(&mut self, env_steps: u64) {
         if let Agent::OnPolicy(p) = self {
             p.anneal(env_steps);
         }
     }
 
-    /// The Lyapunov critic's polish schedule (both algorithms polish it).
+    /// The Lyapunov critic's polish schedule (every algorithm polishes it).
     pub fn anneal_critic(&mut self, fraction: f32) {
         self.lyapunov_mut().anneal_critic(fraction);
     }
@@ -101,6 +119,7 @@ impl Agent {
         match self {
             Agent::OnPolicy(p) => checkpoint::to_checkpoint(p, stamp, config_json, counters_json),
             Agent::Sac(s) => checkpoint::sac_to_checkpoint(s, stamp, config_json, counters_json),
+            Agent::Lac(l) => checkpoint::lac_to_checkpoint(l, stamp, config_json, counters_json),
         }
     }
 
@@ -113,6 +132,7 @@ impl Agent {
                 checkpoint::restore(p, c)
             }
             Agent::Sac(s) => checkpoint::restore_sac(s, c),
+            Agent::Lac(l) => checkpoint::restore_lac(l, c),
         }
     }
 }

@@ -3,11 +3,15 @@
 //! checkpoint files is `runfiles`' (no role owns the files).
 
 use crate::algo::{Polyc, PolycConfig};
+use crate::lac::Lac;
 use crate::sac::Sac;
 use anyhow::{bail, Context, Result};
-use nn::{Activation, Adam, AdamState, DiagGaussian, Mlp, SquashedPolicy, Vector};
+use nn::{Adam, AdamState, DiagGaussian, SquashedPolicy, Vector};
 use proto::{Checkpoint, OffPolicyState, OptimizerState, SquashedHead};
-use runfiles::{mlp_from_wire, mlp_to_wire, norm_from_wire, norm_to_wire};
+use runfiles::{
+    lac_critic_from_checkpoint, mlp_from_wire, mlp_to_wire, norm_from_wire, norm_to_wire,
+    relu_mlp_from_wire,
+};
 
 fn opt_to_wire(a: &Adam) -> OptimizerState {
     OptimizerState {
@@ -123,6 +127,7 @@ pub fn sac_to_checkpoint(
         log_lambda: 0.0,
         lambda_opt: opt_to_wire(&Adam::new(1, 0.0)),
         gradient_steps: s.gradient_steps,
+        target_actor: Vec::new(),
     });
     c
 }
@@ -142,15 +147,10 @@ pub fn restore_sac(s: &mut Sac, c: &Checkpoint) -> Result<()> {
     restore(&mut s.lyapunov, c)?;
     let (pre_mean, scale) = SquashedPolicy::split(&s.lyapunov.policy)
         .context("the checkpoint's policy net does not end in a scale layer")?;
-    let relu = |w| -> Result<Mlp> {
-        let m = mlp_from_wire(w)?;
-        Ok(Mlp::from_flat_with(
-            &m.sizes(),
-            &m.to_flat(),
-            Activation::Relu,
-        )?)
-    };
-    let q = [relu(&off.critics[0])?, relu(&off.critics[1])?];
+    let q = [
+        relu_mlp_from_wire(&off.critics[0])?,
+        relu_mlp_from_wire(&off.critics[1])?,
+    ];
     if q[0].sizes() != s.q[0].sizes() {
         bail!(
             "checkpoint Q sizes {:?} differ from this configuration's {:?}",
@@ -158,7 +158,10 @@ pub fn restore_sac(s: &mut Sac, c: &Checkpoint) -> Result<()> {
             s.q[0].sizes()
         );
     }
-    s.q_target = [relu(&off.targets[0])?, relu(&off.targets[1])?];
+    s.q_target = [
+        relu_mlp_from_wire(&off.targets[0])?,
+        relu_mlp_from_wire(&off.targets[1])?,
+    ];
     s.q = q;
     s.pre_mean = pre_mean;
     s.scale = scale;
@@ -170,6 +173,70 @@ pub fn restore_sac(s: &mut Sac, c: &Checkpoint) -> Result<()> {
     ];
     s.log_alpha = off.log_alpha;
     s.alpha_opt = opt_from_wire(&off.alpha_opt, s.cfg.lr);
+    s.gradient_steps = off.gradient_steps;
+    Ok(())
+}
+
+/// A LAC learner's state, as [`sac_to_checkpoint`] with the Lyapunov critic L and its
+/// target as the one critic, λ, and the target actor. The replay buffer is not stored.
+pub fn lac_to_checkpoint(
+    s: &Lac,
+    stamp: Stamp<'_>,
+    config_json: String,
+    counters_json: String,
+) -> Checkpoint {
+    let mut c = to_checkpoint(&s.lyapunov, stamp, config_json, counters_json);
+    c.squashed = Some(SquashedHead {
+        log_std: mlp_to_wire(&s.log_std),
+    });
+    c.off_policy = Some(OffPolicyState {
+        algo: "lac".into(),
+        critics: vec![mlp_to_wire(&s.l)],
+        targets: vec![mlp_to_wire(&s.l_target)],
+        actor_opt: opt_to_wire(&s.actor_opt),
+        critic_opts: vec![opt_to_wire(&s.l_opt)],
+        log_alpha: s.log_alpha,
+        alpha_opt: opt_to_wire(&s.alpha_opt),
+        log_lambda: s.log_lambda,
+        lambda_opt: opt_to_wire(&s.lambda_opt),
+        gradient_steps: s.gradient_steps,
+        target_actor: vec![
+            mlp_to_wire(&s.pre_mean_target),
+            mlp_to_wire(&s.log_std_target),
+        ],
+    });
+    c
+}
+
+/// Restores a LAC learner (built with the same config) from its checkpoint.
+pub fn restore_lac(s: &mut Lac, c: &Checkpoint) -> Result<()> {
+    let l = lac_critic_from_checkpoint(c)?;
+    let (Some(head), Some(off)) = (&c.squashed, &c.off_policy) else {
+        bail!("this checkpoint holds no squashed policy head");
+    };
+    if l.sizes() != s.l.sizes() {
+        bail!(
+            "checkpoint Lyapunov critic sizes {:?} differ from this configuration's {:?}",
+            l.sizes(),
+            s.l.sizes()
+        );
+    }
+    restore(&mut s.lyapunov, c)?;
+    let (pre_mean, scale) = SquashedPolicy::split(&s.lyapunov.policy)
+        .context("the checkpoint's policy net does not end in a scale layer")?;
+    s.l = l;
+    s.l_target = relu_mlp_from_wire(&off.targets[0])?;
+    s.pre_mean = pre_mean;
+    s.scale = scale;
+    s.log_std = mlp_from_wire(&head.log_std)?;
+    s.pre_mean_target = mlp_from_wire(&off.target_actor[0])?;
+    s.log_std_target = mlp_from_wire(&off.target_actor[1])?;
+    s.actor_opt = opt_from_wire(&off.actor_opt, s.cfg.lr_actor);
+    s.l_opt = opt_from_wire(&off.critic_opts[0], s.cfg.lr_lyapunov);
+    s.log_alpha = off.log_alpha;
+    s.alpha_opt = opt_from_wire(&off.alpha_opt, s.cfg.lr_actor);
+    s.log_lambda = off.log_lambda;
+    s.lambda_opt = opt_from_wire(&off.lambda_opt, s.cfg.lr_lambda);
     s.gradient_steps = off.gradient_steps;
     Ok(())
 }

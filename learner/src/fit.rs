@@ -131,6 +131,7 @@ mod tests {
                 ..PolycConfig::default()
             },
             sac: None,
+            lac: None,
             polish_batch_size: None,
         };
         let p = Polyc::new(cfg.algo.clone(), &spec, eq, cfg.seed);

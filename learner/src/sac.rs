@@ -168,6 +168,30 @@ impl Replay {
             self.head = (self.head + 1) % self.capacity;
         }
     }
+    /// Appends every transition of `segments`, whose actions arrive in the
+    /// environment's units inside its box, divided by the action `scale`; returns how
+    /// many.
+    pub fn push_segments(&mut self, segments: &[Segment], scale: &Vector) -> usize {
+        let (od, ad) = (self.obs_dim, self.act_dim);
+        let mut a = vec![0.0f32; ad];
+        let mut n = 0;
+        for s in segments {
+            for j in 0..s.n_envs * s.n_steps {
+                for (k, v) in a.iter_mut().enumerate() {
+                    *v = (s.actions[j * ad + k] / scale[k]).clamp(-1.0, 1.0);
+                }
+                self.push(
+                    &s.obs[j * od..(j + 1) * od],
+                    &a,
+                    s.rewards[j],
+                    &s.next_obs[j * od..(j + 1) * od],
+                    s.terminated[j],
+                );
+                n += 1;
+            }
+        }
+        n
+    }
     /// `n` transitions drawn uniformly with replacement: (s, a, r, s′, d).
     pub fn sample(&self, n: usize, rng: &mut impl Rng) -> (Mat, Mat, Vector, Mat, Vector) {
         let (od, ad) = (self.obs_dim, self.act_dim);
@@ -223,7 +247,7 @@ pub struct Sac {
 }
 
 /// `[x; a]`: the Q nets' input, observation rows then action rows.
-fn stack(x: &Mat, a: &Mat) -> Mat {
+pub(crate) fn stack(x: &Mat, a: &Mat) -> Mat {
     let (od, ad, n) = (x.nrows(), a.nrows(), x.ncols());
     let mut out = Mat::zeros(od + ad, n);
     out.rows_mut(0, od).copy_from(x);
@@ -347,28 +371,11 @@ impl Sac {
             stats.metrics.entropy_coef = Some(self.log_alpha.exp() as f64);
             return Ok(stats);
         }
-        let (od, ad) = (self.lyapunov.obs_dim, self.lyapunov.act_dim);
-        let mut n = 0;
-        {
-            let mut replay = self.replay.lock().expect("replay lock");
-            let mut a = vec![0.0f32; ad];
-            for s in segments {
-                for j in 0..s.n_envs * s.n_steps {
-                    for (k, v) in a.iter_mut().enumerate() {
-                        // Actions arrive in the environment's units, inside its box.
-                        *v = (s.actions[j * ad + k] / self.scale[k]).clamp(-1.0, 1.0);
-                    }
-                    replay.push(
-                        &s.obs[j * od..(j + 1) * od],
-                        &a,
-                        s.rewards[j],
-                        &s.next_obs[j * od..(j + 1) * od],
-                        s.terminated[j],
-                    );
-                    n += 1;
-                }
-            }
-        }
+        let n = self
+            .replay
+            .lock()
+            .expect("replay lock")
+            .push_segments(segments, &self.scale);
         if n == 0 {
             bail!("update called with no transitions");
         }
@@ -506,7 +513,7 @@ impl Sac {
 }
 
 /// One Adam step over several nets at once (their parameters in order).
-fn step(opt: &mut Adam, nets: &mut [&mut Mlp], grads: &[&MlpGrads]) {
+pub(crate) fn step(opt: &mut Adam, nets: &mut [&mut Mlp], grads: &[&MlpGrads]) {
     let mut params: Vec<&mut [f32]> = Vec::new();
     for n in nets.iter_mut() {
         params.extend(n.param_slices_mut());

@@ -5,6 +5,7 @@
 use crate::agent::Agent;
 use crate::algo::{Counterexamples, PolycConfig, Segment, UpdateStats};
 use crate::checkpoint;
+use crate::lac::LacConfig;
 use crate::lifecycle::{self, FinalCertificates, LifecycleState, RunPlan};
 use crate::sac::SacConfig;
 use crate::sequence::SeqFilter;
@@ -63,12 +64,16 @@ pub struct LearnerConfig {
     /// Evaluation, early stop, the final certificate and the summary.
     #[serde(default)]
     pub plan: RunPlan,
-    /// POLYC's hyper-parameters (for SAC: those of the Lyapunov critic it polishes).
+    /// POLYC's hyper-parameters (for SAC and LAC: those of the Lyapunov critic V_θ they
+    /// polish).
     pub algo: PolycConfig,
     /// Train with SAC instead of POLYC / PPO (off-policy: `max_policy_lag` does not
     /// apply).
     #[serde(default)]
     pub sac: Option<SacConfig>,
+    /// Train with LAC instead (off-policy, as SAC; at most one of `sac`, `lac`).
+    #[serde(default)]
+    pub lac: Option<LacConfig>,
     /// Transitions per polish update (None: `batch_size`); SAC publishes after a few
     /// hundred transitions, but its critic polish wants POLYC's batches.
     #[serde(default)]
@@ -76,10 +81,13 @@ pub struct LearnerConfig {
 }
 
 impl LearnerConfig {
-    /// `sac`, `polyc` (β > 0) or `ppo` (β = 0: plain PPO with a co-trained critic).
+    /// `sac`, `lac`, `polyc` (β > 0) or `ppo` (β = 0: plain PPO with a co-trained
+    /// critic).
     pub fn algo_name(&self) -> &'static str {
         if self.sac.is_some() {
             "sac"
+        } else if self.lac.is_some() {
+            "lac"
         } else if self.algo.beta == 0.0 {
             "ppo"
         } else {

@@ -56,9 +56,10 @@ pub struct ShapeError(pub String);
 /// The nonlinearity of an [`Mlp`]'s hidden layers (the output layer is always linear).
 ///
 /// Tanh is what POLYC's policy, value and Lyapunov nets use, and the only one the sound
-/// certifier handles, so it is the default. ReLU is for the learner-side nets of the
-/// off-policy algorithms (SAC's Q-nets, LAC's Lyapunov critic), which Stable-Baselines3
-/// builds with ReLU and which are never certified.
+/// certifier's forward-error bound of a deployed policy handles, so it is the default.
+/// ReLU is for the learner-side nets of the off-policy algorithms (SAC's Q-nets, LAC's
+/// Lyapunov critic), which Stable-Baselines3 and the LAC authors build with ReLU; the
+/// certifier bounds LAC's critic as a candidate (`--candidate lac`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Default)]
 pub enum Activation {
     /// tanh, evaluated with a vectorised rational approximation (|error| < 1e-6) by

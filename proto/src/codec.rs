@@ -7,8 +7,9 @@ pub const MAGIC: [u8; 4] = *b"PLYC";
 /// Bumped whenever a message layout changes; a mismatch is reported, never decoded.
 /// v3: the header carries the body's CRC-32; weights and checkpoints carry the
 /// learner's incarnation. v4: weights and checkpoints may carry a squashed policy head
-/// (SAC, LAC), checkpoints an off-policy learner's state.
-pub const PROTOCOL_VERSION: u16 = 4;
+/// (SAC, LAC), checkpoints an off-policy learner's state. v5: that state carries LAC's
+/// target actor.
+pub const PROTOCOL_VERSION: u16 = 5;
 /// Payloads larger than this are refused before decoding (a checkpoint of three 64×64
 /// nets with Adam state is ~0.4 MB; transition batches are well under this too).
 pub const MAX_MESSAGE_BYTES: usize = 64 * 1024 * 1024;

@@ -400,6 +400,9 @@ pub struct OffPolicyState {
     pub lambda_opt: OptimizerState,
     /// Gradient steps taken so far.
     pub gradient_steps: u64,
+    /// LAC: the Polyak-averaged target actor (μ̄'s net, then log σ̄'s), which its
+    /// critic's target uses; SAC: empty (its target is the Q nets' only).
+    pub target_actor: Vec<MlpWeights>,
 }
 
 impl OffPolicyState {
@@ -445,6 +448,15 @@ impl OffPolicyState {
         }
         self.alpha_opt.validate("off_policy.alpha_opt", 1)?;
         self.lambda_opt.validate("off_policy.lambda_opt", 1)?;
+        if !(self.target_actor.is_empty() || self.target_actor.len() == 2) {
+            return Err(DecodeError::Invalid(format!(
+                "off_policy: a target actor is two nets (μ̄, log σ̄), not {}",
+                self.target_actor.len()
+            )));
+        }
+        for (i, t) in self.target_actor.iter().enumerate() {
+            t.validate(&format!("off_policy.target_actor[{i}]"))?;
+        }
         Ok(())
     }
 }

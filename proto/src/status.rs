@@ -441,6 +441,14 @@ pub struct UpdateMetrics {
     /// Off-policy learners: gradient steps this update took.
     #[serde(default)]
     pub gradient_steps: Option<u64>,
+    /// LAC: the Lagrange multiplier λ ∈ [0, 1] of its decrease constraint after this
+    /// update.
+    #[serde(default)]
+    pub lagrange_multiplier: Option<f64>,
+    /// LAC: mean over this update's gradient steps of the constraint's value ΔL =
+    /// mean(L(s′, π(s′)) − L(s, a) + α₃·c) (≤ 0 when it holds).
+    #[serde(default)]
+    pub lyapunov_decrease: Option<f64>,
 }
 
 /// Where a run is in its lifecycle (train → polish → certify → done), as the learner

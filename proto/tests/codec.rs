@@ -41,7 +41,7 @@ fn header_is_magic_version_kind_reserved_and_the_body_crc() {
     assert_eq!(HEADER_LEN, 12);
     assert_eq!(&bytes[0..4], b"PLYC");
     assert_eq!(u16::from_le_bytes([bytes[4], bytes[5]]), PROTOCOL_VERSION);
-    assert_eq!(PROTOCOL_VERSION, 4);
+    assert_eq!(PROTOCOL_VERSION, 5);
     assert_eq!(bytes[6], 1, "kind 1 = transition batch");
     assert_eq!(bytes[7], 0, "reserved");
     let crc = u32::from_le_bytes(bytes[8..12].try_into().unwrap());

@@ -23,6 +23,6 @@ pub use files::{
     write_atomic, write_high_water, JsonLines, RunLock,
 };
 pub use wire::{
-    critic_from_checkpoint, mlp_from_wire, mlp_to_wire, norm_from_wire, norm_to_wire,
-    policy_from_checkpoint, policy_from_weights,
+    critic_from_checkpoint, lac_critic_from_checkpoint, mlp_from_wire, mlp_to_wire, norm_from_wire,
+    norm_to_wire, policy_from_checkpoint, policy_from_weights, relu_mlp_from_wire,
 };

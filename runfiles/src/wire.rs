@@ -1,7 +1,7 @@
 //! Between `nn`'s nets and their wire form in `proto`.
 
-use anyhow::{Context, Result};
-use nn::{Critic, DiagGaussian, Mlp, Policy, RunningNorm, SquashedPolicy, Vector};
+use anyhow::{bail, Context, Result};
+use nn::{Activation, Critic, DiagGaussian, Mlp, Policy, RunningNorm, SquashedPolicy, Vector};
 use proto::{Checkpoint, MlpWeights, Normalizer, PolicyWeights, SquashedHead};
 
 /// An MLP in wire form.
@@ -105,6 +105,30 @@ pub fn critic_from_checkpoint(c: &Checkpoint) -> Result<Critic> {
         norm: norm_from_wire(&c.normalizer),
         net: mlp_from_wire(&c.critic).context("critic net")?,
     })
+}
+
+/// An MLP with ReLU hidden layers from wire form (the wire does not carry activations:
+/// the off-policy state's `algo` says which nets are ReLU).
+pub fn relu_mlp_from_wire(w: &MlpWeights) -> Result<Mlp> {
+    let m = mlp_from_wire(w)?;
+    Mlp::from_flat_with(&m.sizes(), &m.to_flat(), Activation::Relu)
+        .context("rebuilding a ReLU MLP from its wire form")
+}
+
+/// LAC's Lyapunov critic net L (ReLU; L(s, a) = Σₖ relu(zₖ)² of its output z on
+/// `[obs; a/scale]`) from a checkpoint written by a LAC learner.
+pub fn lac_critic_from_checkpoint(c: &Checkpoint) -> Result<Mlp> {
+    let Some(off) = &c.off_policy else {
+        bail!("this checkpoint holds no LAC state (it was written by an on-policy learner)");
+    };
+    if off.algo != "lac" || off.critics.len() != 1 || off.target_actor.len() != 2 {
+        bail!(
+            "this checkpoint holds {} state with {} critics, not LAC's Lyapunov critic",
+            off.algo,
+            off.critics.len()
+        );
+    }
+    relu_mlp_from_wire(&off.critics[0]).context("LAC's Lyapunov critic")
 }
 
 #[cfg(test)]

@@ -330,6 +330,23 @@ pub fn wait_done(
     timeout: Duration,
     context: impl Fn() -> String,
 ) -> proto::status::RunStatus {
+    wait_status(addr, run, timeout, "a `done` status", context, |st| {
+        st.phase == proto::status::RunPhase::Done
+    })
+}
+
+/// Asks `GET /polyc/<run>/status` every 2 s until `pred` holds of the answer, within
+/// `timeout`; panics naming `what`, with the last answer and `context()`. The status is
+/// a queryable the learner answers in every phase, so unlike a subscription it cannot
+/// miss a learner that got ahead of the client.
+pub fn wait_status(
+    addr: &str,
+    run: &str,
+    timeout: Duration,
+    what: &str,
+    context: impl Fn() -> String,
+    mut pred: impl FnMut(&proto::status::RunStatus) -> bool,
+) -> proto::status::RunStatus {
     let path = format!("/polyc/{run}/status");
     let started = std::time::Instant::now();
     loop {
@@ -338,14 +355,14 @@ pub fn wait_done(
             if let Some(st) = a.first().and_then(|s| {
                 serde_json::from_value::<proto::status::RunStatus>(s["value"].clone()).ok()
             }) {
-                if st.phase == proto::status::RunPhase::Done {
+                if pred(&st) {
                     return st;
                 }
             }
         }
         assert!(
             started.elapsed() < timeout,
-            "no `done` status on {path} within {timeout:?}; last answer {last:?}\n{}",
+            "no status with {what} on {path} within {timeout:?}; last answer {last:?}\n{}",
             context()
         );
         std::thread::sleep(Duration::from_secs(2));

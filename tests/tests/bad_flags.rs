@@ -35,6 +35,7 @@ fn bad_flag_values_are_named() {
             &["--connect", "nonsense"],
         ),
         (&["up", "--beta", "1.5"], &["--beta", "1.5"]),
+        (&["up", "--algo", "ddpg"], &["--algo", "ddpg"]),
         (
             &[
                 "fit-critic",
@@ -92,6 +93,36 @@ fn bad_flag_values_are_named() {
         let (code, stderr) = fails(&dir, args);
         // Usage errors are clap's exit code 2.
         assert_eq!(code, 2, "polyc {args:?}: exit code {code}\n{stderr}");
+        for n in *needles {
+            assert!(
+                stderr.contains(n),
+                "polyc {args:?}: stderr does not name {n:?}:\n{stderr}"
+            );
+        }
+    }
+    // Flags that are each valid but do not go together, and config files that cannot
+    // be read: checked when the configuration is assembled, still before anything runs.
+    let combinations: &[(&[&str], &[&str])] = &[
+        (&["up", "--utd", "2"], &["--utd", "--algo polyc"]),
+        (
+            &["up", "--algo", "sac", "--lac-config", "l.json"],
+            &["--lac-config", "--algo sac"],
+        ),
+        (
+            &[
+                "learner",
+                "--run",
+                "r",
+                "--algo",
+                "lac",
+                "--lac-config",
+                "missing.json",
+            ],
+            &["missing.json"],
+        ),
+    ];
+    for (args, needles) in combinations {
+        let (_, stderr) = fails(&dir, args);
         for n in *needles {
             assert!(
                 stderr.contains(n),

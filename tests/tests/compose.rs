@@ -89,8 +89,17 @@ fn compose_cluster_trains_scales_and_resumes() {
     cluster
         .run(&["up", "-d", "--scale", "actor=2"], long)
         .unwrap();
-    let sse = open_sse(&rest, &format!("/polyc/{run}/metrics/learner/**"), long).unwrap();
-    let resumed = wait_learner(&sse, &run, long, "the resumed learner's metrics", |_| true);
+    // The resumed learner's status, not its metrics stream: resumed mid-polish it can
+    // finish within seconds, before a subscriber connects through the restarted router
+    // (CI, 2026-12-18: the stream stayed empty for 300 s after a 10 s resumed run).
+    let resumed = http::wait_status(
+        &rest,
+        &run,
+        long,
+        "a new incarnation past the version seen before `down`",
+        || cluster.logs(Some("learner")),
+        |st| st.incarnation != scaled.incarnation && st.policy_version > before,
+    );
     assert!(
         resumed.policy_version > before && resumed.env_steps > scaled.env_steps,
         "after up again the learner is at version {} ({} env steps); before down it was at \
@@ -104,7 +113,6 @@ fn compose_cluster_trains_scales_and_resumes() {
         logs.contains("resumed from /runs/"),
         "the learner's logs do not say it resumed:\n{logs}"
     );
-    drop(sse);
 
     // The run ends by itself: solved, polished, certified. Its status, asked through
     // the REST plugin, says done and carries the summary.

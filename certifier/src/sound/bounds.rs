@@ -16,7 +16,7 @@
 
 use envs::interval::{Iv, Tv};
 use envs::Env;
-use nn::{Mlp, RunningNorm};
+use nn::{Activation, Mlp, RunningNorm};
 
 const U64: f64 = f64::EPSILON / 2.0;
 const U32: f64 = f32::EPSILON as f64 / 2.0;
@@ -34,7 +34,8 @@ struct Layer {
     wabs: Vec<f64>,
     b: Vec<f64>,
     gamma: f64,
-    tanh: bool,
+    /// The activation after this layer (None: the linear output layer).
+    act: Option<Activation>,
 }
 
 /// `c = a·b` for column-major `a` (m × k) and `b` (k × n).
@@ -90,7 +91,7 @@ impl NetBound {
                     w: wf,
                     b: b.iter().map(|&v| v as f64).collect(),
                     gamma: gamma(w.ncols() + 2, U64),
-                    tanh: i + 1 < n,
+                    act: (i + 1 < n).then_some(mlp.activation),
                 }
             })
             .collect();
@@ -152,24 +153,42 @@ impl NetBound {
                     zrc[j] = r;
                 }
             }
-            if layer.tanh {
+            if let Some(act) = layer.act {
                 for b in 0..n {
                     let c0 = b * per;
                     for j in 0..out {
                         let (m0, r0) = (zm[c0 * out + j], zr[c0 * out + j]);
                         let z = Iv::mid_rad(m0, r0);
-                        let t = if r0 < 1e-9 {
-                            // tanh is 1-Lipschitz: one libm call for a thin interval.
-                            Iv::point(m0).tanh().widen(r0).clamp(-1.0, 1.0)
-                        } else {
-                            z.tanh()
+                        let (t, slope) = match act {
+                            Activation::Tanh => {
+                                let t = if r0 < 1e-9 {
+                                    // tanh is 1-Lipschitz: one libm call for a thin
+                                    // interval.
+                                    Iv::point(m0).tanh().widen(r0).clamp(-1.0, 1.0)
+                                } else {
+                                    z.tanh()
+                                };
+                                (t, Iv::tanh_slope_of(z, t))
+                            }
+                            // max(0, z) is exact in floating point; its slope is 1 or 0
+                            // off the kink and [0, 1] across it.
+                            Activation::Relu => {
+                                let slope = if z.lo >= 0.0 {
+                                    Iv::point(1.0)
+                                } else if z.hi <= 0.0 {
+                                    Iv::ZERO
+                                } else {
+                                    Iv::new(0.0, 1.0)
+                                };
+                                (Iv::new(z.lo.max(0.0), z.hi.max(0.0)), slope)
+                            }
                         };
                         (zm[c0 * out + j], zr[c0 * out + j]) = mid_rad(t);
                         if nd > 0 {
                             // Midpoint–radius product (s_m ± s_r)(d_m ± d_r) ⊆ s_m·d_m ±
                             // (|s_m|·d_r + s_r·(|d_m| + d_r)), plus the rounding of s_m·d_m;
                             // (1 + 8u) covers the rounding of the radius itself.
-                            let (sm, sr) = mid_rad(Iv::tanh_slope_of(z, t));
+                            let (sm, sr) = mid_rad(slope);
                             for k in 0..nd {
                                 let i = (c0 + 1 + k) * out + j;
                                 let (dm, dr) = (zm[i], zr[i]);
@@ -363,6 +382,13 @@ impl<'a> ClosedLoopBound<'a> {
         let sp = env.spec();
         let obs_mag = observation_magnitudes(env)
             .ok_or_else(|| anyhow::anyhow!("environment {} has no interval extension of its observation and step, so it cannot be certified in sound mode", sp.id))?;
+        if policy.mean.activation != Activation::Tanh {
+            // PolicyBound's forward error analysis bounds tanh layers' outputs by 1.
+            anyhow::bail!(
+                "sound mode bounds tanh policies only; this policy's hidden layers are {:?}",
+                policy.mean.activation
+            );
+        }
         let rounding = env.step_rounding();
         if !rounding.is_finite() {
             anyhow::bail!(
@@ -466,8 +492,14 @@ mod tests {
     #[test]
     fn random_nets_enclose_dense_samples() {
         let mut rng = rand::rngs::StdRng::seed_from_u64(3);
-        for trial in 0..20 {
-            let mlp = Mlp::new(&[2, 16, 16, 1], 1.0, &mut rng);
+        for trial in 0..40 {
+            // Both activations: tanh (policies, V_θ) and ReLU (LAC's critic).
+            let act = if trial < 20 {
+                Activation::Tanh
+            } else {
+                Activation::Relu
+            };
+            let mlp = Mlp::new_with(&[2, 16, 16, 1], 1.0, act, &mut rng);
             let nb = NetBound::new(&mlp);
             let w = if trial % 2 == 0 { 0.05 } else { 1.0 };
             let lo = [rng.gen_range(-2.0..2.0), rng.gen_range(-2.0..2.0)];
