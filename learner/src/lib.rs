@@ -18,6 +18,13 @@
 //! environment it takes dimensions, Δt and the equilibrium observation, and it steps the
 //! certifier's counterexample states once under its current policy mean (a counterexample
 //! is a bare state; [`algo::Counterexamples`]).
+//!
+//! The paper's baselines run in the same service behind one [`Agent`]: plain PPO is
+//! POLYC with β = 0, and the off-policy learners [`sac`] (Stable-Baselines3's SAC) and
+//! [`lac`] (the LAC authors' Lyapunov actor-critic) keep a replay buffer and train on
+//! transitions of any policy version; each carries a POLYC learner whose critic V_θ is
+//! fitted to its frozen controller in the polish phase, so every run ends with the same
+//! kind of certificate.
 
 pub mod agent;
 pub mod algo;
