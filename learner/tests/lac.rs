@@ -45,8 +45,9 @@ fn trained_lac_and_batch() -> (Lac, LacBatch) {
     (lac, batch)
 }
 
-/// Central differences of `loss` along `k` random coordinates of `params(lac)`, against
-/// the analytic gradient `grad`. f32 nets: step 1e-2 relative to the parameter scale,
+/// Central differences of `loss` along 24 coordinates of `params(lac)`, against
+/// the analytic gradient `grad`. f32 nets: step 1e-3 (the losses are quartic in L's
+/// weights, so 1e-2 already shows the truncation error on the largest entries),
 /// agreement to 3 % of the gradient's largest entry. ReLU kinks crossed by a step
 /// would show as a mismatch; the seeds keep them away.
 fn check(
@@ -61,10 +62,18 @@ fn check(
     assert!(largest > 0.0, "{name}: gradient is all zero");
     let mut rng = StdRng::seed_from_u64(11);
     let n = grad.len();
-    let h = 1e-2f32;
+    let h = 1e-3f32;
     let mut worst = 0.0f32;
-    for _ in 0..24 {
-        let i = rng.gen_range(0..n);
+    // The 8 largest entries (where a wrong factor shows against the tolerance) and 16
+    // drawn at random.
+    let mut order: Vec<usize> = (0..n).collect();
+    order.sort_by(|&a, &b| grad[b].abs().total_cmp(&grad[a].abs()));
+    let picked: Vec<usize> = order[..8.min(n)]
+        .iter()
+        .copied()
+        .chain((0..16).map(|_| rng.gen_range(0..n)))
+        .collect();
+    for i in picked {
         let at = |delta: f32| {
             let mut l = lac.clone();
             let mut flat = params(&mut l);
