@@ -236,19 +236,7 @@ impl Lac {
     ) -> Result<Self> {
         cfg.validate()?;
         let (od, ad) = (spec.obs_dim, spec.act_dim);
-        if spec
-            .action_low
-            .iter()
-            .zip(&spec.action_high)
-            .any(|(&l, &h)| l != -h || h <= 0.0)
-        {
-            bail!(
-                "LAC squashes actions into a symmetric box; {} has bounds {:?}..{:?}",
-                spec.id,
-                spec.action_low,
-                spec.action_high
-            );
-        }
+        let scale = crate::sac::symmetric_action_scale(spec, "LAC")?;
         let mut rng = StdRng::seed_from_u64(seed ^ 0x1ac0_1ac0);
         let pre_mean = Mlp::new(&sizes(od, &cfg.actor_hidden, ad), 0.01, &mut rng);
         let log_std = Mlp::new(&sizes(od, &cfg.actor_hidden, ad), 0.01, &mut rng);
@@ -259,20 +247,15 @@ impl Lac {
             Activation::Relu,
             &mut rng,
         );
-        let scale = Vector::from_column_slice(&spec.action_high);
-        let mut lyapunov = Polyc::new(
-            PolycConfig {
-                normalize_obs: false,
-                ..lyapunov_cfg
-            },
+        let lyapunov = crate::sac::mirror_learner(
+            lyapunov_cfg,
             spec,
             equilibrium_obs,
             seed,
+            &pre_mean,
+            &scale,
+            cfg.lr_actor,
         );
-        lyapunov.policy = SquashedPolicy::deterministic(&pre_mean, &scale);
-        // Unused (the actor has its own optimiser), but shaped like the policy it
-        // nominally covers, as a checkpoint's readers check.
-        lyapunov.policy_opt = Adam::new(lyapunov.policy.n_params() + ad, cfg.lr_actor);
         let n_actor = pre_mean.n_params() + log_std.n_params();
         Ok(Self {
             actor_opt: Adam::new(n_actor, cfg.lr_actor),
@@ -315,17 +298,13 @@ impl Lac {
 
     /// The acting policy at `version`, as actors rebuild it from the weights topic.
     pub fn policy(&self, version: u64) -> nn::Policy {
-        nn::Policy {
+        crate::sac::squashed_policy(
             version,
-            norm: self.lyapunov.norm.clone(),
-            mean: self.deterministic(),
-            dist: self.lyapunov.dist.clone(),
-            squashed: Some(SquashedPolicy {
-                pre_mean: self.pre_mean.clone(),
-                log_std: self.log_std.clone(),
-                scale: self.scale.clone(),
-            }),
-        }
+            &self.lyapunov,
+            &self.pre_mean,
+            &self.log_std,
+            &self.scale,
+        )
     }
 
     /// Puts the segments in the replay buffer and takes the gradient steps they pay for

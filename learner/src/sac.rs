@@ -275,19 +275,7 @@ impl Sac {
     ) -> Result<Self> {
         cfg.validate()?;
         let (od, ad) = (spec.obs_dim, spec.act_dim);
-        if spec
-            .action_low
-            .iter()
-            .zip(&spec.action_high)
-            .any(|(&l, &h)| l != -h || h <= 0.0)
-        {
-            bail!(
-                "SAC squashes actions into a symmetric box; {} has bounds {:?}..{:?}",
-                spec.id,
-                spec.action_low,
-                spec.action_high
-            );
-        }
+        let scale = symmetric_action_scale(spec, "SAC")?;
         let mut rng = StdRng::seed_from_u64(seed ^ 0x5ac0_5ac0);
         let pre_mean = Mlp::new(&sizes(od, &cfg.hidden, ad), 0.01, &mut rng);
         let log_std = Mlp::new(&sizes(od, &cfg.hidden, ad), 0.01, &mut rng);
@@ -296,23 +284,15 @@ impl Sac {
             Mlp::new_with(&q_sizes, 1.0, Activation::Relu, &mut rng),
             Mlp::new_with(&q_sizes, 1.0, Activation::Relu, &mut rng),
         ];
-        let scale = Vector::from_column_slice(&spec.action_high);
-        // The POLYC learner that carries the Lyapunov critic, on unnormalised
-        // observations (SAC's policy sees them raw, as in SB3) and with its policy
-        // replaced by SAC's deterministic net.
-        let mut lyapunov = Polyc::new(
-            PolycConfig {
-                normalize_obs: false,
-                ..lyapunov_cfg
-            },
+        let lyapunov = mirror_learner(
+            lyapunov_cfg,
             spec,
             equilibrium_obs,
             seed,
+            &pre_mean,
+            &scale,
+            cfg.lr,
         );
-        lyapunov.policy = SquashedPolicy::deterministic(&pre_mean, &scale);
-        // Unused (the actor has its own optimiser), but shaped like the policy it
-        // nominally covers, as a checkpoint's readers check.
-        lyapunov.policy_opt = Adam::new(lyapunov.policy.n_params() + ad, cfg.lr);
         let n_actor = pre_mean.n_params() + log_std.n_params();
         Ok(Self {
             actor_opt: Adam::new(n_actor, cfg.lr),
@@ -349,17 +329,13 @@ impl Sac {
 
     /// The acting policy at `version`, as actors rebuild it from the weights topic.
     pub fn policy(&self, version: u64) -> nn::Policy {
-        nn::Policy {
+        squashed_policy(
             version,
-            norm: self.lyapunov.norm.clone(),
-            mean: self.deterministic(),
-            dist: self.lyapunov.dist.clone(),
-            squashed: Some(SquashedPolicy {
-                pre_mean: self.pre_mean.clone(),
-                log_std: self.log_std.clone(),
-                scale: self.scale.clone(),
-            }),
-        }
+            &self.lyapunov,
+            &self.pre_mean,
+            &self.log_std,
+            &self.scale,
+        )
     }
 
     /// Puts the segments in the replay buffer and takes the gradient steps they pay for
@@ -509,6 +485,74 @@ impl Sac {
             alpha: alpha_loss as f64,
             entropy: -(pi.log_prob.sum() * inv_b) as f64,
         }
+    }
+}
+
+/// The half-widths of `spec`'s action box, which a tanh-squashed policy scales to; an
+/// asymmetric box is refused, naming `algo`.
+pub(crate) fn symmetric_action_scale(spec: &envs::EnvSpec, algo: &str) -> Result<Vector> {
+    if spec
+        .action_low
+        .iter()
+        .zip(&spec.action_high)
+        .any(|(&l, &h)| l != -h || h <= 0.0)
+    {
+        bail!(
+            "{algo} squashes actions into a symmetric box; {} has bounds {:?}..{:?}",
+            spec.id,
+            spec.action_low,
+            spec.action_high
+        );
+    }
+    Ok(Vector::from_column_slice(&spec.action_high))
+}
+
+/// The POLYC learner an off-policy learner carries for its certificate: on unnormalised
+/// observations (the squashed policy sees them raw, as in SB3 and the LAC authors' code),
+/// its policy replaced by the deterministic net `scale ⊙ tanh(μ(s))`.
+pub(crate) fn mirror_learner(
+    cfg: PolycConfig,
+    spec: &envs::EnvSpec,
+    equilibrium_obs: Vec<f32>,
+    seed: u64,
+    pre_mean: &Mlp,
+    scale: &Vector,
+    lr: f32,
+) -> Polyc {
+    let mut lyapunov = Polyc::new(
+        PolycConfig {
+            normalize_obs: false,
+            ..cfg
+        },
+        spec,
+        equilibrium_obs,
+        seed,
+    );
+    lyapunov.policy = SquashedPolicy::deterministic(pre_mean, scale);
+    // Unused (the actor has its own optimiser), but shaped like the policy it nominally
+    // covers, as a checkpoint's readers check.
+    lyapunov.policy_opt = Adam::new(lyapunov.policy.n_params() + spec.act_dim, lr);
+    lyapunov
+}
+
+/// A squashed acting policy at `version`, as actors rebuild it from the weights topic.
+pub(crate) fn squashed_policy(
+    version: u64,
+    lyapunov: &Polyc,
+    pre_mean: &Mlp,
+    log_std: &Mlp,
+    scale: &Vector,
+) -> nn::Policy {
+    nn::Policy {
+        version,
+        norm: lyapunov.norm.clone(),
+        mean: SquashedPolicy::deterministic(pre_mean, scale),
+        dist: lyapunov.dist.clone(),
+        squashed: Some(SquashedPolicy {
+            pre_mean: pre_mean.clone(),
+            log_std: log_std.clone(),
+            scale: scale.clone(),
+        }),
     }
 }
 
