@@ -4,7 +4,7 @@
 //! loop's step F(X) and of how F varies over X. [`Iv`] is a closed interval of reals
 //! whose every operation rounds outward (the result is computed in f64 round-to-nearest
 //! and then widened by one ulp on each side with `next_down`/`next_up`), so it always
-//! holds the exact real result. libm's `sin`, `cos` and `tanh` are not correctly
+//! holds the exact real result. libm's `sin`, `cos`, `tan` and `tanh` are not correctly
 //! rounded; their results are widened by [`LIBM_SLACK`] (relative) on top, well above
 //! glibc's documented error of at most 2 ulps for these functions.
 //!
@@ -198,6 +198,21 @@ impl Iv {
             up(1.0 - down(small * small)).min(1.0),
         )
     }
+    /// tan over an interval inside [−π/2, π/2] as f64 numbers (`FRAC_PI_2` lies below the
+    /// real π/2, so every such f64 is strictly inside the branch where tan is finite and
+    /// increasing): the endpoint values, widened as libm's. Any other interval may hold
+    /// a pole, so its enclosure is the whole line.
+    pub fn tan(self) -> Iv {
+        use std::f64::consts::FRAC_PI_2;
+        if !(self.lo >= -FRAC_PI_2 && self.hi <= FRAC_PI_2) {
+            return Iv::ENTIRE;
+        }
+        Self::widen_libm(self.lo.tan(), self.hi.tan())
+    }
+    /// The range of tan' = 1 + tan² over the interval.
+    pub fn tan_slope(self) -> Iv {
+        self.tan().sqr().add_scalar(1.0)
+    }
     /// sin over the interval: the endpoint values, and ±1 where a crest or trough of
     /// sin (π/2 + kπ) may lie inside (tested with a margin, so an extremum near an
     /// endpoint is never missed).
@@ -313,6 +328,11 @@ impl Tv {
     pub fn tanh(self) -> Tv {
         self.map(self.v.tanh(), self.v.tanh_slope())
     }
+    /// tan, finite only for values inside [−π/2, π/2] (see [`Iv::tan`]).
+    pub fn tan(self) -> Tv {
+        let t = self.v.tan();
+        self.map(t, t.sqr().add_scalar(1.0))
+    }
     pub fn sqr(self) -> Tv {
         self.map(self.v.sqr(), self.v.scale(2.0))
     }
@@ -414,6 +434,41 @@ mod tests {
         }
     }
 
+    /// tan and tan' on dense samples of intervals inside the branch (−π/2, π/2), and the
+    /// whole line for any interval reaching past it.
+    #[test]
+    fn tan_encloses_dense_samples_and_gives_up_at_the_poles() {
+        use std::f64::consts::FRAC_PI_2;
+        let mut seed = 3u64;
+        let mut rnd = || {
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (seed >> 11) as f64 / (1u64 << 53) as f64
+        };
+        for _ in 0..2000 {
+            let a = (rnd() - 0.5) * 2.0 * FRAC_PI_2;
+            let w = (rnd() * rnd() * 2.0).min(FRAC_PI_2 - a);
+            let x = Iv::new(a, a + w);
+            let (t, ts) = (x.tan(), x.tan_slope());
+            assert!(t.is_finite(), "{x:?}");
+            for i in 0..=200 {
+                let p = (a + w * i as f64 / 200.0).min(x.hi);
+                assert!(t.contains(p.tan()), "tan {x:?} at {p}");
+                assert!(ts.contains(1.0 + p.tan().powi(2)), "tan' {x:?} at {p}");
+            }
+        }
+        for x in [
+            Iv::new(1.5, 1.6),
+            Iv::new(-1.6, 0.0),
+            Iv::new(3.0, 3.1),
+            Iv::new(FRAC_PI_2, FRAC_PI_2.next_up()),
+            Iv::new(0.0, f64::NAN),
+        ] {
+            assert_eq!(x.tan(), Iv::ENTIRE, "{x:?}");
+        }
+    }
+
     include!("interval_exact_cases.rs");
 
     fn f(bits: u64) -> f64 {
@@ -459,6 +514,28 @@ mod tests {
             assert!(
                 d.lo <= f(c[4]) && f(c[5]) <= d.hi,
                 "tanh' {x:?} = {d:?} misses [{:e}, {:e}]",
+                f(c[4]),
+                f(c[5])
+            );
+        }
+    }
+
+    /// Exact brackets of tan and tan' = 1 + tan² near 0 (down to subnormals, where tan x
+    /// rounds to x but lies above it), across 0, around ±0.5 and next to the poles.
+    #[test]
+    fn tan_encloses_exact_ranges_near_zero_and_near_the_poles() {
+        for c in TAN_CASES {
+            let x = Iv::new(f(c[0]), f(c[1]));
+            let (t, d) = (x.tan(), x.tan_slope());
+            assert!(
+                t.lo <= f(c[2]) && f(c[3]) <= t.hi,
+                "tan {x:?} = {t:?} misses [{:e}, {:e}]",
+                f(c[2]),
+                f(c[3])
+            );
+            assert!(
+                d.lo <= f(c[4]) && f(c[5]) <= d.hi,
+                "tan' {x:?} = {d:?} misses [{:e}, {:e}]",
                 f(c[4]),
                 f(c[5])
             );
@@ -583,6 +660,39 @@ mod tests {
                 }
                 let m = if x.lo.abs() > x.hi.abs() { x.lo } else { x.hi };
                 assert!(above(s.hi, two_prod(m, m)), "{x:?}² = {s:?}");
+            }
+        }
+    }
+
+    /// tan's slopes, through a product: f(x, y) = tan(x·y) + tan(x) over boxes reaching
+    /// from near 0 to near the poles, and a narrow one.
+    #[test]
+    fn tan_slopes_satisfy_the_mean_value_form() {
+        let f = |x: f64, y: f64| (x * y).tan() + x.tan();
+        let tf = |b: &[Tv]| b[0].mul(b[1]).tan().add(b[0].tan());
+        for (lo, hi) in [
+            ([0.1, -0.4], [0.5, 0.3]),
+            ([-0.5, 0.5], [0.5, 1.0]),
+            ([1.2, 0.9], [1.5, 1.04]),
+            // Narrow, so that the slopes are nearly the derivatives.
+            ([0.3, 0.5], [0.3001, 0.5001]),
+        ] {
+            let t = tf(&Tv::box_coordinates(&lo, &hi));
+            let c = [0.5 * (lo[0] + hi[0]), 0.5 * (lo[1] + hi[1])];
+            let tc = tf(&Tv::box_coordinates(&c, &c));
+            let xs = [Iv::new(lo[0], hi[0]), Iv::new(lo[1], hi[1])];
+            let mv = t.mean_value(tc.v, &xs, &c);
+            for i in 0..=50 {
+                for j in 0..=50 {
+                    let x = lo[0] + (hi[0] - lo[0]) * i as f64 / 50.0;
+                    let y = lo[1] + (hi[1] - lo[1]) * j as f64 / 50.0;
+                    let v = f(x, y);
+                    assert!(t.v.contains(v) && mv.contains(v), "{v} at ({x}, {y})");
+                    let s = t.g[0]
+                        .mul(Iv::point(x - c[0]))
+                        .add(t.g[1].mul(Iv::point(y - c[1])));
+                    assert!(s.widen(1e-9).contains(v - f(c[0], c[1])), "({x}, {y})");
+                }
             }
         }
     }

@@ -1,4 +1,4 @@
-# Generates interval_exact_cases.rs (exact brackets of sin, cos, tanh and tanh' over
+# Generates interval_exact_cases.rs (exact brackets of sin, cos, tanh, tanh', tan and tan' over
 # adversarial f64 intervals, at 300 bits with mpmath) for the tests in interval.rs:
 #   python3 envs/src/interval_exact_cases.py > envs/src/interval_exact_cases.rs
 import mpmath as m, math, struct
@@ -61,4 +61,31 @@ for a, b in tivs:
     big = max(abs(A), abs(B)); small = 0 if a <= 0 <= b else min(abs(A), abs(B))
     dlo, dhi = d(big), d(small)
     print("    [" + ", ".join("0x%016x" % bits(v) for v in (a, b, br(tlo)[0], br(thi)[1], br(dlo)[0], br(dhi)[1])) + "],")
+print("];")
+# tan on (-pi/2, pi/2): near 0 (down to subnormals, where tan x rounds to x but lies
+# above it), around the car's steering bound 0.5, and next to the poles (math.pi/2 is
+# below the real pi/2, so tan is finite and increasing on [-math.pi/2, math.pi/2]).
+# 2500 bits, so that tan(5e-324) = 5e-324·(1 + 8e-648) and 1 + tan² are told apart from
+# 5e-324 and 1: the brackets are strict there.
+m.mp.prec = 2500
+hp = math.pi/2
+ns = [5e-324, 1e-310, 1e-300, 1e-100, 1e-20, 1e-9, 2.0**-27, 1e-8, 1e-5, 1e-3, 0.1,
+      0.4636476090008061, 0.5, 1.0, 1.5, 1.57, math.nextafter(hp, 0.0), hp]
+nivs = []
+for t in ns:
+    for s in (1, -1):
+        x = s*t
+        for y in (x, math.nextafter(x, math.inf), x*(1+1e-3)):
+            lo, hi = min(x, y), max(x, y)
+            if -hp <= lo and hi <= hp: nivs.append((lo, hi))
+nivs += [(-1e-300, 1e-300), (-1e-8, 2e-8), (-5e-324, 0.0), (0.0, 0.0), (-0.5, 0.5), (-0.5, 0.25),
+         (-hp, hp), (-1.0, hp)]
+print("/// (lo, hi, tan min ↓, tan max ↑, tan' min ↓, tan' max ↑) as f64 bits, tan' = 1 + tan².")
+print("const TAN_CASES: &[[u64; 6]] = &[")
+for a, b in nivs:
+    A, B = m.mpf(a), m.mpf(b)
+    d = lambda x: 1 + m.tan(x)**2
+    big = max(abs(A), abs(B)); small = 0 if a <= 0 <= b else min(abs(A), abs(B))
+    vals = (a, b, br(m.tan(A))[0], br(m.tan(B))[1], br(d(small))[0], br(d(big))[1])
+    print("    [" + ", ".join("0x%016x" % bits(v) for v in vals) + "],")
 print("];")

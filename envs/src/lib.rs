@@ -11,14 +11,21 @@
 //! representative (angles wrapped), because the certificate is a claim about the state
 //! space, not about observations.
 //!
+//! The environments: gymnasium's [`Pendulum`] swing-up, and car path tracking ([`Car`], a
+//! kinematic bicycle following a road in Frenet coordinates, on the training road and
+//! two unseen ones; [`CarSlice`], the same car on a straight at a fixed target speed,
+//! which has the interval extension that certification needs). [`make`] builds them by id.
+//!
 //! What it deliberately is not: a learner-facing API. The learner never sees equations,
 //! only the transitions actors send; nothing here is imported by the learner except
 //! the [`EnvSpec`] dimensions.
 
+pub mod car;
 pub mod interval;
 mod pendulum;
 mod vec_env;
 
+pub use car::{Car, CarSlice, Path, Pose};
 pub use pendulum::Pendulum;
 pub use vec_env::{VecEnv, VecStep};
 
@@ -99,12 +106,28 @@ pub trait Env: Send + Sync {
 }
 
 /// The environment ids `make` knows.
-pub const ENV_IDS: &[&str] = &["pendulum"];
+pub const ENV_IDS: &[&str] = &[
+    "pendulum",
+    "car",
+    "car-s-curve",
+    "car-lane-change",
+    "car-slice-v5",
+    "car-slice-v8",
+    "car-slice-v11",
+];
 
 /// Looks an environment up by id.
 pub fn make(id: &str) -> anyhow::Result<Arc<dyn Env>> {
     match id {
         "pendulum" => Ok(Arc::new(Pendulum::default())),
+        "car" => Ok(Arc::new(Car::training())),
+        // Paths the training never sees, with the same dynamics, reset and observation.
+        "car-s-curve" => Ok(Arc::new(Car::new("car-s-curve", Path::s_curve()))),
+        "car-lane-change" => Ok(Arc::new(Car::new("car-lane-change", Path::lane_change()))),
+        // What gets certified: the car on a straight at a fixed target speed.
+        "car-slice-v5" => Ok(Arc::new(CarSlice::new("car-slice-v5", 5.0))),
+        "car-slice-v8" => Ok(Arc::new(CarSlice::new("car-slice-v8", 8.0))),
+        "car-slice-v11" => Ok(Arc::new(CarSlice::new("car-slice-v11", 11.0))),
         other => anyhow::bail!(
             "unknown environment {other:?}; known: {}",
             ENV_IDS.join(", ")
