@@ -60,6 +60,13 @@ const SIXTH_DT: f64 = DT / 6.0;
 /// change of dt would not change what a return means.
 const COST_RATE: f64 = 20.0;
 
+/// Extra cost of the step that leaves the road (|d_e| > 4 m) or turns around: the
+/// episode ends there without bootstrap, so without a price on it driving off from near
+/// the edge (−58 from d_e = 3 heading out at 0.3 rad on the 8 m/s slice) would pay better
+/// than recovering (−132 for the tests' controller), and a policy trained from uniform
+/// starts would learn to leave. 200 is above every recovery the tests' controller makes.
+pub const OFF_ROAD_PENALTY: f64 = 200.0;
+
 /// Reset and target-speed schedule: v_t, v_t_next ~ U(5, 12) m/s, s_switch ~ U(50, 250) m.
 const TARGET_SPEEDS: (f64, f64) = (5.0, 12.0);
 const SWITCH_AT: (f64, f64) = (50.0, 250.0);
@@ -355,6 +362,15 @@ fn off_road(theta: f64, d: f64) -> bool {
     !(d.abs() <= ROAD_HALF_WIDTH && theta.abs() <= FRAC_PI_2)
 }
 
+/// [`OFF_ROAD_PENALTY`] on the step that ends off the road, else 0.
+fn off_road_penalty(theta: f64, d: f64) -> f64 {
+    if off_road(theta, d) {
+        OFF_ROAD_PENALTY
+    } else {
+        0.0
+    }
+}
+
 fn action_spec() -> (Vec<f32>, Vec<f32>, Vec<&'static str>) {
     (
         vec![-MAX_ACCEL as f32, -MAX_STEER as f32],
@@ -493,7 +509,7 @@ impl Env for Car {
         state[EV] = m.speed - vt;
         state[VT] = vt;
         state[S] = m.s;
-        reward
+        reward - off_road_penalty(m.theta, m.d)
     }
 
     fn terminated(&self, state: &[f64]) -> bool {
@@ -589,7 +605,7 @@ impl Env for CarSlice {
         state[THETA] = m.theta;
         state[D] = m.d;
         state[EV] = m.speed - self.target_speed;
-        reward
+        reward - off_road_penalty(m.theta, m.d)
     }
 
     fn terminated(&self, state: &[f64]) -> bool {
@@ -933,6 +949,36 @@ mod tests {
             steps += 1;
         }
         assert!((5..=6).contains(&steps), "{steps}: {x:?}");
+    }
+
+    /// From near the edge, heading out, driving off costs more than the tests'
+    /// controller's recovery: leaving the road is never the cheap way out.
+    #[test]
+    fn leaving_the_road_costs_more_than_recovering() {
+        let slice = CarSlice::new("car-slice-test", 8.0);
+        let episode = |x0: [f64; 3], steer_out: bool| -> f64 {
+            let (mut x, mut ret, mut o) = (x0, 0.0, [0.0f32; 5]);
+            for _ in 0..MAX_EPISODE_STEPS {
+                slice.observe(&x, &mut o);
+                let a = if steer_out {
+                    [0.0, 0.5]
+                } else {
+                    p_controller(&o)
+                };
+                ret += slice.step(&mut x, &a);
+                if slice.terminated(&x) {
+                    break;
+                }
+            }
+            ret
+        };
+        for x0 in [[0.3, 3.0, 0.0], [0.0, 3.5, 0.0]] {
+            let (off, recover) = (episode(x0, true), episode(x0, false));
+            assert!(
+                off < recover,
+                "{x0:?}: off the road {off}, recovery {recover}"
+            );
+        }
     }
 
     #[test]
