@@ -12,7 +12,7 @@ services:
       - --run=${POLYC_RUN:-pendulum}
       - --env=${POLYC_ENV:-pendulum}
       - --seed=${POLYC_SEED:-0}
-      - --batch-size=${POLYC_BATCH_SIZE:-4096}
+      - --batch-size=${POLYC_BATCH_SIZE:-1024}
       - --checkpoint-every=${POLYC_CHECKPOINT_EVERY:-5}
       - --no-early-stop
       - --max-env-steps=0

@@ -11,7 +11,7 @@
 #   POLYC_IMAGE, POLYC_TAG        image (polyc:latest)
 #   POLYC_RUN, POLYC_ENV          run id (pendulum), environment (pendulum)
 #   POLYC_SEED                    learner seed (0); actors derive theirs from their id
-#   POLYC_BATCH_SIZE              transitions per update (4096)
+#   POLYC_BATCH_SIZE              transitions per update (1024)
 #   POLYC_CHECKPOINT_EVERY        updates between checkpoints (5)
 #   POLYC_MAX_ENV_STEPS           the learner's step budget (300000; 0 = none)
 #   POLYC_N_ENVS, POLYC_N_STEPS   per actor: environments (2), steps per segment (1024)
@@ -52,7 +52,7 @@ services:
       - --run=${POLYC_RUN:-pendulum}
       - --env=${POLYC_ENV:-pendulum}
       - --seed=${POLYC_SEED:-0}
-      - --batch-size=${POLYC_BATCH_SIZE:-4096}
+      - --batch-size=${POLYC_BATCH_SIZE:-1024}
       - --checkpoint-every=${POLYC_CHECKPOINT_EVERY:-5}
       - --max-env-steps=${POLYC_MAX_ENV_STEPS:-300000}
       - --runs-dir=/runs

@@ -131,6 +131,10 @@ pub struct AlgoArgs {
     /// Minibatch size of policy/value steps.
     #[arg(long, value_parser = positive_usize)]
     pub minibatch: Option<usize>,
+    /// Stop an update's policy steps once a minibatch's approximate KL from the
+    /// collecting policy passes 1.5 × this (SB3's target_kl; 0 = off).
+    #[arg(long, value_parser = nonneg_f32, allow_negative_numbers = true)]
+    pub target_kl: Option<f32>,
     /// Entropy bonus coefficient.
     #[arg(long, value_parser = nonneg_f32, allow_negative_numbers = true)]
     pub ent_coef: Option<f32>,
@@ -197,6 +201,7 @@ impl AlgoArgs {
             gamma,
             epochs,
             minibatch,
+            target_kl,
             ent_coef,
             critic_epochs,
             risk_rate,
@@ -272,17 +277,21 @@ pub struct RunArgs {
     /// SAC, LAC: gradient steps per transition received (update-to-data ratio).
     #[arg(long, value_parser = nonneg_f32, allow_negative_numbers = true)]
     pub utd: Option<f32>,
-    /// Transitions per polish update (default: the batch size; SAC, LAC: 4096, POLYC's
-    /// default batch, so their critic polish sees what POLYC's does).
+    /// Transitions per polish update (default 4096 for every algorithm: the critic's
+    /// final fit sees four times POLYC's training batch, whatever the training batch).
     #[arg(long, value_parser = positive_usize)]
     pub polish_batch_size: Option<usize>,
     #[command(flatten)]
     pub algo: AlgoArgs,
 }
 
-/// The off-policy algorithms' polish batch when none is given: `polyc up`'s default
-/// POLYC batch (2 actors × 2 envs × 1024 steps).
-pub const SAC_POLISH_BATCH: usize = 4096;
+/// Transitions per polish update when none is given, for every algorithm.
+pub const POLISH_BATCH: usize = 4096;
+/// POLYC's and PPO's batch (transitions per update, gathered across workers) when none
+/// is given, whatever the number of workers: with 20 epochs, target KL 0.05 and entropy
+/// bonus 0.005 it solved Pendulum in a median 16–20 k env steps on 2 and 3 workers
+/// (README, "Sample efficiency").
+pub const POLYC_BATCH: usize = 1024;
 /// `polyc up --algo sac|lac`'s batch (transitions per publication) when none is given.
 pub const SAC_BATCH: usize = 256;
 
@@ -402,9 +411,7 @@ impl RunArgs {
                     c
                 }
             },
-            polish_batch_size: self
-                .polish_batch_size
-                .or(self.is_off_policy().then_some(SAC_POLISH_BATCH)),
+            polish_batch_size: self.polish_batch_size.or(Some(POLISH_BATCH)),
             sac: self.sac_config()?,
             lac: self.lac_config()?,
         })

@@ -85,7 +85,7 @@ struct LearnerArgs {
     /// Environment id.
     #[arg(long, default_value = "pendulum", value_parser = env_id)]
     env: String,
-    /// Transitions per update, gathered across workers (default 4096; SAC: 256).
+    /// Transitions per update, gathered across workers (default 1024; SAC, LAC: 256).
     #[arg(long, value_parser = positive_usize)]
     batch_size: Option<usize>,
     /// Parent of run directories.
@@ -344,7 +344,7 @@ async fn dispatch(cmd: Cmd) -> Result<()> {
                 a.batch_size.unwrap_or(if a.run_args.is_off_policy() {
                     args::SAC_BATCH
                 } else {
-                    4096
+                    args::POLYC_BATCH
                 }),
                 a.runs_dir.join(&a.run),
                 a.resume,

@@ -27,7 +27,8 @@ pub struct UpArgs {
     /// Rollout workers.
     #[arg(long, default_value_t = 2, value_parser = positive_usize)]
     actors: usize,
-    /// Transitions per update (default: actors × n-envs × n-steps).
+    /// Transitions per update, gathered across the actors (default 1024, whatever the
+    /// number of actors; SAC, LAC: 256).
     #[arg(long, value_parser = positive_usize)]
     batch_size: Option<usize>,
     /// No progress bar (one line per few updates and per phase instead).
@@ -69,7 +70,7 @@ pub async fn run(a: UpArgs) -> Result<()> {
     let batch_size = a.batch_size.unwrap_or(if a.run_args.is_off_policy() {
         SAC_BATCH
     } else {
-        a.actors * a.workers.n_envs * a.workers.n_steps
+        POLYC_BATCH
     });
     let lcfg = a.run_args.learner_config(
         run.clone(),

@@ -39,6 +39,11 @@ pub struct PolycConfig {
     pub epochs: usize,
     /// Minibatch size for policy and value steps.
     pub minibatch: usize,
+    /// Stop the policy's steps for the rest of an update once a minibatch's approximate
+    /// KL divergence from the collecting policy exceeds 1.5 × this, as SB3's
+    /// `target_kl` (the value net keeps its epochs). Many epochs on a small batch
+    /// otherwise run the policy far from the data it was collected with (0 = off).
+    pub target_kl: f32,
     /// Adam learning rate of policy (mean net and log-std) and value net.
     pub lr: f32,
     /// Linearly anneal `lr` (and `critic_lr`) to 0 over `anneal_steps` env steps (0 = off).
@@ -118,11 +123,12 @@ impl Default for PolycConfig {
             gamma: 0.9,
             gae_lambda: 0.95,
             clip: 0.2,
-            epochs: 10,
+            epochs: 20,
             minibatch: 64,
+            target_kl: 0.05,
             lr: 1e-3,
             anneal_steps: 0,
-            ent_coef: 0.0,
+            ent_coef: 0.005,
             max_grad_norm: 0.5,
             norm_adv: true,
             init_log_std: 0.0,
@@ -161,6 +167,12 @@ impl PolycConfig {
         unit("gae_lambda", self.gae_lambda)?;
         unit("beta", self.beta)?;
         unit("risk_successor_weight", self.risk_successor_weight)?;
+        if !(self.target_kl.is_finite() && self.target_kl >= 0.0) {
+            bail!(
+                "target_kl = {} must be a non-negative number (0 = off)",
+                self.target_kl
+            );
+        }
         for (name, v) in [
             ("risk_lift_radius", self.risk_lift_radius),
             ("risk_stall_speed", self.risk_stall_speed),
@@ -856,7 +868,10 @@ impl Polyc {
         let mut idx: Vec<usize> = (0..n).collect();
         let mut pgrads = self.policy.zero_grads();
         let mut vgrads = self.value.zero_grads();
-        let (mut pl, mut vl, mut kl, mut cf, mut steps) = (0.0f64, 0.0f64, 0.0f64, 0.0f64, 0usize);
+        let (mut pl, mut vl, mut kl, mut cf) = (0.0f64, 0.0f64, 0.0f64, 0.0f64);
+        let (mut steps, mut policy_steps, mut policy_samples) = (0usize, 0usize, 0usize);
+        // Set once a minibatch's KL passes 1.5 × target_kl: no more policy steps.
+        let mut policy_stopped = false;
         for epoch in 0..self.cfg.epochs {
             if epoch == 1 {
                 // The nets in memory are half updated: a kill test's moment.
@@ -876,38 +891,47 @@ impl Polyc {
                     adv_mb.iter_mut().for_each(|x| *x = (*x - mean) / sd);
                 }
 
-                // Policy: L = −mean(min(r·A, clip(r)·A)) − c_ent·H.
-                let old_lp: Vec<f32> = chunk.iter().map(|&i| old_logp[i]).collect();
-                let batch = PolicyBatch {
-                    obs: &x,
-                    actions: &a,
-                    old_log_probs: &old_lp,
-                    advantages: &adv_mb,
-                };
-                let loss = policy_gradient(
-                    &self.policy,
-                    &self.dist,
-                    &batch,
-                    clip,
-                    self.cfg.ent_coef,
-                    &mut pgrads,
-                );
-                pl += loss.surrogate;
-                kl += loss.kl_sum;
-                cf += loss.clipped as f64;
-                let mut g_logstd = loss.d_log_std;
-                {
-                    let mut gs = pgrads.slices_mut();
-                    gs.push(g_logstd.as_mut_slice());
-                    let norm = clip_global_norm(&mut gs, self.cfg.max_grad_norm);
-                    if norm.is_finite() {
-                        let mut ps = self.policy.param_slices_mut();
-                        ps.push(self.dist.log_std.as_mut_slice());
-                        let mut gsr: Vec<&[f32]> = pgrads.slices();
-                        gsr.push(g_logstd.as_slice());
-                        self.policy_opt.step(&mut ps, &gsr);
+                // Policy: L = −mean(min(r·A, clip(r)·A)) − c_ent·H, until the policy
+                // has moved target_kl away from the one that collected the batch.
+                if !policy_stopped {
+                    let old_lp: Vec<f32> = chunk.iter().map(|&i| old_logp[i]).collect();
+                    let batch = PolicyBatch {
+                        obs: &x,
+                        actions: &a,
+                        old_log_probs: &old_lp,
+                        advantages: &adv_mb,
+                    };
+                    let loss = policy_gradient(
+                        &self.policy,
+                        &self.dist,
+                        &batch,
+                        clip,
+                        self.cfg.ent_coef,
+                        &mut pgrads,
+                    );
+                    let target = self.cfg.target_kl as f64;
+                    if target > 0.0 && loss.kl_sum / m as f64 > 1.5 * target {
+                        policy_stopped = true;
+                        stats.metrics.policy_epochs_stopped_at = Some(epoch as u64);
                     } else {
-                        stats.skipped_nonfinite_steps += 1;
+                        pl += loss.surrogate;
+                        kl += loss.kl_sum;
+                        cf += loss.clipped as f64;
+                        policy_steps += 1;
+                        policy_samples += m;
+                        let mut g_logstd = loss.d_log_std;
+                        let mut gs = pgrads.slices_mut();
+                        gs.push(g_logstd.as_mut_slice());
+                        let norm = clip_global_norm(&mut gs, self.cfg.max_grad_norm);
+                        if norm.is_finite() {
+                            let mut ps = self.policy.param_slices_mut();
+                            ps.push(self.dist.log_std.as_mut_slice());
+                            let mut gsr: Vec<&[f32]> = pgrads.slices();
+                            gsr.push(g_logstd.as_slice());
+                            self.policy_opt.step(&mut ps, &gsr);
+                        } else {
+                            stats.skipped_nonfinite_steps += 1;
+                        }
                     }
                 }
 
@@ -924,11 +948,11 @@ impl Polyc {
                 steps += 1;
             }
         }
-        let total = (self.cfg.epochs * n) as f64;
-        stats.metrics.policy_loss = pl / steps as f64;
+        let samples = policy_samples.max(1) as f64;
+        stats.metrics.policy_loss = pl / policy_steps.max(1) as f64;
         stats.metrics.value_loss = vl / steps as f64;
-        stats.metrics.approx_kl = kl / total;
-        stats.metrics.clip_fraction = cf / total;
+        stats.metrics.approx_kl = kl / samples;
+        stats.metrics.clip_fraction = cf / samples;
         stats.metrics.entropy = self.dist.entropy() as f64;
     }
 }

@@ -441,6 +441,10 @@ pub struct UpdateMetrics {
     /// Off-policy learners: gradient steps this update took.
     #[serde(default)]
     pub gradient_steps: Option<u64>,
+    /// POLYC / PPO with `target_kl`: the epoch (from 0) in which the approximate KL
+    /// passed 1.5 × target_kl and the policy's steps stopped; null when all ran.
+    #[serde(default)]
+    pub policy_epochs_stopped_at: Option<u64>,
     /// LAC: the Lagrange multiplier λ ∈ [0, 1] of its decrease constraint after this
     /// update.
     #[serde(default)]
