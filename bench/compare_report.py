@@ -145,7 +145,9 @@ def main() -> None:
         "steps it used up to the budget); the `solved` median column gives the count solved.",
         "- Both sides call an update solved when the deterministic policy's mean return over "
         "100 episodes (a fixed set of initial states from the reset distribution) is >= -200, "
-        + ("evaluated after every update of 4096 env steps, and stop there." if a.algo == "ppo" else
+        + ("evaluated after every update (SB3: 4096 env steps; polyc: its batch, 1024 by "
+           "default), and stop there: polyc evaluates four times as often, which favours it "
+           "on the stop set (see the held-out columns)." if a.algo == "ppo" else
            "evaluated every 256 env steps (SB3) / after every publication of 256 transitions "
            "(polyc), and stop there."),
         "- The stop set decides when to stop, so its figure favours the luckiest update. Both sides "

@@ -10,7 +10,7 @@
 #   ACTORS=8 DURATION_S=120 bench/soak.sh
 #
 # Each actor runs one environment (--n-envs 1) so 32 of them fit on a small machine;
-# the learner's batch stays the default 4096 (128 transitions per actor per version).
+# the learner's batch is set to 4096 (128 transitions per actor per version).
 set -euo pipefail
 ACTORS="${ACTORS:-32}"
 DURATION_S="${DURATION_S:-600}"
@@ -27,7 +27,7 @@ router=$!
 pids+=($router)
 sleep 1
 "$polyc" learner --run "$run" --runs-dir "$work" --connect "$ep" --no-early-stop \
-  --max-env-steps 0 --checkpoint-every 50 > "$work/learner.out" 2> "$work/learner.log" &
+  --max-env-steps 0 --checkpoint-every 50 --batch-size 4096 > "$work/learner.out" 2> "$work/learner.log" &
 learner=$!
 pids+=($learner)
 sleep 3

@@ -256,6 +256,11 @@ pub struct RunArgs {
     /// the frozen final policy before the final certificate.
     #[arg(long, default_value_t = 80)]
     pub critic_polish_updates: u64,
+    /// While the critic polishes, workers sample POLYC's / PPO's actions with at most
+    /// this standard deviation, so the critic's data follow the mean's closed loop into
+    /// the equilibrium (0 = the policy's own σ).
+    #[arg(long, default_value_t = 0.3, value_parser = nonneg_f32, allow_negative_numbers = true)]
+    pub polish_exploration_std: f32,
     /// Anneal the critic's learning rate linearly to 0 over the polish updates.
     #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
     pub critic_polish_anneal: bool,
@@ -388,6 +393,8 @@ impl RunArgs {
             run_dir,
             resume,
             critic_polish_updates: self.critic_polish_updates,
+            polish_exploration_std: (self.polish_exploration_std > 0.0)
+                .then_some(self.polish_exploration_std),
             critic_polish_anneal: self.critic_polish_anneal,
             counterexample_buffer: learner::DEFAULT_COUNTEREXAMPLE_BUFFER,
             plan: learner::RunPlan {

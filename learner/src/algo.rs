@@ -1420,6 +1420,34 @@ mod tests {
 
     /// Critic-only updates (the polish phase) with counterexamples lower the violation
     /// at them; weight 0 trains exactly as if there were none (the ablation switch).
+    /// `target_kl` stops the policy's steps once a minibatch's KL passes 1.5 × it: with a
+    /// tiny target the policy stops in the first epoch and says so (here before its first
+    /// step: the normaliser has taken in the batch since it was collected); with 0 every
+    /// epoch runs. The value net keeps all its epochs either way.
+    #[test]
+    fn target_kl_stops_the_policy_steps_and_says_when() {
+        let b = batch(&agent(0.0, 0.0), 3);
+        let run = |target_kl: f32| {
+            let mut a = agent(0.0, 0.0);
+            a.cfg.target_kl = target_kl;
+            a.cfg.epochs = 10;
+            let before = a.policy.to_flat();
+            let s = a.update(&[Segment::of(&b)]).unwrap();
+            let after = a.policy.to_flat();
+            let moved: f32 = after.iter().zip(&before).map(|(x, y)| (x - y).abs()).sum();
+            (s, moved, a.value.to_flat())
+        };
+        let (off, moved_off, value_off) = run(0.0);
+        assert_eq!(off.metrics.policy_epochs_stopped_at, None);
+        let (tight, moved_tight, value_tight) = run(1e-6);
+        assert_eq!(tight.metrics.policy_epochs_stopped_at, Some(0));
+        assert!(
+            moved_off > 0.0 && moved_tight < 0.1 * moved_off,
+            "the policy moved {moved_tight} with the stop, {moved_off} without"
+        );
+        assert_eq!(value_tight, value_off, "the value net lost epochs");
+    }
+
     #[test]
     fn polish_updates_learn_from_counterexamples() {
         let (env, _, _) = pendulum();

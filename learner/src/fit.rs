@@ -133,6 +133,7 @@ mod tests {
             sac: None,
             lac: None,
             polish_batch_size: None,
+            polish_exploration_std: None,
         };
         let p = Polyc::new(cfg.algo.clone(), &spec, eq, cfg.seed);
         checkpoint::to_checkpoint(

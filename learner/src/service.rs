@@ -78,6 +78,15 @@ pub struct LearnerConfig {
     /// hundred transitions, but its critic polish wants POLYC's batches.
     #[serde(default)]
     pub polish_batch_size: Option<usize>,
+    /// While the critic polishes, workers sample the Gaussian policy's actions with at
+    /// most this standard deviation (the published log-std is capped at its log; the
+    /// checkpoints keep the policy's own). The critic is certified for the policy's
+    /// mean, so its data should follow the mean's closed loop into the equilibrium,
+    /// where the certificate needs V's finest detail; exploration noise left there
+    /// by an entropy bonus scatters them (None: the policy's own σ; SAC and LAC sample
+    /// their squashed heads unchanged).
+    #[serde(default)]
+    pub polish_exploration_std: Option<f32>,
 }
 
 impl LearnerConfig {
@@ -407,7 +416,12 @@ impl Learner {
             incarnation: self.weights_incarnation,
             version: self.version,
             policy: mlp_to_wire(&a.policy),
-            log_std: a.dist.log_std.as_slice().to_vec(),
+            log_std: match self.cfg.polish_exploration_std {
+                Some(std) if a.policy_frozen && std > 0.0 => {
+                    a.dist.log_std.iter().map(|&l| l.min(std.ln())).collect()
+                }
+                _ => a.dist.log_std.as_slice().to_vec(),
+            },
             critic: mlp_to_wire(&a.critic),
             normalizer: norm_to_wire(&a.norm),
             squashed: self.agent.squashed_head(),

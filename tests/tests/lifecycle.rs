@@ -47,6 +47,17 @@ async fn separate_roles_solve_polish_survive_a_learner_kill_and_certify() {
         "{polishing:?}"
     );
 
+    // While the critic polishes, the workers sample with σ ≤ 0.3 (the default
+    // --polish-exploration-std); the checkpoints keep the policy's own log-std.
+    let w: Vec<proto::PolicyWeights> = get_messages(&session, &c.key("weights")).await.unwrap();
+    let cap = 0.3f32.ln() + 1e-6;
+    assert!(
+        w.iter()
+            .all(|w| !w.log_std.is_empty() && w.log_std.iter().all(|&l| l <= cap)),
+        "weights published while polishing: log-std {:?}",
+        w.iter().map(|w| w.log_std.clone()).collect::<Vec<_>>()
+    );
+
     // kill -9 while polishing; the newest checkpoint says so.
     c.kill("learner");
     let newest = newest_checkpoint(&run_dir).expect("a checkpoint on disk");
