@@ -475,6 +475,16 @@ mod tests {
         f64::from_bits(bits)
     }
 
+    /// `got`, the enclosure `what` of `x`, contains the exact bracket `[lo, hi]` (bits).
+    fn assert_encloses(what: &str, x: Iv, got: Iv, lo: u64, hi: u64) {
+        assert!(
+            got.lo <= f(lo) && f(hi) <= got.hi,
+            "{what} {x:?} = {got:?} misses [{:e}, {:e}]",
+            f(lo),
+            f(hi)
+        );
+    }
+
     /// Exact brackets (from 300-bit arithmetic) of sin and cos over intervals at, next to
     /// and around the f64 neighbours of kπ/2 (k up to 10⁶), where a crest or a zero is
     /// a fraction of an ulp away, and of tiny and subnormal arguments.
@@ -482,19 +492,8 @@ mod tests {
     fn trig_encloses_exact_ranges_near_multiples_of_half_pi() {
         for c in TRIG_CASES {
             let x = Iv::new(f(c[0]), f(c[1]));
-            let (s, co) = (x.sin(), x.cos());
-            assert!(
-                s.lo <= f(c[2]) && f(c[3]) <= s.hi,
-                "sin {x:?} = {s:?} misses [{:e}, {:e}]",
-                f(c[2]),
-                f(c[3])
-            );
-            assert!(
-                co.lo <= f(c[4]) && f(c[5]) <= co.hi,
-                "cos {x:?} = {co:?} misses [{:e}, {:e}]",
-                f(c[4]),
-                f(c[5])
-            );
+            assert_encloses("sin", x, x.sin(), c[2], c[3]);
+            assert_encloses("cos", x, x.cos(), c[4], c[5]);
         }
     }
 
@@ -504,19 +503,8 @@ mod tests {
     fn tanh_encloses_exact_ranges_near_zero_and_at_saturation() {
         for c in TANH_CASES {
             let x = Iv::new(f(c[0]), f(c[1]));
-            let (t, d) = (x.tanh(), x.tanh_slope());
-            assert!(
-                t.lo <= f(c[2]) && f(c[3]) <= t.hi,
-                "tanh {x:?} = {t:?} misses [{:e}, {:e}]",
-                f(c[2]),
-                f(c[3])
-            );
-            assert!(
-                d.lo <= f(c[4]) && f(c[5]) <= d.hi,
-                "tanh' {x:?} = {d:?} misses [{:e}, {:e}]",
-                f(c[4]),
-                f(c[5])
-            );
+            assert_encloses("tanh", x, x.tanh(), c[2], c[3]);
+            assert_encloses("tanh'", x, x.tanh_slope(), c[4], c[5]);
         }
     }
 
@@ -526,19 +514,8 @@ mod tests {
     fn tan_encloses_exact_ranges_near_zero_and_near_the_poles() {
         for c in TAN_CASES {
             let x = Iv::new(f(c[0]), f(c[1]));
-            let (t, d) = (x.tan(), x.tan_slope());
-            assert!(
-                t.lo <= f(c[2]) && f(c[3]) <= t.hi,
-                "tan {x:?} = {t:?} misses [{:e}, {:e}]",
-                f(c[2]),
-                f(c[3])
-            );
-            assert!(
-                d.lo <= f(c[4]) && f(c[5]) <= d.hi,
-                "tan' {x:?} = {d:?} misses [{:e}, {:e}]",
-                f(c[4]),
-                f(c[5])
-            );
+            assert_encloses("tan", x, x.tan(), c[2], c[3]);
+            assert_encloses("tan'", x, x.tan_slope(), c[4], c[5]);
         }
     }
 
