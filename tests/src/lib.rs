@@ -101,12 +101,39 @@ pub fn unique_run(prefix: &str) -> String {
     )
 }
 
-/// A free TCP port on 127.0.0.1 (bound once by the OS, then released).
+/// A free TCP port on 127.0.0.1 for a process to listen on, below the kernel's
+/// ephemeral range. A port the OS hands out for `bind(…:0)` comes from that range, the
+/// one it also draws the source ports of outgoing connections from, so between this
+/// check and the process's own bind another test's client could take it (a CI run lost
+/// a router to "Address already in use" on 37953 that way). Below the range only
+/// listeners compete: each call starts at a spot that differs per process and per
+/// call, and takes the first port that binds.
 pub fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .and_then(|l| l.local_addr())
-        .expect("binding 127.0.0.1:0")
-        .port()
+    static CALLS: AtomicU64 = AtomicU64::new(0);
+    let low = std::fs::read_to_string("/proc/sys/net/ipv4/ip_local_port_range")
+        .ok()
+        .and_then(|r| r.split_whitespace().next()?.parse::<u16>().ok())
+        .unwrap_or(32768);
+    let (first, span) = (10_000u16, low.saturating_sub(10_000));
+    if span < 1000 {
+        return std::net::TcpListener::bind("127.0.0.1:0")
+            .and_then(|l| l.local_addr())
+            .expect("binding 127.0.0.1:0")
+            .port();
+    }
+    let nanos = SystemTime::now()
+        .duration_since(SystemTime::UNIX_EPOCH)
+        .map(|d| d.subsec_nanos() as u64)
+        .unwrap_or(0);
+    let call = CALLS.fetch_add(1, Ordering::Relaxed);
+    let start = (std::process::id() as u64)
+        .wrapping_mul(7919)
+        .wrapping_add(nanos)
+        .wrapping_add(call.wrapping_mul(104_729));
+    (0..span as u64)
+        .map(|i| first + ((start + i) % span as u64) as u16)
+        .find(|&p| std::net::TcpListener::bind(("127.0.0.1", p)).is_ok())
+        .expect("no free port below the ephemeral range")
 }
 
 /// `tcp/127.0.0.1:<port>`.
