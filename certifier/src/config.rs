@@ -105,6 +105,11 @@ pub struct CertifyConfig {
     pub sound_time_limit_s: f64,
     /// Sound mode: at most this many counterexample states in the certificate.
     pub sound_max_counterexamples: usize,
+    /// Sound mode: cells of the uniform grid on which the proven set is extended
+    /// backward through the closed loop (rounded down to a power of two per axis);
+    /// 0 certifies the critic's sublevel set alone.
+    #[serde(default)]
+    pub sound_extension_cells: u64,
     /// Confidence of the Monte-Carlo success fraction's Clopper–Pearson lower bound.
     pub mc_confidence: f64,
 }
@@ -308,6 +313,7 @@ impl Default for CertifyConfig {
             sound_max_boxes: 3_000_000,
             sound_time_limit_s: 600.0,
             sound_max_counterexamples: 256,
+            sound_extension_cells: 1 << 20,
             mc_confidence: 0.95,
         }
     }

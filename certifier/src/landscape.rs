@@ -31,8 +31,9 @@ pub enum LandscapeKind {
     Display { samples: u64 },
     /// Sound mode: V and L V at display cell centres (deployed arithmetic, for the
     /// picture only); a cell is `certified` when its centre lies in a box the proof
-    /// covers, out of `boxes` boxes of the paving.
-    Proof { boxes: u64 },
+    /// covers, out of `boxes` boxes of the paving; with `extended`, the set is S ∪ R,
+    /// R the cells proven to enter S (the backward-reachability extension).
+    Proof { boxes: u64, extended: bool },
 }
 
 impl Landscape {

@@ -847,7 +847,15 @@ impl<'a> Frame<'a> {
         if self.any_certified() {
             rows.push((
                 Swatch::Fill(CERT_FILL, Some(CERT_LINE)),
-                format!("certified set {{V ≤ c2}}\nc2 = {}", fmt(self.c2)),
+                match self.kind {
+                    LandscapeKind::Proof { extended: true, .. } => {
+                        format!(
+                            "certified set S ∪ R,\nS = {{V ≤ c2}}, c2 = {}",
+                            fmt(self.c2)
+                        )
+                    }
+                    _ => format!("certified set {{V ≤ c2}}\nc2 = {}", fmt(self.c2)),
+                },
             ));
             if self
                 .slice
@@ -881,8 +889,13 @@ impl<'a> Frame<'a> {
             LandscapeKind::Display { samples } => format!(
                 "display grid {nx} × {ny} cells, for\nthe picture only: certified\nfrom {samples} uniform samples"
             ),
-            LandscapeKind::Proof { boxes } => format!(
-                "display grid {nx} × {ny} cells;\nthe set is proven on {boxes} boxes\n(sound: the whole continuum)"
+            LandscapeKind::Proof { boxes, extended } => format!(
+                "display grid {nx} × {ny} cells;\nthe set is proven on {boxes} boxes\n(sound: the whole continuum){}",
+                if extended {
+                    ";\nR: cells proven to enter S"
+                } else {
+                    ""
+                }
             ),
         }
     }

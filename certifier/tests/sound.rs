@@ -137,10 +137,13 @@ fn discrete_lyapunov(a: &DMatrix<f64>) -> DMatrix<f64> {
     DMatrix::from_fn(d, d, |i, k| 0.5 * (p[(i + k * d, 0)] + p[(k + i * d, 0)]))
 }
 
-/// A small, fast configuration: `initial` boxes per axis, `depth` halvings.
+/// A small, fast configuration: `initial` boxes per axis, `depth` halvings. The known
+/// answers below are about the sublevel set S, so the backward-reachability extension
+/// is off unless a test turns it on.
 fn sound_config(initial: usize, depth: u32) -> CertifyConfig {
     CertifyConfig {
         mode: Mode::Sound,
+        sound_extension_cells: 0,
         sound_initial: initial,
         sound_max_depth: depth,
         grid: vec![101, 101],
@@ -654,6 +657,51 @@ fn a_jump_across_a_thin_moat_into_another_component_is_not_certified() {
     assert!(c2 > other_level, "c2 {c2}: {}", summary(&cert));
 }
 
+/// Known answer 5b: the moat's system with the backward-reachability extension on. S
+/// stops below the jump level as above, but F contracts all of D (|x| by 0.9 with a
+/// change of sign, |y| by 0.5 per step), so every state reaches S: S ∪ R must be D, up
+/// to rounding at its faces. From the corner (1, 1) the closed loop needs 10 steps to
+/// come within |x| ≤ 0.35 (0.9¹⁰ ≈ 0.349) — the least it needs to be in S, whose radius is
+/// about √c2 < 0.34 — so the proven bound on the steps to S must be at least 10.
+#[test]
+fn the_extension_proves_every_state_of_a_contracting_system_reaches_s() {
+    let env = Affine::env(
+        [[-0.9, 0.0], [0.0, 0.5]],
+        vec![[0.0, 0.0]],
+        0.01,
+        [(-1.0, 1.0), (-1.0, 1.0)],
+    );
+    let cand = Moat {
+        m: -0.3,
+        w: 0.002,
+        h: 1.0,
+    };
+    let cfg = CertifyConfig {
+        sound_extension_cells: 1 << 16,
+        ..sound_config(16, 7)
+    };
+    let (cert, landscape) =
+        certify(&env, &linear_policy(&[[0.0, 0.0]]), &cand, &cfg, "t", 0).unwrap();
+    assert_eq!(cert.verdict, "validated", "{}", summary(&cert));
+    let report = cert.sound.as_ref().unwrap();
+    assert!(report.sublevel_volume_fraction < 0.1, "{}", summary(&cert));
+    assert!(
+        cert.certified_volume_fraction > 0.999,
+        "S ∪ R is {} of D: {}",
+        cert.certified_volume_fraction,
+        summary(&cert)
+    );
+    assert_eq!(report.extension_per_axis, 256);
+    assert!(
+        report.extension_max_steps >= 10,
+        "a bound of {} steps is below the 10 the corner needs",
+        report.extension_max_steps
+    );
+    assert_eq!(report.components, Some(1), "{}", summary(&cert));
+    assert!(landscape.certified.iter().all(|&c| c));
+    assert_eq!(cert.mc_success_fraction, 1.0, "{}", summary(&cert));
+}
+
 /// Known answer 6: outward rounding at the certificate level: x' = λx, y' = 0.5y,
 /// V = x² + y², a = 0.1, with λ·λ rounding to exactly 1 − aΔt, so that in
 /// round-to-nearest V(F(x)) and (1 − aΔt)·V(x) evaluate equal at dyadic states on the
@@ -773,7 +821,7 @@ fn pendulum_fixture_certificate_lists_its_saddles() {
         ..CertifyConfig::default()
     };
     assert_eq!(cfg.mode, Mode::Sound);
-    let (cert, _) = certify(&env, &policy, &cand, &cfg, "t", ckpt.version).unwrap();
+    let (cert, landscape) = certify(&env, &policy, &cand, &cfg, "t", ckpt.version).unwrap();
     assert_eq!(cert.verdict, "validated", "{}", summary(&cert));
     assert_eq!(cert.soundness, "sound");
     let c2 = cert.c2.unwrap();
@@ -809,4 +857,52 @@ fn pendulum_fixture_certificate_lists_its_saddles() {
         .all(|f| f.kind == "equilibrium" || !f.in_certified_set));
     assert_eq!(cert.mc_success_fraction, 1.0, "{}", summary(&cert));
     assert!(cert.mc_trials > 0);
+
+    // Beyond S, the backward-reachability extension R: most of D, none of the saddles
+    // or the hanging point (checked above: no fixed point but x* is in the set).
+    let report = cert.sound.as_ref().unwrap();
+    assert!(
+        report.sublevel_volume_fraction > 0.1 && report.sublevel_volume_fraction < 0.3,
+        "{}",
+        summary(&cert)
+    );
+    assert!(
+        cert.certified_volume_fraction > 0.7,
+        "S ∪ R covers {} of D: {}",
+        cert.certified_volume_fraction,
+        summary(&cert)
+    );
+    assert!(report.extension_cells > 0 && report.extension_per_axis == 1024);
+    assert!(cert.claim.contains("Beyond S, R:"), "{}", cert.claim);
+    // An independent check of the claim between the Monte-Carlo samples: from the
+    // centre of every 5th display cell the landscape marks certified, the closed loop
+    // (deployed arithmetic) is at the equilibrium after the promised steps and 400 more.
+    let mut starts = Vec::new();
+    for (i, _) in landscape
+        .certified
+        .iter()
+        .enumerate()
+        .filter(|(_, &c)| c)
+        .step_by(5)
+    {
+        let (r, c) = (i / landscape.grid[1], i % landscape.grid[1]);
+        for (k, j) in [r, c].into_iter().enumerate() {
+            let (lo, hi) = landscape.domain[k];
+            starts.push(lo + (j as f64 + 0.5) * (hi - lo) / landscape.grid[k] as f64);
+        }
+    }
+    assert!(starts.len() > 2 * 10_000, "{} starts", starts.len() / 2);
+    let mut x = starts.clone();
+    for _ in 0..report.extension_max_steps + 400 {
+        polyc_certifier::closed_loop::closed_loop_step(env.as_ref(), &policy, &mut x);
+    }
+    for (s, x) in starts.chunks_exact(2).zip(x.chunks_exact(2)) {
+        let mut x = x.to_vec();
+        env.canonicalize(&mut x);
+        assert!(
+            (x[0] - eq.state[0]).abs() < 1e-2 && x[1].abs() < 1e-2,
+            "from {s:?} the closed loop is at {x:?}, not at the equilibrium {:?}",
+            eq.state
+        );
+    }
 }

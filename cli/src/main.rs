@@ -153,6 +153,12 @@ pub struct CertArgs {
     /// straight at 8 m/s (also car-slice-v5, car-slice-v11).
     #[arg(long, value_parser = env_id)]
     cert_env: Option<String>,
+    /// Sound mode: cells of the uniform grid on which the proven sublevel set S is
+    /// extended backward through the closed loop (R: cells each proven to enter S),
+    /// rounded down to a power of two per axis; 0 certifies S alone. Default 1048576
+    /// (1024² on Pendulum).
+    #[arg(long)]
+    extension_cells: Option<u64>,
 }
 
 impl CertArgs {
@@ -194,6 +200,9 @@ impl CertArgs {
         }
         c.use_invariant_faces = !self.no_invariant_faces;
         c.env = self.cert_env.clone();
+        if let Some(n) = self.extension_cells {
+            c.sound_extension_cells = n;
+        }
         c
     }
 }

@@ -302,7 +302,7 @@ fn print_summary(s: &RunSummary, cert: Option<&Certificate>) {
         return;
     };
     println!(
-        "certificate (version {}): {} [{}] — c1 {}, c2 {}, certified {:.2}% of the domain ({:.1}% of the empirical ROA {:.1}%), Monte-Carlo inside S {:.1}% of {}{} ({:.1} s){}",
+        "certificate (version {}): {} [{}] — c1 {}, c2 {}, certified {:.2}% of the domain ({:.1}% of the empirical ROA {:.1}%), Monte-Carlo inside the certified set {:.1}% of {}{} ({:.1} s){}",
         c.checkpoint_version,
         c.verdict,
         c.soundness,
@@ -335,8 +335,18 @@ fn print_summary(s: &RunSummary, cert: Option<&Certificate>) {
                 )
             })
             .collect();
+        let set = if sr.extension_per_axis > 0 {
+            format!(
+                "S = {{V ≤ c2}} {:.2}% of the domain, R (cells of a {}-per-axis grid, proven to enter S within {} steps) the rest; S ∪ R",
+                100.0 * sr.sublevel_volume_fraction,
+                sr.extension_per_axis,
+                sr.extension_max_steps
+            )
+        } else {
+            "S".into()
+        };
         println!(
-            "  proof: {} boxes, {} splits; fixed points: {}; S has {} component(s), {} hole(s)",
+            "  proof: {} boxes, {} splits; fixed points: {}; {set} has {} component(s), {} hole(s)",
             sr.boxes_evaluated,
             sr.splits,
             fps.join(", "),

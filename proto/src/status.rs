@@ -326,6 +326,26 @@ pub struct SoundReport {
     /// Seconds in the level search and in the fixed-point search.
     pub search_s: f64,
     pub fixed_point_s: f64,
+    /// The proven part of the critic's sublevel set S alone, as a fraction of D (the
+    /// certificate's `certified_volume_fraction` adds the extension R).
+    #[serde(default)]
+    pub sublevel_volume_fraction: f64,
+    /// The backward-reachability extension R: cells per axis of its uniform grid (0 when
+    /// it did not run), cells accepted, the most steps any of them needs to enter S,
+    /// whether its time limit cut it short, and its seconds.
+    #[serde(default)]
+    pub extension_per_axis: u64,
+    #[serde(default)]
+    pub extension_cells: u64,
+    /// Cells whose enclosure of F the extension computed, over all its passes.
+    #[serde(default)]
+    pub extension_evaluated: u64,
+    #[serde(default)]
+    pub extension_max_steps: u64,
+    #[serde(default)]
+    pub extension_truncated: bool,
+    #[serde(default)]
+    pub extension_s: f64,
 }
 
 /// Counterexample states for one checkpoint, published by the certifier on
@@ -582,6 +602,10 @@ pub struct RunSummary {
     pub c1: Option<f64>,
     pub c2: Option<f64>,
     pub certified_volume_fraction: Option<f64>,
+    /// Sound mode: the part of the certified volume in the critic's sublevel set S
+    /// alone (the rest is the extension R of cells proven to enter S).
+    #[serde(default)]
+    pub sublevel_volume_fraction: Option<f64>,
     pub empirical_roa_fraction: Option<f64>,
     /// certified_volume_fraction / empirical_roa_fraction.
     pub certified_over_empirical: Option<f64>,
@@ -640,6 +664,9 @@ impl RunSummary {
         self.c1 = cert.and_then(|c| c.c1);
         self.c2 = cert.and_then(|c| c.c2);
         self.certified_volume_fraction = cert.map(|c| c.certified_volume_fraction);
+        self.sublevel_volume_fraction = cert
+            .and_then(|c| c.sound.as_ref())
+            .map(|s| s.sublevel_volume_fraction);
         self.empirical_roa_fraction = cert.map(|c| c.empirical_roa_fraction);
         self.certified_over_empirical = cert
             .filter(|c| c.empirical_roa_fraction > 0.0)
@@ -720,6 +747,13 @@ mod tests {
             limited_by: String::new(),
             search_s: 0.0,
             fixed_point_s: 0.03,
+            sublevel_volume_fraction: 0.0,
+            extension_per_axis: 0,
+            extension_cells: 0,
+            extension_evaluated: 0,
+            extension_max_steps: 0,
+            extension_truncated: false,
+            extension_s: 0.0,
         };
         let json = serde_json::to_value(&report).unwrap();
         assert!(json["local_contraction"].is_null(), "{json}");

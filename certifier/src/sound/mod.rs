@@ -11,13 +11,17 @@
 //!    settles on, every leaf of the equilibrium's component of {leaves with V_lo ≤ c2}
 //!    that is not inside E has W = V − v_offset ≥ 0 and W(F(x)) < (1 − aΔt)·W(x) on the
 //!    whole box, and F(box) meets no leaf of another component and does not leave D.
+//!    Then (3b) [`reach`]: the backward-reachability extension R, cells of a uniform
+//!    grid whose enclosure of F meets only S's proven boxes or cells accepted before.
 //! 4. [`fixed`]: every fixed point of the closed loop in D, isolated in boxes.
 //! 5. [`topology`]: components, holes and Euler characteristic of the certified boxes.
 //!
 //! What follows from 2–3: every trajectory from S = {x in those leaves : V(x) ≤ c2}
 //! stays in S, W decays at rate a until the trajectory enters E, and inside E it
-//! converges exponentially. The certified volume is the volume of the leaves on which
-//! V ≤ c2 is proven, nothing else.
+//! converges exponentially. From 3b: every trajectory from R is in S after at most its
+//! cell's rank of steps, so S ∪ R is forward invariant and in x*'s region of
+//! attraction. The certified volume is the volume of the leaves on which V ≤ c2 is
+//! proven plus that of R's cells, nothing else.
 
 // Loops over state axes index several parallel arrays at once; comparisons are written
 // so that a NaN bound fails them (proves nothing).
@@ -27,6 +31,7 @@ pub mod bounds;
 pub mod fixed;
 pub mod local;
 pub mod paving;
+pub mod reach;
 pub mod topology;
 
 use crate::candidates::Candidate;
@@ -601,6 +606,55 @@ pub fn certify_sound(
         }
     }
 
+    // Stage 3b: beyond S, the cells whose every trajectory is proven to enter S.
+    let extension = match (&search, c2) {
+        (Some(s), Some(c2v)) if cfg.sound_extension_cells > 0 => {
+            let fine = ((cfg.sound_extension_cells.max(1) as f64).log2() / d as f64).floor() as u32;
+            let coarse = fine.saturating_sub(2).max(1);
+            let flags: Vec<bool> = (0..s.leaves.len())
+                .map(|i| s.join[i] <= c2v && s.bounds[i].v.hi <= c2v)
+                .collect();
+            let ext_deadline =
+                Instant::now() + std::time::Duration::from_secs_f64(cfg.sound_time_limit_s);
+            let ext = reach::extend(
+                &geo,
+                &ev,
+                &faces,
+                &certified_leaves,
+                coarse,
+                fine,
+                ext_deadline,
+            );
+            let (parts, pflags) = reach::union_partition(&geo, &s.leaves, &flags, &ext);
+            tracing::info!(
+                accepted = ext.cells.len(),
+                per_axis = ext.per_axis,
+                max_steps = ext.max_steps(),
+                seconds = ext.seconds,
+                "backward-reachability extension"
+            );
+            Some((ext, parts, pflags))
+        }
+        _ => None,
+    };
+    let sublevel_volume = certified_volume;
+    // Steps after which a Monte-Carlo trajectory from each certified box must be in S.
+    let mut enter_within: Vec<usize> = vec![0; certified_leaves.len()];
+    if let Some((ext, parts, pflags)) = &extension {
+        certified_leaves.clear();
+        enter_within.clear();
+        let max_steps = ext.max_steps() as usize;
+        for (c, p) in parts.iter().zip(pflags) {
+            match p {
+                reach::Part::Sublevel => enter_within.push(0),
+                reach::Part::Reach => enter_within.push(max_steps),
+                reach::Part::Outside => continue,
+            }
+            certified_leaves.push(*c);
+        }
+        certified_volume = certified_leaves.iter().map(|c| geo.volume(c)).sum();
+    }
+
     // Stage 4: fixed points.
     let fp_started = Instant::now();
     let (fps, fp_evaluated, fp_complete) =
@@ -645,8 +699,12 @@ pub fn certify_sound(
             let is_eq = ellipsoid
                 .as_ref()
                 .is_ok_and(|e| (0..d).all(|k| f.lo[k] <= e.box_hi[k] && e.box_lo[k] <= f.hi[k]));
-            let in_set = c2.is_some_and(|c2| v.lo <= c2) && leaf_with(&f.estimate, false);
-            if !is_eq && leaf_with(&f.estimate, true) {
+            let in_reach = extension
+                .as_ref()
+                .is_some_and(|(x, _, _)| x.contains(&geo, &f.estimate));
+            let in_set =
+                c2.is_some_and(|c2| v.lo <= c2) && leaf_with(&f.estimate, false) || in_reach;
+            if !is_eq && (leaf_with(&f.estimate, true) || in_reach) {
                 contradictions.push(f.estimate.clone());
             }
             let m = &f.eigenvalue_moduli;
@@ -677,18 +735,23 @@ pub fn certify_sound(
     // The proof excludes other fixed points from S; if one shows up, something is wrong.
     for x in &contradictions {
         reasons.push(format!(
-            "inconsistent: a fixed point at {x:?} lies in a box on which V ≤ c2 is proven, which the decrease condition excludes; the certificate is withheld"
+            "inconsistent: a fixed point at {x:?} lies in a box on which V ≤ c2 is proven or in a cell proven to reach S, which the proof excludes; the certificate is withheld"
         ));
     }
 
     // Stage 5: topology.
     let topo = search.as_ref().filter(|_| c2.is_some()).map(|s| {
+        if let Some((_, parts, pflags)) = &extension {
+            let flags: Vec<bool> = pflags.iter().map(|p| *p != reach::Part::Outside).collect();
+            return topology::topology(&geo, parts, &flags);
+        }
         let flags: Vec<bool> = (0..s.leaves.len())
             .map(|i| s.join[i] <= s.c2 && s.bounds[i].v.hi <= s.c2)
             .collect();
         topology::topology(&geo, &s.leaves, &flags)
     });
 
+    tracing::debug!(seconds = started.elapsed().as_secs_f64(), "after topology");
     // Monte-Carlo inside S (deployed arithmetic): a consistency check of the proof.
     let mut rng = StdRng::seed_from_u64(cfg.seed);
     let (mut mc_success, mut mc_trials, mut mc_lower) = (0.0, 0u64, None);
@@ -697,6 +760,7 @@ pub fn certify_sound(
             let vols: Vec<f64> = certified_leaves.iter().map(|c| geo.volume(c)).collect();
             let total: f64 = vols.iter().sum();
             let mut states = Vec::with_capacity(cfg.mc_trials * d);
+            let mut from_step = Vec::with_capacity(cfg.mc_trials);
             for _ in 0..cfg.mc_trials {
                 let mut r = rng.gen::<f64>() * total;
                 let mut pick = vols.len() - 1;
@@ -711,14 +775,16 @@ pub fn certify_sound(
                 for k in 0..d {
                     states.push(lo[k] + rng.gen::<f64>() * (hi[k] - lo[k]));
                 }
+                from_step.push(enter_within[pick]);
             }
+            let horizon = cfg.mc_horizon + from_step.iter().copied().max().unwrap_or(0);
             let n = cfg.mc_trials;
             let tol = 1e-4 * (1.0 + c2v.abs());
             let mut ok = vec![true; n];
-            for _ in 0..cfg.mc_horizon {
+            for step in 0..horizon {
                 let v = candidate.values(env.as_ref(), &states);
                 for t in 0..n {
-                    if !(v[t] <= c2v + tol) {
+                    if step >= from_step[t] && !(v[t] <= c2v + tol) {
                         ok[t] = false;
                     }
                 }
@@ -739,13 +805,16 @@ pub fn certify_sound(
             mc_lower = Some(clopper_pearson_lower(success, n as u64, cfg.mc_confidence));
             if success < n as u64 {
                 reasons.push(format!(
-                    "Monte-Carlo contradicts the proof: {} of {n} trajectories from S left {{V ≤ c2}} or did not reach E in {} steps; the certificate is withheld",
-                    n as u64 - success,
-                    cfg.mc_horizon
+                    "Monte-Carlo contradicts the proof: {} of {n} trajectories from the certified set were outside {{V ≤ c2}} after the steps it allows them or did not reach E in {horizon} steps; the certificate is withheld",
+                    n as u64 - success
                 ));
             }
         }
     }
+    tracing::debug!(
+        seconds = started.elapsed().as_secs_f64(),
+        "after monte carlo"
+    );
     let roa = empirical_roa(env.as_ref(), policy, cfg, &mut rng);
 
     if c2.is_some() && certified_volume == 0.0 {
@@ -780,7 +849,7 @@ pub fn certify_sound(
     };
     let claim = match (&ellipsoid, c2) {
         (Ok(e), Some(c2v)) if validated => format!(
-            "Every trajectory of the closed loop as simulated — the policy mean of checkpoint {version} with actions clipped to [{:?}, {:?}], the deployed f32 inference included (its actions lie within {:.2e} of the exact network's), and the environment's f64 step — that starts in S = {{x in D : V(x) ≤ {c2v:.6}}} ∩ (the equilibrium's component, as paved) stays in S and converges to the fixed point x* ≈ {:?}: outside the ellipsoid E = {{‖R(x − x*)‖ ≤ {:.4e}}}, W = {w_def} is non-negative and W(F(x)) < (1 − {}·{dt})·W(x), and F(x) stays in S; inside E the closed loop contracts at rate {:.4} per step (the deployed one into a ball of radius {:.2e}). Proven over the whole continuum of every box by interval arithmetic with outward rounding (mean-value form, {} boxes evaluated); the certified volume, {:.4} of D, counts only boxes on which V ≤ c2 is proven. No fixed point other than x* lies in S.",
+            "Every trajectory of the closed loop as simulated — the policy mean of checkpoint {version} with actions clipped to [{:?}, {:?}], the deployed f32 inference included (its actions lie within {:.2e} of the exact network's), and the environment's f64 step — that starts in S = {{x in D : V(x) ≤ {c2v:.6}}} ∩ (the equilibrium's component, as paved) stays in S and converges to the fixed point x* ≈ {:?}: outside the ellipsoid E = {{‖R(x − x*)‖ ≤ {:.4e}}}, W = {w_def} is non-negative and W(F(x)) < (1 − {}·{dt})·W(x), and F(x) stays in S; inside E the closed loop contracts at rate {:.4} per step (the deployed one into a ball of radius {:.2e}). Proven over the whole continuum of every box by interval arithmetic with outward rounding (mean-value form, {} boxes evaluated); the proven part of S is {:.4} of D and counts only boxes on which V ≤ c2 is proven. No fixed point other than x* lies in S.{}",
             sp.action_low,
             sp.action_high,
             cl.policy.action_error.iter().fold(0.0f64, |a, &b| a.max(b)),
@@ -790,7 +859,17 @@ pub fn certify_sound(
             e.contraction,
             e.ultimate_radius,
             evaluated,
-            certified_fraction
+            sublevel_volume / domain_volume,
+            match &extension {
+                Some((x, _, _)) if !x.cells.is_empty() => format!(
+                    " Beyond S, R: {} cells of a uniform {}-per-axis grid, each proven (the interval enclosure of F over the whole cell meets only S's proven boxes or cells of R accepted before it, never the cell itself) to have every trajectory enter S within at most {} steps; so S ∪ R is forward invariant, holds no fixed point but x* and no periodic orbit, and lies in x*'s region of attraction. The certified volume, S ∪ R, is {:.4} of D.",
+                    x.cells.len(),
+                    x.per_axis,
+                    x.max_steps(),
+                    certified_fraction
+                ),
+                _ => format!(" The certified volume is {certified_fraction:.4} of D."),
+            }
         ),
         _ => "Nothing is certified: the proof did not go through (see reasons).".into(),
     };
@@ -834,9 +913,11 @@ pub fn certify_sound(
             c2,
             kind: LandscapeKind::Proof {
                 boxes: leaves_total,
+                extended: extension.as_ref().is_some_and(|e| !e.0.cells.is_empty()),
             },
         }
     };
+    tracing::debug!(seconds = started.elapsed().as_secs_f64(), "after landscape");
     let cells_violating = landscape.violating.iter().filter(|&&b| b).count() as u64;
     let report = SoundReport {
         boxes_evaluated: evaluated + fp_evaluated,
@@ -879,6 +960,17 @@ pub fn certify_sound(
         limited_by,
         search_s,
         fixed_point_s,
+        sublevel_volume_fraction: if validated {
+            sublevel_volume / domain_volume
+        } else {
+            0.0
+        },
+        extension_per_axis: extension.as_ref().map_or(0, |e| e.0.per_axis as u64),
+        extension_cells: extension.as_ref().map_or(0, |e| e.0.cells.len() as u64),
+        extension_evaluated: extension.as_ref().map_or(0, |e| e.0.evaluated),
+        extension_max_steps: extension.as_ref().map_or(0, |e| e.0.max_steps() as u64),
+        extension_truncated: extension.as_ref().is_some_and(|e| e.0.truncated),
+        extension_s: extension.as_ref().map_or(0.0, |e| e.0.seconds),
     };
     let subject = Subject {
         spec: &sp,

@@ -318,6 +318,77 @@ impl Evaluator<'_> {
         all.into_iter().flat_map(|p| p.1).collect()
     }
 
+    /// F over each box only (no candidate), in parallel over all cores: what the
+    /// backward-reachability extension needs.
+    pub fn images(&self, boxes: &[(Vec<f64>, Vec<f64>)]) -> Vec<[Iv; MAX_DIM]> {
+        const CHUNK: usize = 64;
+        let chunks: Vec<&[(Vec<f64>, Vec<f64>)]> = boxes.chunks(CHUNK).collect();
+        let next = AtomicUsize::new(0);
+        let threads = std::thread::available_parallelism()
+            .map(|t| t.get())
+            .unwrap_or(1)
+            .min(chunks.len().max(1));
+        let mut parts: Vec<Vec<(usize, Vec<[Iv; MAX_DIM]>)>> = Vec::new();
+        std::thread::scope(|s| {
+            let handles: Vec<_> = (0..threads)
+                .map(|_| {
+                    s.spawn(|| {
+                        let mut out = Vec::new();
+                        loop {
+                            let i = next.fetch_add(1, Ordering::Relaxed);
+                            if i >= chunks.len() {
+                                break;
+                            }
+                            out.push((i, self.images_chunk(chunks[i])));
+                        }
+                        out
+                    })
+                })
+                .collect();
+            for h in handles {
+                parts.push(h.join().expect("evaluation thread panicked"));
+            }
+        });
+        let mut all: Vec<(usize, Vec<[Iv; MAX_DIM]>)> = parts.into_iter().flatten().collect();
+        all.sort_by_key(|p| p.0);
+        all.into_iter().flat_map(|p| p.1).collect()
+    }
+
+    fn images_chunk(&self, boxes: &[(Vec<f64>, Vec<f64>)]) -> Vec<[Iv; MAX_DIM]> {
+        let sp = self.env.spec();
+        let d = sp.state_dim;
+        let nd = d + sp.act_dim;
+        let n = boxes.len();
+        let mut xs = Vec::with_capacity(n * d);
+        let mut cs = Vec::with_capacity(n * d);
+        for (lo, hi) in boxes {
+            xs.extend((0..d).map(|k| Tv::coordinate(Iv::new(lo[k], hi[k]), k, nd)));
+            cs.extend((0..d).map(|k| Tv::constant(Iv::point(0.5 * (lo[k] + hi[k])), 0)));
+        }
+        let (_, fx) = self.closed_loop.step(&xs, n, nd, ActionError::Slope);
+        let (_, fc) = self.closed_loop.step(&cs, n, 0, ActionError::Exact);
+        (0..n)
+            .map(|b| {
+                let (lo, hi) = &boxes[b];
+                let mut c: Vec<f64> = lo.iter().zip(hi).map(|(a, b)| 0.5 * (a + b)).collect();
+                let mut xiv: Vec<Iv> = (0..d).map(|j| Iv::new(lo[j], hi[j])).collect();
+                for e in &self.closed_loop.policy.action_error {
+                    xiv.push(Iv::new(-e, *e));
+                    c.push(0.0);
+                }
+                let mut f = [Iv::ZERO; MAX_DIM];
+                for j in 0..d {
+                    let mut fj = fx[b * d + j].mean_value(fc[b * d + j].v, &xiv, &c);
+                    if self.invariant[j] {
+                        fj = fj.meet(Iv::new(self.domain[j].0, self.domain[j].1));
+                    }
+                    f[j] = fj;
+                }
+                f
+            })
+            .collect()
+    }
+
     fn evaluate_chunk(&self, boxes: &[(Vec<f64>, Vec<f64>)]) -> Vec<BoxBounds> {
         let sp = self.env.spec();
         let d = sp.state_dim;
