@@ -873,6 +873,11 @@ fn pendulum_fixture_certificate_lists_its_saddles() {
         summary(&cert)
     );
     assert!(report.extension_cells > 0 && report.extension_per_axis == 1024);
+    assert_eq!(
+        (report.sublevel_components, report.sublevel_holes),
+        (Some(1), Some(0)),
+        "S alone is one disc-like component"
+    );
     assert!(cert.claim.contains("Beyond S, R:"), "{}", cert.claim);
     // An independent check of the claim between the Monte-Carlo samples: from the
     // centre of every 5th display cell the landscape marks certified, the closed loop

@@ -337,8 +337,10 @@ fn print_summary(s: &RunSummary, cert: Option<&Certificate>) {
             .collect();
         let set = if sr.extension_per_axis > 0 {
             format!(
-                "S = {{V ≤ c2}} {:.2}% of the domain, R (cells of a {}-per-axis grid, proven to enter S within {} steps) the rest; S ∪ R",
+                "S = {{V ≤ c2}} {:.2}% of the domain ({} component(s), {} hole(s)), R (cells of a {}-per-axis grid, proven to enter S within {} steps) the rest; S ∪ R",
                 100.0 * sr.sublevel_volume_fraction,
+                sr.sublevel_components.map_or("?".into(), |v| v.to_string()),
+                sr.sublevel_holes.map_or("?".into(), |v| v.to_string()),
                 sr.extension_per_axis,
                 sr.extension_max_steps
             )

@@ -317,6 +317,12 @@ pub struct SoundReport {
     pub euler_characteristic: Option<i64>,
     /// Whether the set wraps around a periodic axis.
     pub wraps_around: Option<bool>,
+    /// The topology of S's proven boxes alone (the fields above are of S ∪ R when the
+    /// extension ran): S is the equilibrium's component, so one component.
+    #[serde(default)]
+    pub sublevel_components: Option<u64>,
+    #[serde(default)]
+    pub sublevel_holes: Option<u64>,
     /// Bound on |deployed f32 policy action − exact policy action|, per action.
     pub action_error_bound: Vec<f64>,
     /// Absolute widening of each next-state coordinate for the simulator's f64 rounding.
@@ -742,6 +748,8 @@ mod tests {
             holes: None,
             euler_characteristic: None,
             wraps_around: None,
+            sublevel_components: None,
+            sublevel_holes: None,
             action_error_bound: vec![1e-4],
             simulator_rounding: 1e-13,
             limited_by: String::new(),

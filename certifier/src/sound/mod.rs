@@ -740,16 +740,21 @@ pub fn certify_sound(
     }
 
     // Stage 5: topology.
-    let topo = search.as_ref().filter(|_| c2.is_some()).map(|s| {
-        if let Some((_, parts, pflags)) = &extension {
-            let flags: Vec<bool> = pflags.iter().map(|p| *p != reach::Part::Outside).collect();
-            return topology::topology(&geo, parts, &flags);
-        }
+    // Of S's proven boxes alone, and of S ∪ R when the extension ran.
+    let sublevel_topo = search.as_ref().filter(|_| c2.is_some()).map(|s| {
         let flags: Vec<bool> = (0..s.leaves.len())
             .map(|i| s.join[i] <= s.c2 && s.bounds[i].v.hi <= s.c2)
             .collect();
         topology::topology(&geo, &s.leaves, &flags)
     });
+    let topo = match &extension {
+        Some((_, parts, pflags)) if c2.is_some() => {
+            let flags: Vec<bool> = pflags.iter().map(|p| *p != reach::Part::Outside).collect();
+            Some(topology::topology(&geo, parts, &flags))
+        }
+        _ => None,
+    }
+    .or_else(|| sublevel_topo.clone());
 
     tracing::debug!(seconds = started.elapsed().as_secs_f64(), "after topology");
     // Monte-Carlo inside S (deployed arithmetic): a consistency check of the proof.
@@ -955,6 +960,8 @@ pub fn certify_sound(
         holes: topo.as_ref().map(|t| t.holes),
         euler_characteristic: topo.as_ref().and_then(|t| t.euler_characteristic),
         wraps_around: topo.as_ref().map(|t| t.wraps_around),
+        sublevel_components: sublevel_topo.as_ref().map(|t| t.components),
+        sublevel_holes: sublevel_topo.as_ref().map(|t| t.holes),
         action_error_bound: cl.policy.action_error.clone(),
         simulator_rounding: cl.rounding,
         limited_by,

@@ -8,6 +8,7 @@
 
 use super::paving::{Cells, Geometry, Index};
 
+#[derive(Clone, Debug)]
 pub struct Topology {
     pub components: u64,
     pub holes: u64,
