@@ -702,6 +702,121 @@ fn the_extension_proves_every_state_of_a_contracting_system_reaches_s() {
     assert_eq!(cert.mc_success_fraction, 1.0, "{}", summary(&cert));
 }
 
+/// x' = −x³ + 1.5x² + 0.5x (the Euler step of −x(x − ½)(x − 1) with h·k = 1), y' = y/2:
+/// fixed points at x = 0 (stable, the equilibrium), ½ (unstable) and 1 (stable again),
+/// each with y = 0. D = [−½, 3/2] × [−1, 1], shifted by half a cell of the 256² grid so
+/// that (1, 0) is a cell's centre; F maps D into D.
+struct Bistable {
+    spec: EnvSpec,
+}
+
+impl Bistable {
+    const W: f64 = 2.0 / 256.0;
+    fn env() -> Arc<dyn Env> {
+        let h = Self::W / 2.0;
+        Arc::new(Self {
+            spec: EnvSpec {
+                id: "bistable",
+                obs_dim: 2,
+                act_dim: 1,
+                state_dim: 2,
+                action_low: vec![-1.0],
+                action_high: vec![1.0],
+                dt: 0.01,
+                max_episode_steps: 1000,
+                state_names: vec!["x", "y"],
+                action_names: vec!["u"],
+                domain: vec![(-0.5 - h, 1.5 - h), (-1.0 - h, 1.0 - h)],
+                periodic: vec![false, false],
+                invariant: vec![false, false],
+                observation_lipschitz: 1.0,
+                equilibrium: vec![0.0, 0.0],
+                solved_return: 0.0,
+            },
+        })
+    }
+}
+
+impl Env for Bistable {
+    fn spec(&self) -> &EnvSpec {
+        &self.spec
+    }
+    fn reset(&self, _rng: &mut dyn RngCore, state: &mut [f64]) {
+        state.fill(0.1);
+    }
+    fn observe(&self, s: &[f64], obs: &mut [f32]) {
+        obs[0] = s[0] as f32;
+        obs[1] = s[1] as f32;
+    }
+    fn step(&self, s: &mut [f64], _u: &[f32]) -> f64 {
+        let x = s[0];
+        s[0] = -(x * x * x) + 1.5 * (x * x) + 0.5 * x;
+        s[1] *= 0.5;
+        0.0
+    }
+    fn observe_enclosure(&self, s: &[Tv], obs: &mut [Tv]) -> bool {
+        obs[0] = s[0];
+        obs[1] = s[1];
+        true
+    }
+    fn step_enclosure(&self, s: &mut [Tv], _u: &[Tv]) -> bool {
+        let x = s[0];
+        let x2 = x.sqr();
+        s[0] = x2.mul(x).scale(-1.0).add(x2.scale(1.5)).add(x.scale(0.5));
+        s[1] = s[1].scale(0.5);
+        true
+    }
+    /// Five roundings of terms below 3.4 in magnitude, generously.
+    fn step_rounding(&self) -> f64 {
+        16.0 * U * 8.0
+    }
+}
+
+/// Known answer 5c: a second stable fixed point outside S. With V = x² + y², S is a disc
+/// inside x < ½ (V's decrease fails as x nears the unstable point). Beyond it, every
+/// state with x < ½ reaches S, but those with x > ½ go to the stable point (1, 0),
+/// whose cell F maps strictly into itself. That cell must never be accepted (its only
+/// successor is itself), nor any cell of its basin: S ∪ R stays within x < ½ (half of
+/// D), the fixed point is listed as stable and outside the set.
+#[test]
+fn a_second_attractor_and_its_basin_are_never_in_the_extension() {
+    let env = Bistable::env();
+    let cand = Quadratic {
+        name: "q".into(),
+        p: DMatrix::identity(2, 2),
+        equilibrium: vec![0.0, 0.0],
+    };
+    let cfg = CertifyConfig {
+        sound_extension_cells: 1 << 16,
+        ..sound_config(16, 7)
+    };
+    let (cert, landscape) =
+        certify(&env, &linear_policy(&[[0.0, 0.0]]), &cand, &cfg, "t", 0).unwrap();
+    assert_eq!(cert.verdict, "validated", "{}", summary(&cert));
+    let report = cert.sound.as_ref().unwrap();
+    assert_eq!(report.extension_per_axis, 256);
+    let other = cert
+        .fixed_points
+        .iter()
+        .find(|f| (f.state[0] - 1.0).abs() < 1e-6 && f.state[1].abs() < 1e-6)
+        .unwrap_or_else(|| panic!("no fixed point at (1, 0): {:#?}", cert.fixed_points));
+    assert_eq!(other.kind, "stable", "{other:?}");
+    assert!(!other.in_certified_set, "{other:?}");
+    // Half of D lies at x < ½; R fills most of it beyond S, and none of the rest.
+    assert!(
+        cert.certified_volume_fraction > 0.4 && cert.certified_volume_fraction <= 0.5,
+        "S ∪ R is {} of D: {}",
+        cert.certified_volume_fraction,
+        summary(&cert)
+    );
+    assert!(report.sublevel_volume_fraction < 0.3, "{}", summary(&cert));
+    for (i, _) in landscape.certified.iter().enumerate().filter(|(_, &c)| c) {
+        let (lo, hi) = landscape.domain[0];
+        let x = lo + (i / landscape.grid[1]) as f64 * (hi - lo) / landscape.grid[0] as f64;
+        assert!(x < 0.5, "a display cell from x = {x} is certified");
+    }
+}
+
 /// Known answer 6: outward rounding at the certificate level: x' = λx, y' = 0.5y,
 /// V = x² + y², a = 0.1, with λ·λ rounding to exactly 1 − aΔt, so that in
 /// round-to-nearest V(F(x)) and (1 − aΔt)·V(x) evaluate equal at dyadic states on the
