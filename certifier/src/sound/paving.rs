@@ -284,74 +284,14 @@ pub struct Evaluator<'a> {
 impl Evaluator<'_> {
     /// Bounds over each box (lo, hi), in parallel over all cores.
     pub fn evaluate(&self, boxes: &[(Vec<f64>, Vec<f64>)]) -> Vec<BoxBounds> {
-        const CHUNK: usize = 64;
-        let chunks: Vec<&[(Vec<f64>, Vec<f64>)]> = boxes.chunks(CHUNK).collect();
-        let next = AtomicUsize::new(0);
-        let threads = std::thread::available_parallelism()
-            .map(|t| t.get())
-            .unwrap_or(1)
-            .min(chunks.len().max(1));
-        tracing::debug!(boxes = boxes.len(), threads, "bounding boxes");
-        let mut parts: Vec<Vec<(usize, Vec<BoxBounds>)>> = Vec::new();
-        std::thread::scope(|s| {
-            let handles: Vec<_> = (0..threads)
-                .map(|_| {
-                    s.spawn(|| {
-                        let mut out = Vec::new();
-                        loop {
-                            let i = next.fetch_add(1, Ordering::Relaxed);
-                            if i >= chunks.len() {
-                                break;
-                            }
-                            out.push((i, self.evaluate_chunk(chunks[i])));
-                        }
-                        out
-                    })
-                })
-                .collect();
-            for h in handles {
-                parts.push(h.join().expect("evaluation thread panicked"));
-            }
-        });
-        let mut all: Vec<(usize, Vec<BoxBounds>)> = parts.into_iter().flatten().collect();
-        all.sort_by_key(|p| p.0);
-        all.into_iter().flat_map(|p| p.1).collect()
+        tracing::debug!(boxes = boxes.len(), "bounding boxes");
+        par_chunks(boxes, |c| self.evaluate_chunk(c))
     }
 
     /// F over each box only (no candidate), in parallel over all cores: what the
     /// backward-reachability extension needs.
     pub fn images(&self, boxes: &[(Vec<f64>, Vec<f64>)]) -> Vec<[Iv; MAX_DIM]> {
-        const CHUNK: usize = 64;
-        let chunks: Vec<&[(Vec<f64>, Vec<f64>)]> = boxes.chunks(CHUNK).collect();
-        let next = AtomicUsize::new(0);
-        let threads = std::thread::available_parallelism()
-            .map(|t| t.get())
-            .unwrap_or(1)
-            .min(chunks.len().max(1));
-        let mut parts: Vec<Vec<(usize, Vec<[Iv; MAX_DIM]>)>> = Vec::new();
-        std::thread::scope(|s| {
-            let handles: Vec<_> = (0..threads)
-                .map(|_| {
-                    s.spawn(|| {
-                        let mut out = Vec::new();
-                        loop {
-                            let i = next.fetch_add(1, Ordering::Relaxed);
-                            if i >= chunks.len() {
-                                break;
-                            }
-                            out.push((i, self.images_chunk(chunks[i])));
-                        }
-                        out
-                    })
-                })
-                .collect();
-            for h in handles {
-                parts.push(h.join().expect("evaluation thread panicked"));
-            }
-        });
-        let mut all: Vec<(usize, Vec<[Iv; MAX_DIM]>)> = parts.into_iter().flatten().collect();
-        all.sort_by_key(|p| p.0);
-        all.into_iter().flat_map(|p| p.1).collect()
+        par_chunks(boxes, |c| self.images_chunk(c))
     }
 
     fn images_chunk(&self, boxes: &[(Vec<f64>, Vec<f64>)]) -> Vec<[Iv; MAX_DIM]> {
@@ -462,4 +402,42 @@ impl Evaluator<'_> {
             })
             .collect()
     }
+}
+
+/// `f` over chunks of 64 boxes, spread over all cores, results in the boxes' order.
+fn par_chunks<T: Send>(
+    boxes: &[(Vec<f64>, Vec<f64>)],
+    f: impl Fn(&[(Vec<f64>, Vec<f64>)]) -> Vec<T> + Sync,
+) -> Vec<T> {
+    const CHUNK: usize = 64;
+    let chunks: Vec<&[(Vec<f64>, Vec<f64>)]> = boxes.chunks(CHUNK).collect();
+    let next = AtomicUsize::new(0);
+    let threads = std::thread::available_parallelism()
+        .map(|t| t.get())
+        .unwrap_or(1)
+        .min(chunks.len().max(1));
+    let mut parts: Vec<Vec<(usize, Vec<T>)>> = Vec::new();
+    std::thread::scope(|s| {
+        let handles: Vec<_> = (0..threads)
+            .map(|_| {
+                s.spawn(|| {
+                    let mut out = Vec::new();
+                    loop {
+                        let i = next.fetch_add(1, Ordering::Relaxed);
+                        if i >= chunks.len() {
+                            break;
+                        }
+                        out.push((i, f(chunks[i])));
+                    }
+                    out
+                })
+            })
+            .collect();
+        for h in handles {
+            parts.push(h.join().expect("evaluation thread panicked"));
+        }
+    });
+    let mut all: Vec<(usize, Vec<T>)> = parts.into_iter().flatten().collect();
+    all.sort_by_key(|p| p.0);
+    all.into_iter().flat_map(|p| p.1).collect()
 }

@@ -177,12 +177,18 @@ fn extend_level(
         stride[k] = s;
         s *= m as usize;
     }
-    let coords = |i: usize| -> [u32; MAX_DIM] {
-        let mut c = [0u32; MAX_DIM];
+    // Grid cell i in the paving's integer coordinates.
+    let cell_of = |i: usize| -> Cells {
+        let mut cell = Cells {
+            lo: [0; MAX_DIM],
+            hi: [0; MAX_DIM],
+        };
         for k in 0..d {
-            c[k] = (i / stride[k] % m as usize) as u32;
+            let c = (i / stride[k] % m as usize) as u32;
+            cell.lo[k] = c << shift;
+            cell.hi[k] = (c + 1) << shift;
         }
-        c
+        cell
     };
 
     // Which grid cells S's proven boxes cover completely (the boxes partition D, so
@@ -229,21 +235,8 @@ fn extend_level(
             }
             break;
         }
-        let boxes: Vec<(Vec<f64>, Vec<f64>)> = chunk
-            .iter()
-            .map(|&i| {
-                let c = coords(i);
-                let mut cell = Cells {
-                    lo: [0; MAX_DIM],
-                    hi: [0; MAX_DIM],
-                };
-                for k in 0..d {
-                    cell.lo[k] = c[k] << shift;
-                    cell.hi[k] = (c[k] + 1) << shift;
-                }
-                geo.real(&cell)
-            })
-            .collect();
+        let boxes: Vec<(Vec<f64>, Vec<f64>)> =
+            chunk.iter().map(|&i| geo.real(&cell_of(i))).collect();
         let images = ev.images(&boxes);
         evaluated += boxes.len() as u64;
         for (j, f) in images.iter().enumerate() {
@@ -351,18 +344,7 @@ fn extend_level(
     }
     let cells = accepted
         .iter()
-        .map(|&n| {
-            let c = coords(candidates[n as usize]);
-            let mut cell = Cells {
-                lo: [0; MAX_DIM],
-                hi: [0; MAX_DIM],
-            };
-            for k in 0..d {
-                cell.lo[k] = c[k] << shift;
-                cell.hi[k] = (c[k] + 1) << shift;
-            }
-            cell
-        })
+        .map(|&n| cell_of(candidates[n as usize]))
         .collect();
     let steps = accepted.iter().map(|&n| rank[n as usize]).collect();
     LevelPass {
