@@ -12,8 +12,8 @@ services:
       - --run=${POLYC_RUN:-pendulum}
       - --env=${POLYC_ENV:-pendulum}
       - --seed=${POLYC_SEED:-0}
-      - --batch-size=${POLYC_BATCH_SIZE:-1024}
-      - --checkpoint-every=${POLYC_CHECKPOINT_EVERY:-5}
+      - --batch-size=${POLYC_BATCH_SIZE:-auto}
+      - --checkpoint-every=${POLYC_CHECKPOINT_EVERY:-auto}
       - --no-early-stop
       - --max-env-steps=0
       - --runs-dir=/runs

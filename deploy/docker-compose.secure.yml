@@ -46,8 +46,8 @@ services:
       - --run=${POLYC_RUN:-pendulum}
       - --env=${POLYC_ENV:-pendulum}
       - --seed=${POLYC_SEED:-0}
-      - --batch-size=${POLYC_BATCH_SIZE:-1024}
-      - --checkpoint-every=${POLYC_CHECKPOINT_EVERY:-5}
+      - --batch-size=${POLYC_BATCH_SIZE:-auto}
+      - --checkpoint-every=${POLYC_CHECKPOINT_EVERY:-auto}
       - --runs-dir=/runs
       - --resume
       - --zenoh-config=${POLYC_SECURE_DIR}/learner/zenoh.json5

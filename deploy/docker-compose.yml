@@ -11,9 +11,9 @@
 #   POLYC_IMAGE, POLYC_TAG        image (polyc:latest)
 #   POLYC_RUN, POLYC_ENV          run id (pendulum), environment (pendulum)
 #   POLYC_SEED                    learner seed (0); actors derive theirs from their id
-#   POLYC_BATCH_SIZE              transitions per update (1024)
-#   POLYC_CHECKPOINT_EVERY        updates between checkpoints (5)
-#   POLYC_MAX_ENV_STEPS           the learner's step budget (300000; 0 = none)
+#   POLYC_BATCH_SIZE              transitions per update (auto: the env's default, 1024; quadrotor 4096)
+#   POLYC_CHECKPOINT_EVERY        updates between checkpoints (auto: 5; quadrotor 25)
+#   POLYC_MAX_ENV_STEPS           the learner's step budget (auto: 300000; quadrotor 2000000; 0 = none)
 #   POLYC_N_ENVS, POLYC_N_STEPS   per actor: environments (2), steps per segment (1024)
 #   POLYC_CERT_GRID               certifier grid (auto: 301x301 for pendulum, 43x43x43 for the car's slice)
 #   POLYC_MC_TRIALS               certifier Monte-Carlo trials (1000)
@@ -52,9 +52,9 @@ services:
       - --run=${POLYC_RUN:-pendulum}
       - --env=${POLYC_ENV:-pendulum}
       - --seed=${POLYC_SEED:-0}
-      - --batch-size=${POLYC_BATCH_SIZE:-1024}
-      - --checkpoint-every=${POLYC_CHECKPOINT_EVERY:-5}
-      - --max-env-steps=${POLYC_MAX_ENV_STEPS:-300000}
+      - --batch-size=${POLYC_BATCH_SIZE:-auto}
+      - --checkpoint-every=${POLYC_CHECKPOINT_EVERY:-auto}
+      - --max-env-steps=${POLYC_MAX_ENV_STEPS:-auto}
       - --runs-dir=/runs
       - --resume
       - --linger

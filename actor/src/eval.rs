@@ -183,10 +183,10 @@ pub fn evaluate(
         track(e, &states[e * sd..(e + 1) * sd]);
     }
     let mut xy: Vec<Vec<(f64, f64)>> = Vec::new();
-    if episodes > 0 && env.world_xy(&states[..sd]).is_some() {
+    if episodes > 0 && env.world_xy_at(&states[..sd], 0).is_some() {
         for e in 0..episodes {
             xy.push(
-                env.world_xy(&states[e * sd..(e + 1) * sd])
+                env.world_xy_at(&states[e * sd..(e + 1) * sd], 0)
                     .into_iter()
                     .collect(),
             );
@@ -236,7 +236,7 @@ pub fn evaluate(
             steps += 1;
             track(e, s);
             let terminated = env.terminated(s);
-            if let (Some(path), Some(p)) = (xy.get_mut(e), env.world_xy(s)) {
+            if let (Some(path), Some(p)) = (xy.get_mut(e), env.world_xy_at(s, t + 1)) {
                 path.push(p);
             }
             if let Some(tr) = tally.as_mut() {

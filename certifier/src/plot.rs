@@ -1196,6 +1196,10 @@ pub struct TrackingPicture {
     pub trajectories: Vec<(Vec<(f64, f64)>, bool)>,
     /// The tracking test in words, for the legend.
     pub test: String,
+    /// The axes' labels, horizontal first.
+    pub axes: [String; 2],
+    /// Both axes at the same scale (a map); else each fitted to the data.
+    pub equal_scale: bool,
 }
 
 const PASSED: RGBColor = RGBColor(31, 85, 180);
@@ -1220,8 +1224,15 @@ impl Figure for TrackingPicture {
         let (w, h) = plot.dim_in_pixel();
         let aspect = (w.saturating_sub(80)).max(1) as f64 / (h.saturating_sub(60)).max(1) as f64;
         let (cx, cy) = (0.5 * (x0 + x1), 0.5 * (y0 + y1));
-        let half_y = (0.5 * (y1 - y0)).max(0.5 * (x1 - x0) / aspect).max(1.0) * 1.05;
-        let half_x = half_y * aspect;
+        let (half_x, half_y) = if self.equal_scale {
+            let half_y = (0.5 * (y1 - y0)).max(0.5 * (x1 - x0) / aspect).max(1.0) * 1.05;
+            (half_y * aspect, half_y)
+        } else {
+            (
+                (0.5 * (x1 - x0)).max(0.5) * 1.05,
+                (0.5 * (y1 - y0)).max(0.5) * 1.05,
+            )
+        };
         let mut chart = ChartBuilder::on(&plot)
             .margin(14)
             .x_label_area_size(48)
@@ -1231,8 +1242,8 @@ impl Figure for TrackingPicture {
         chart
             .configure_mesh()
             .disable_mesh()
-            .x_desc("x (m)")
-            .y_desc("y (m)")
+            .x_desc(self.axes[0].as_str())
+            .y_desc(self.axes[1].as_str())
             .label_style(font(14))
             .axis_desc_style(font(16))
             .draw()

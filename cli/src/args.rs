@@ -98,6 +98,52 @@ pub fn nonneg_f32(s: &str) -> Result<f32, String> {
     }
 }
 
+/// A flag's value, or `auto`: the environment's training default ([`crate::defaults`]).
+/// Giving `auto` is the same as leaving the flag out; it is there for launchers that
+/// always pass the flag (the compose files' `--batch-size=${POLYC_BATCH_SIZE:-auto}`).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum OrAuto<T> {
+    Auto,
+    Set(T),
+}
+
+impl<T: Copy> OrAuto<T> {
+    /// The value given, or `default` for `auto`.
+    pub fn or(self, default: T) -> T {
+        match self {
+            OrAuto::Auto => default,
+            OrAuto::Set(v) => v,
+        }
+    }
+}
+
+/// A flag left out or given as `auto` takes `default`.
+pub fn or_default<T: Copy>(flag: Option<OrAuto<T>>, default: T) -> T {
+    flag.map_or(default, |f| f.or(default))
+}
+
+fn or_auto<T>(s: &str, parse: fn(&str) -> Result<T, String>) -> Result<OrAuto<T>, String> {
+    if s == "auto" {
+        Ok(OrAuto::Auto)
+    } else {
+        parse(s)
+            .map(OrAuto::Set)
+            .map_err(|e| format!("{e} (or auto: the environment's default)"))
+    }
+}
+
+pub fn positive_usize_or_auto(s: &str) -> Result<OrAuto<usize>, String> {
+    or_auto(s, positive_usize)
+}
+
+pub fn positive_u64_or_auto(s: &str) -> Result<OrAuto<u64>, String> {
+    or_auto(s, positive_u64)
+}
+
+pub fn budget_or_auto(s: &str) -> Result<OrAuto<u64>, String> {
+    or_auto(s, budget)
+}
+
 /// `301x301` → `[301, 301]`.
 /// Cells per axis like `301x301`, or `auto` (empty): the environment's default grid.
 pub fn grid(s: &str) -> Result<Vec<usize>, String> {
@@ -117,7 +163,8 @@ pub fn grid(s: &str) -> Result<Vec<usize>, String> {
 /// POLYC hyper-parameters: a JSON file and/or individual overrides.
 #[derive(Args, Clone, Debug)]
 pub struct AlgoArgs {
-    /// JSON file with any PolycConfig fields (see README); flags below override it.
+    /// JSON file with any PolycConfig fields (see README); the fields it leaves out keep
+    /// the environment's defaults, and the flags below override it.
     #[arg(long)]
     pub algo_config: Option<PathBuf>,
     /// Weight β of the Lyapunov term in the advantage (0 = plain PPO).
@@ -180,14 +227,29 @@ pub struct AlgoArgs {
 }
 
 impl AlgoArgs {
-    pub fn config(&self) -> anyhow::Result<PolycConfig> {
-        self.config_over(PolycConfig::default())
+    /// `base` (an environment's defaults) with the fields of `--algo-config` and then the
+    /// flags given applied on top.
+    pub fn config_on(&self, base: PolycConfig) -> anyhow::Result<PolycConfig> {
+        use anyhow::Context;
+        let c = match &self.algo_config {
+            Some(p) => {
+                let text = std::fs::read_to_string(p)
+                    .with_context(|| format!("reading {}", p.display()))?;
+                let fields: serde_json::Value = serde_json::from_str(&text)
+                    .with_context(|| format!("parsing POLYC config {}", p.display()))?;
+                overlay(&base, fields)
+                    .with_context(|| format!("parsing POLYC config {}", p.display()))?
+            }
+            None => base,
+        };
+        self.with_flags(c)
     }
 
-    /// `--algo-config` (if given, else `base`) with the flags given applied on top.
+    /// `--algo-config` (if given, whole: the fields it leaves out take PolycConfig's
+    /// defaults; else `base`) with the flags given applied on top.
     pub fn config_over(&self, base: PolycConfig) -> anyhow::Result<PolycConfig> {
         use anyhow::Context;
-        let mut c = match &self.algo_config {
+        let c = match &self.algo_config {
             Some(p) => {
                 let text = std::fs::read_to_string(p)
                     .with_context(|| format!("reading {}", p.display()))?;
@@ -196,6 +258,10 @@ impl AlgoArgs {
             }
             None => base,
         };
+        self.with_flags(c)
+    }
+
+    fn with_flags(&self, mut c: PolycConfig) -> anyhow::Result<PolycConfig> {
         macro_rules! set {
             ($($f:ident),*) => { $( if let Some(v) = self.$f { c.$f = v; } )* };
         }
@@ -224,6 +290,22 @@ impl AlgoArgs {
     }
 }
 
+/// `base` with the fields of the JSON object `fields` replaced (unknown fields and
+/// values of the wrong type are errors, as when parsing a whole config).
+fn overlay(base: &PolycConfig, fields: serde_json::Value) -> anyhow::Result<PolycConfig> {
+    let serde_json::Value::Object(fields) = fields else {
+        anyhow::bail!("a POLYC config is a JSON object of PolycConfig fields");
+    };
+    let mut merged = serde_json::to_value(base)?;
+    let object = merged
+        .as_object_mut()
+        .expect("PolycConfig is a JSON object");
+    for (k, v) in fields {
+        object.insert(k, v);
+    }
+    Ok(serde_json::from_value(merged)?)
+}
+
 /// A step budget: a positive number of env steps, or 0 for none.
 pub fn budget(s: &str) -> Result<u64, String> {
     s.parse::<u64>()
@@ -240,12 +322,14 @@ pub struct RunArgs {
     /// Drop batches collected with a policy more than this many versions old.
     #[arg(long, default_value_t = 1)]
     pub max_policy_lag: u64,
-    /// Checkpoint (and so certify) every this many updates.
-    #[arg(long, default_value_t = 5, value_parser = positive_u64)]
-    pub checkpoint_every: u64,
-    /// End training after this many env steps even if not solved (0 = no budget).
-    #[arg(long, default_value_t = 300_000, value_parser = budget)]
-    pub max_env_steps: u64,
+    /// Checkpoint (and so certify) every this many updates (default: the environment's,
+    /// 5; the quadrotor's 25).
+    #[arg(long, value_parser = positive_u64_or_auto)]
+    pub checkpoint_every: Option<OrAuto<u64>>,
+    /// End training after this many env steps even if not solved (0 = no budget;
+    /// default: the environment's, 300000; the quadrotor's 2000000).
+    #[arg(long, value_parser = budget_or_auto)]
+    pub max_env_steps: Option<OrAuto<u64>>,
     /// Deterministic evaluation episodes after every update that decide "solved".
     #[arg(long, default_value_t = 100, value_parser = positive_usize)]
     pub eval_episodes: usize,
@@ -367,18 +451,41 @@ fn read_config<T: serde::de::DeserializeOwned + Default>(
 }
 
 impl RunArgs {
-    /// The learner's configuration for run `run` in `run_dir`.
+    /// The step budget: `--max-env-steps`, or `env`'s default (0 = none).
+    pub fn max_env_steps(&self, env: &str) -> u64 {
+        or_default(
+            self.max_env_steps,
+            crate::defaults::for_env(env).max_env_steps,
+        )
+    }
+
+    /// The batch: `--batch-size`, or `env`'s default for POLYC and PPO, 256 for SAC and
+    /// LAC.
+    pub fn batch_size(&self, env: &str, flag: Option<OrAuto<usize>>) -> usize {
+        let default = if self.is_off_policy() {
+            SAC_BATCH
+        } else {
+            crate::defaults::for_env(env).batch_size
+        };
+        or_default(flag, default)
+    }
+
+    /// The learner's configuration for run `run` in `run_dir`, on `env`'s training
+    /// defaults where no flag is given.
     #[allow(clippy::too_many_arguments)]
     pub fn learner_config(
         &self,
         run: String,
         env: String,
         id: String,
-        batch_size: usize,
+        batch_size: Option<OrAuto<usize>>,
         run_dir: std::path::PathBuf,
         resume: bool,
         final_cert_mode: &str,
     ) -> anyhow::Result<learner::LearnerConfig> {
+        let defaults = crate::defaults::for_env(&env);
+        let batch_size = self.batch_size(&env, batch_size);
+        let max_env_steps = self.max_env_steps(&env);
         if self.utd.is_some() && !self.is_off_policy() {
             anyhow::bail!(
                 "--utd is the off-policy algorithms'; pass --algo sac or lac (got --algo {})",
@@ -392,8 +499,8 @@ impl RunArgs {
             seed: self.seed,
             batch_size,
             max_policy_lag: self.max_policy_lag,
-            checkpoint_every: self.checkpoint_every,
-            max_env_steps: (self.max_env_steps > 0).then_some(self.max_env_steps),
+            checkpoint_every: or_default(self.checkpoint_every, defaults.checkpoint_every),
+            max_env_steps: (max_env_steps > 0).then_some(max_env_steps),
             run_dir,
             resume,
             critic_polish_updates: self.critic_polish_updates,
@@ -409,7 +516,7 @@ impl RunArgs {
                 certify_timeout_s: self.certify_timeout_s,
             },
             algo: {
-                let c = self.algo.config()?;
+                let c = self.algo.config_on(defaults.algo.clone())?;
                 if self.algorithm == "ppo" {
                     if self.algo.beta.is_some_and(|b| b != 0.0) {
                         anyhow::bail!(
@@ -446,12 +553,14 @@ pub struct WorkerArgs {
     /// Do not send mean-action successors (saves one simulated step per transition).
     #[arg(long)]
     pub no_mean_transitions: bool,
-    /// Fraction of episodes started uniformly over the certification domain.
-    #[arg(long, default_value_t = 1.0, value_parser = fraction)]
-    pub uniform_starts: f64,
-    /// Truncate uniform-start episodes after this many steps (0 = the env's limit).
-    #[arg(long, default_value_t = 50)]
-    pub uniform_start_steps: u32,
+    /// Fraction of episodes started uniformly over the certification domain (default:
+    /// the environment's, 1; the quadrotor's 0).
+    #[arg(long, value_parser = fraction)]
+    pub uniform_starts: Option<f64>,
+    /// Truncate uniform-start episodes after this many steps (0 = the env's limit;
+    /// default: the environment's, 50; the quadrotor's 0).
+    #[arg(long)]
+    pub uniform_start_steps: Option<u32>,
 }
 
 impl WorkerArgs {
@@ -462,6 +571,7 @@ impl WorkerArgs {
         env: String,
         seed: u64,
     ) -> actor::ActorConfig {
+        let defaults = crate::defaults::for_env(&env);
         actor::ActorConfig {
             run,
             worker,
@@ -472,8 +582,10 @@ impl WorkerArgs {
             max_wait_ms: self.max_wait_ms,
             max_segments: None,
             mean_transitions: !self.no_mean_transitions,
-            uniform_start_fraction: self.uniform_starts,
-            uniform_start_steps: self.uniform_start_steps,
+            uniform_start_fraction: self.uniform_starts.unwrap_or(defaults.uniform_starts),
+            uniform_start_steps: self
+                .uniform_start_steps
+                .unwrap_or(defaults.uniform_start_steps),
             exit_when_done: false,
         }
     }

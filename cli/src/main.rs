@@ -3,6 +3,7 @@
 
 mod args;
 mod bench;
+mod defaults;
 mod fit;
 mod plot;
 mod router;
@@ -85,9 +86,10 @@ struct LearnerArgs {
     /// Environment id.
     #[arg(long, default_value = "pendulum", value_parser = env_id)]
     env: String,
-    /// Transitions per update, gathered across workers (default 1024; SAC, LAC: 256).
-    #[arg(long, value_parser = positive_usize)]
-    batch_size: Option<usize>,
+    /// Transitions per update, gathered across workers (default: the environment's,
+    /// 1024; the quadrotor's 4096; SAC, LAC: 256).
+    #[arg(long, value_parser = args::positive_usize_or_auto)]
+    batch_size: Option<args::OrAuto<usize>>,
     /// Parent of run directories.
     #[arg(long, default_value = "runs")]
     runs_dir: PathBuf,
@@ -387,11 +389,7 @@ async fn dispatch(cmd: Cmd) -> Result<()> {
                 a.run.clone(),
                 a.env,
                 format!("learner-{}", std::process::id()),
-                a.batch_size.unwrap_or(if a.run_args.is_off_policy() {
-                    args::SAC_BATCH
-                } else {
-                    args::POLYC_BATCH
-                }),
+                a.batch_size,
                 a.runs_dir.join(&a.run),
                 a.resume,
                 final_mode.name(),
@@ -559,6 +557,8 @@ fn write_tracking_picture(
     let picture = certifier::plot::TrackingPicture {
         title,
         reference: env.reference_xy(),
+        axes: env.world_frame().axes.map(String::from),
+        equal_scale: env.world_frame().equal_scale,
         trajectories: (0..shown)
             .map(|k| (e.report.trajectories_xy[k].clone(), passed(k)))
             .collect(),

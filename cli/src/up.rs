@@ -27,10 +27,10 @@ pub struct UpArgs {
     /// Rollout workers.
     #[arg(long, default_value_t = 2, value_parser = positive_usize)]
     actors: usize,
-    /// Transitions per update, gathered across the actors (default 1024, whatever the
-    /// number of actors; SAC, LAC: 256).
-    #[arg(long, value_parser = positive_usize)]
-    batch_size: Option<usize>,
+    /// Transitions per update, gathered across the actors (default: the environment's,
+    /// whatever the number of actors, 1024; the quadrotor's 4096; SAC, LAC: 256).
+    #[arg(long, value_parser = positive_usize_or_auto)]
+    batch_size: Option<OrAuto<usize>>,
     /// No progress bar (one line per few updates and per phase instead).
     #[arg(long)]
     no_progress: bool,
@@ -66,16 +66,11 @@ pub async fn run(a: UpArgs) -> Result<()> {
     endpoints.resolve_listen_ports()?;
     let certify = a.cert.config_for(&a.env)?;
     certify.check_for(&a.env).context("certifier settings")?;
-    let batch_size = a.batch_size.unwrap_or(if a.run_args.is_off_policy() {
-        SAC_BATCH
-    } else {
-        POLYC_BATCH
-    });
     let lcfg = a.run_args.learner_config(
         run.clone(),
         a.env.clone(),
         "learner-0".into(),
-        batch_size,
+        a.batch_size,
         run_dir.clone(),
         false,
         certify.mode.name(),
@@ -128,7 +123,7 @@ pub async fn run(a: UpArgs) -> Result<()> {
     let progress = tokio::spawn(draw_progress(
         session.clone(),
         run.clone(),
-        a.run_args.max_env_steps,
+        a.run_args.max_env_steps(&a.env),
         a.no_progress,
         cert_rx.clone(),
     ));

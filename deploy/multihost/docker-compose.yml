@@ -44,9 +44,9 @@ services:
       - --run=${POLYC_RUN:-pendulum}
       - --env=${POLYC_ENV:-pendulum}
       - --seed=${POLYC_SEED:-0}
-      - --batch-size=${POLYC_BATCH_SIZE:-1024}
-      - --checkpoint-every=${POLYC_CHECKPOINT_EVERY:-5}
-      - --max-env-steps=${POLYC_MAX_ENV_STEPS:-300000}
+      - --batch-size=${POLYC_BATCH_SIZE:-auto}
+      - --checkpoint-every=${POLYC_CHECKPOINT_EVERY:-auto}
+      - --max-env-steps=${POLYC_MAX_ENV_STEPS:-auto}
       - --runs-dir=/runs
       - --resume
       - --linger

@@ -115,6 +115,15 @@ impl Tracking {
     }
 }
 
+/// The plane [`Env::world_xy`] positions are in, for pictures.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct WorldFrame {
+    /// The axes' labels, horizontal first.
+    pub axes: [&'static str; 2],
+    /// Draw both axes at the same scale.
+    pub equal_scale: bool,
+}
+
 /// A control environment. All methods are pure functions of the state they are given.
 pub trait Env: Send + Sync {
     fn spec(&self) -> &EnvSpec;
@@ -164,6 +173,20 @@ pub trait Env: Send + Sync {
     /// trajectory against [`Env::reference_xy`]; None for a system without one.
     fn world_xy(&self, _state: &[f64]) -> Option<(f64, f64)> {
         None
+    }
+    /// [`Env::world_xy`] of the state reached after `step` steps of an episode, for a
+    /// system whose state does not say where it is on its own (the quadrotor's state is
+    /// its error from a reference point that moves on with time).
+    fn world_xy_at(&self, state: &[f64], _step: u32) -> Option<(f64, f64)> {
+        self.world_xy(state)
+    }
+    /// What the two coordinates of [`Env::world_xy`] are, and whether a picture should
+    /// draw them at equal scales (a map, as the car's).
+    fn world_frame(&self) -> WorldFrame {
+        WorldFrame {
+            axes: ["x (m)", "y (m)"],
+            equal_scale: true,
+        }
     }
     /// The reference the vehicle should follow, as a polyline in the plane (the car:
     /// its path's centre line); empty without one.

@@ -106,18 +106,26 @@ pub const POSITION_TOLERANCE: f64 = 0.1;
 /// … and stays below it for the last 2 s of the 10 s flight.
 pub const SETTLED_STEPS: u32 = 100;
 
-/// Reward per second of cost: r = −COST_RATE·c·dt (see [`tracking_cost`]), the car's
-/// rate, so that returns read alike (the tests' controller's 10 s return from the reset
-/// averages −13.7) and a change of dt would not change what a return means.
+/// Reward per second of cost: r = −COST_RATE·c̃·dt (see [`tracking_cost`]), the car's
+/// rate, so that returns read alike and a change of dt would not change what a return
+/// means.
 const COST_RATE: f64 = 20.0;
+
+/// The bound C of the per-step cost: c̃ = C·c/(C + c) < C saturates the tracking cost c,
+/// which is ≈ c near the reference (c̃ = 0.995·c at ‖e‖ = 0.1 m) and grows ever more
+/// slowly far from it (c̃ = 1 at ‖e‖ = 1.4 m at rest, 1.3 at 2 m, 1.85 at the 5 m limit).
+/// A bounded cost is what lets a finite [`CRASH_PENALTY`] cover any rest of the flight.
+pub const COST_CAP: f64 = 2.0;
 
 /// Extra cost of the step that crashes or diverges (see [`Quadrotor`]'s termination): the
 /// episode ends there without bootstrap, so without a price on it a policy could save
-/// the rest of the episode's cost by crashing. Over 500 uniform starts in the domain,
-/// dropping to the ground (all rotors at the minimum) or flipping over (full roll
-/// torque) would otherwise return up to 103 more than the tests' controller's recovery
-/// (from far off and low down); 200 makes crashing at least 97 worse than recovering.
-pub const CRASH_PENALTY: f64 = 200.0;
+/// the rest of the episode's cost by crashing. The price is the most the whole episode
+/// could cost in the air, COST_RATE·dt·[`COST_CAP`] on each of its 500 steps (= 400):
+/// every step in the air costs less than COST_RATE·dt·C, so crashing at any step costs
+/// more than any way of flying on to the time limit, however far off. (With the
+/// unbounded cost and a fixed price of 200, a policy flying 2 m off paid 1.6 per step,
+/// 800 over the episode, and crashing early was the better deal.)
+pub const CRASH_PENALTY: f64 = COST_RATE * DT * COST_CAP * MAX_EPISODE_STEPS as f64;
 
 /// Reset half-widths around the equilibrium: position errors ±1 m, velocity errors
 /// ±0.5 m/s, angles ±0.2 rad, body rates ±0.2 rad/s.
@@ -128,11 +136,12 @@ const RESET: [f64; 4] = [1.0, 0.5, 0.2, 0.2];
 const DOMAIN: [f64; 4] = [1.5, 1.0, 0.5, 1.0];
 
 /// Mean return at which the tracking task counts as solved. The tests' cascaded PD
-/// controller averages −13.7 over 100 resets (worst −33.0). −20 leaves a learned policy
+/// controller averages −9.9 over 100 resets (worst −19.4). −15 leaves a learned policy
 /// room, while the same controller with half the outer loop's bandwidth (1 rad/s) falls
-/// short at −26.5; without its drag feed-forward (a steady 0.13 m lag behind the
-/// reference) it still clears it at −17.7.
-const SOLVED_RETURN: f64 = -20.0;
+/// short at −19.3; without its drag feed-forward (a steady 0.13 m lag behind the
+/// reference, which fails the tracking test) it still clears it at −13.7. (With the
+/// unsaturated cost these were −13.7, −26.5 and −17.7, and the threshold −20.)
+const SOLVED_RETURN: f64 = -15.0;
 
 /// Indices of the state vector.
 const EX: usize = 0;
@@ -223,16 +232,19 @@ fn clipped(action: &[f32]) -> [f64; 4] {
     std::array::from_fn(|i| (action[i] as f64).clamp(-1.0, 1.0))
 }
 
-/// c = ‖e‖² + 0.1·‖e_v‖² + 0.01·‖a − a*‖², before the step: the tracking errors (a
-/// velocity error of 1 m/s weighs like 0.3 m of position error) and a small cost on the
-/// rotor speeds' departure from the trim a*, so that holding the equilibrium costs
-/// nothing and the controller does not chatter. Attitude and rates are not priced: how
-/// the quadrotor tilts to track is its business, and stability is not in the reward.
+/// c̃ = C·c/(C + c) with c = ‖e‖² + 0.1·‖e_v‖² + 0.01·‖a − a*‖², before the step: the
+/// tracking errors (a velocity error of 1 m/s weighs like 0.3 m of position error) and a
+/// small cost on the rotor speeds' departure from the trim a*, so that holding the
+/// equilibrium costs nothing and the controller does not chatter, saturated below
+/// C = [`COST_CAP`]. Attitude and rates are not priced: how the quadrotor tilts to track
+/// is its business, and stability is not in the reward.
 fn tracking_cost(s: &[f64], a: &[f64; 4], trim: f64) -> f64 {
     let pos: f64 = s[EX..EX + 3].iter().map(|e| e * e).sum();
     let vel: f64 = s[EV..EV + 3].iter().map(|e| e * e).sum();
     let act: f64 = a.iter().map(|a| (a - trim) * (a - trim)).sum();
-    pos + 0.1 * vel + 0.01 * act
+    let c = pos + 0.1 * vel + 0.01 * act;
+    // A NaN state gives a NaN cost, as before: the flight ends on it anyway.
+    COST_CAP * c / (COST_CAP + c)
 }
 
 /// Crashed or diverged: a position error beyond ±5 m, below the ground (z < 0), |φ| or
@@ -279,8 +291,9 @@ impl Trim {
 /// the tracking errors in the inertial frame, the attitude and the body rates. Actions
 /// (4): the rotor-speed offsets a_i ∈ [−1, 1], Ω_i = Ω_h + a_i·200 rad/s.
 ///
-/// Reward −20·c·dt with c = ‖e‖² + 0.1·‖e_v‖² + 0.01·‖a − a*‖² (before the step), minus
-/// [`CRASH_PENALTY`] on the step that ends the flight. Episodes end (no bootstrap) when a
+/// Reward −20·c̃·dt with c̃ = 2c/(2 + c), c = ‖e‖² + 0.1·‖e_v‖² + 0.01·‖a − a*‖² (before
+/// the step), so each step costs less than 0.8, minus [`CRASH_PENALTY`] (400, the most
+/// 500 steps in the air could cost) on the step that ends the flight. Episodes end (no bootstrap) when a
 /// position error exceeds 5 m, the altitude drops below 0 (e_z < −2 m), |φ| or |θ|
 /// exceeds 1.2 rad or a body rate 15 rad/s, and are truncated after 500 steps (10 s).
 ///
@@ -439,6 +452,31 @@ impl Env for Quadrotor {
         let norm = |v: &[f64]| v.iter().map(|x| x * x).sum::<f64>().sqrt();
         out[0] = norm(&state[EX..EX + 3]);
         out[1] = norm(&state[EV..EV + 3]);
+    }
+
+    /// The flight seen from the side: the world position's x (the reference point is at
+    /// v_ref·t) and altitude z, after `step` steps of an episode.
+    fn world_xy_at(&self, state: &[f64], step: u32) -> Option<(f64, f64)> {
+        let t = step as f64 * DT;
+        Some((
+            self.v_ref * t + state[EX],
+            REFERENCE_ALTITUDE + state[EX + 2],
+        ))
+    }
+
+    /// The reference point's path over a 10 s episode, in the same x–z plane.
+    fn reference_xy(&self) -> Vec<(f64, f64)> {
+        let end = self.v_ref * MAX_EPISODE_STEPS as f64 * DT;
+        vec![(0.0, REFERENCE_ALTITUDE), (end, REFERENCE_ALTITUDE)]
+    }
+
+    /// x against altitude, each fitted to the flights (altitude errors of centimetres
+    /// would vanish at the scale of the 10 m flown).
+    fn world_frame(&self) -> crate::WorldFrame {
+        crate::WorldFrame {
+            axes: ["x (m)", "altitude z (m)"],
+            equal_scale: false,
+        }
     }
 
     fn tracking(&self) -> Option<crate::Tracking> {
@@ -1180,6 +1218,69 @@ mod tests {
         );
         assert!(mean(&slow) < env.spec().solved_return);
         assert!(mean(&lag) >= env.spec().solved_return);
+    }
+
+    /// The rule behind [`CRASH_PENALTY`]: every step in the air costs less than
+    /// COST_RATE·dt·C, anywhere short of the crash limits and with any action, so a crash
+    /// at any step costs more than any rest of the episode in the air. Checked on states
+    /// sampled out to the limits (and beyond the domain's velocities), and on the
+    /// issue's example: hovering 2 m off the reference for the whole 10 s costs less than
+    /// crashing on the first step (with the old unbounded cost it cost 800, against a
+    /// crash price of 200).
+    #[test]
+    fn a_crash_costs_more_than_any_rest_of_the_flight() {
+        let env = Quadrotor::tracking();
+        let bound = COST_RATE * DT * COST_CAP;
+        assert!(CRASH_PENALTY >= bound * MAX_EPISODE_STEPS as f64);
+        assert_eq!(CRASH_PENALTY, 400.0);
+        let mut rng = rand::rngs::StdRng::seed_from_u64(13);
+        let limits = [
+            POSITION_LIMIT,
+            POSITION_LIMIT,
+            POSITION_LIMIT,
+            10.0,
+            10.0,
+            10.0,
+            TILT_LIMIT,
+            TILT_LIMIT,
+            PI,
+            RATE_LIMIT,
+            RATE_LIMIT,
+            RATE_LIMIT,
+        ];
+        let mut worst = 0.0f64;
+        for _ in 0..20_000 {
+            let mut x: [f64; 12] = std::array::from_fn(|k| rng.gen_range(-limits[k]..limits[k]));
+            let a: [f32; 4] = std::array::from_fn(|_| rng.gen_range(-1.5f32..1.5));
+            let r = env.step(&mut x, &a);
+            if env.terminated(&x) {
+                assert!(r < -CRASH_PENALTY, "{r}");
+            } else {
+                assert!(r <= 0.0 && r > -bound, "{r} {x:?}");
+                worst = worst.min(r);
+            }
+        }
+        eprintln!("dearest step in the air: {worst:.3} (bound {bound:.3})");
+        // Near the reference the cost is the unsaturated one to 1 %.
+        let mut x = env.spec().equilibrium.clone();
+        x[EX] = 0.1;
+        let r = env.step(&mut x, &env.trim_action());
+        assert!((r / (-COST_RATE * DT * 0.01) - 1.0).abs() < 0.01, "{r}");
+        // 2 m off (hovering beside a hovering reference, where it stays put): 500 steps
+        // cost less than one crash.
+        let hover = hovering();
+        let mut y = [0.0; 12];
+        y[EX + 1] = 2.0;
+        let mut ret = 0.0;
+        for _ in 0..MAX_EPISODE_STEPS {
+            ret += hover.step(&mut y, &HOVER);
+            assert!(!hover.terminated(&y));
+        }
+        eprintln!(
+            "2 m off for 10 s: {ret:.1}; a crash: < {:.1}",
+            -CRASH_PENALTY
+        );
+        assert!(ret > -CRASH_PENALTY, "{ret}");
     }
 
     /// From anywhere in the domain, crashing on purpose (all rotors at the minimum, or

@@ -10,7 +10,9 @@
 //! [`Counterexamples`] and enter every later critic update's risk (see
 //! [`PolycConfig::counterexample_weight`] and [`PolycConfig::fixed_point_weight`]).
 
-use crate::ppo::{gae, policy_gradient, shaped_advantage, value_gradient, PolicyBatch};
+use crate::ppo::{
+    gae, policy_gradient, shaped_advantage, shaped_advantage_balanced, value_gradient, PolicyBatch,
+};
 use anyhow::{bail, Result};
 use nalgebra::DMatrix;
 use nn::{clip_global_norm, Adam, DiagGaussian, Mat, Mlp, MlpGrads, RunningNorm, Vector};
@@ -115,6 +117,13 @@ pub struct PolycConfig {
     /// at the closed loop's own fixed point, read off the transitions (the state near
     /// s* that its mean-action successor moves least), instead of the nominal s*.
     pub equilibrium_from_data: bool,
+    /// Scale the Lyapunov term min(0, −L V_θ) of the shaped advantage to the GAE
+    /// advantages' spread (the ratio of the two batch standard deviations) before mixing,
+    /// so that β weighs the two at its stated ratio whatever the critic's scale and Δt.
+    /// Off, Algorithm 1's raw sum: with the quadrotor's Δt of 0.02 s the raw term is
+    /// many times the advantages, and the policy learns only to keep V from rising,
+    /// which sampling noise always does, so its σ collapses (README).
+    pub balance_lyapunov_term: bool,
 }
 
 impl Default for PolycConfig {
@@ -150,6 +159,7 @@ impl Default for PolycConfig {
             risk_stall_floor: 0.0,
             risk_stall_speed: 0.5,
             equilibrium_from_data: true,
+            balance_lyapunov_term: false,
         }
     }
 }
@@ -535,7 +545,11 @@ impl Polyc {
         // Line 17: A_L = (1 − β)·Â + β·min(0, −L V_θ), with L V_θ under the updated critic.
         let lie = self.lie_derivative(&obs, &next);
         self.critic_stats(&obs, &eq, &lie, &mut stats);
-        let adv_l = shaped_advantage(&adv, &lie, self.beta);
+        let adv_l = if self.cfg.balance_lyapunov_term {
+            shaped_advantage_balanced(&adv, &lie, self.beta)
+        } else {
+            shaped_advantage(&adv, &lie, self.beta)
+        };
 
         // Optional Lagrangian step on β (paper, end of Section IV.B): β ← β + α·E[L V].
         if self.cfg.beta_lr > 0.0 {

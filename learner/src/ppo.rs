@@ -59,6 +59,28 @@ pub fn shaped_advantage(adv: &[f32], lie: &[f32], beta: f32) -> Vec<f32> {
         .collect()
 }
 
+/// [`shaped_advantage`] with the Lyapunov term min(0, −L V_θ) first scaled by
+/// std(Â)/std(min(0, −L V_θ)) over the batch (left as it is where either spread is 0),
+/// so that β is the weight of two terms of the same spread.
+pub fn shaped_advantage_balanced(adv: &[f32], lie: &[f32], beta: f32) -> Vec<f32> {
+    let term: Vec<f32> = lie.iter().map(|&l| (-l).min(0.0)).collect();
+    let sd = |x: &[f32]| -> f64 {
+        let n = x.len().max(1) as f64;
+        let m = x.iter().map(|&v| v as f64).sum::<f64>() / n;
+        (x.iter().map(|&v| (v as f64 - m).powi(2)).sum::<f64>() / n).sqrt()
+    };
+    let (sa, st) = (sd(adv), sd(&term));
+    let k = if sa > 0.0 && st > 0.0 && (sa / st).is_finite() {
+        (sa / st) as f32
+    } else {
+        1.0
+    };
+    adv.iter()
+        .zip(&term)
+        .map(|(&a, &t)| (1.0 - beta) * a + beta * k * t)
+        .collect()
+}
+
 /// One PPO minibatch: normalised observations (one column each), the actions taken,
 /// their log-probabilities under the policy that collected them and their advantages
 /// (already normalised if the update normalises them; constants of the loss).
@@ -178,4 +200,38 @@ pub fn value_gradient(value: &Mlp, obs: &Mat, returns: &[f32], grads: &mut MlpGr
     grads.fill_zero();
     value.backward(&tape, &g, grads);
     loss
+}
+
+#[cfg(test)]
+mod balanced_tests {
+    use super::*;
+
+    /// The balanced term has the advantages' spread: a Lie derivative 1000 times the
+    /// advantages' scale mixes in at β, not a thousandfold; the raw sum is left to the
+    /// term, and β = 0 is plain PPO either way.
+    #[test]
+    fn the_balanced_lyapunov_term_has_the_advantages_spread() {
+        let adv = [1.0f32, -1.0, 0.5, -0.5, 0.0, 2.0];
+        let lie = [3000.0f32, -1000.0, 0.0, 1500.0, -200.0, 500.0];
+        let sd = |x: &[f32]| {
+            let m = x.iter().sum::<f32>() / x.len() as f32;
+            (x.iter().map(|v| (v - m).powi(2)).sum::<f32>() / x.len() as f32).sqrt()
+        };
+        let balanced = shaped_advantage_balanced(&adv, &lie, 1.0);
+        assert!(
+            (sd(&balanced) - sd(&adv)).abs() < 1e-4 * sd(&adv),
+            "{balanced:?}"
+        );
+        // Only violations are penalised, and in order of size.
+        assert_eq!(balanced[1], 0.0);
+        assert!(balanced[0] < balanced[3] && balanced[3] < balanced[5] && balanced[5] < 0.0);
+        let raw = shaped_advantage(&adv, &lie, 0.5);
+        assert!(sd(&raw) > 300.0 * sd(&adv));
+        let half = shaped_advantage_balanced(&adv, &lie, 0.5);
+        assert!(sd(&half) < 2.0 * sd(&adv), "{half:?}");
+        assert_eq!(shaped_advantage_balanced(&adv, &lie, 0.0), adv.to_vec());
+        // No violation at all: nothing to scale, the advantages pass through halved.
+        let none = shaped_advantage_balanced(&adv, &[-1.0; 6], 0.5);
+        assert_eq!(none, adv.map(|a| 0.5 * a).to_vec());
+    }
 }
