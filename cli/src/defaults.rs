@@ -59,9 +59,15 @@ pub fn for_env(env: &str) -> TrainingDefaults {
                 init_log_std: -1.6,
                 lr: 3e-4,
                 epochs: 10,
+                // POLYC's weight of the Lyapunov term: at 0.25 and 0.5 seed 0 did not
+                // fly in 400 k steps, at 0.1 it solved in 240 k (README).
+                beta: 0.1,
                 // The Lyapunov term at the advantages' spread: raw, (V(s′) − V(s))/Δt
                 // at Δt = 0.02 s swamps them and POLYC's σ collapses.
                 balance_lyapunov_term: true,
+                // …and on the mean only: it penalises the sampling noise itself, and
+                // shaping σ too collapsed it before the mean could fly.
+                lyapunov_shapes_std: false,
                 ..PolycConfig::default()
             },
             batch_size: 4096,
@@ -99,7 +105,8 @@ mod tests {
             }
         }
         let q = for_env("quadrotor");
-        assert_eq!(q.algo.gamma, 0.99);
+        assert_eq!((q.algo.gamma, q.algo.beta), (0.99, 0.1));
+        assert!(q.algo.balance_lyapunov_term && !q.algo.lyapunov_shapes_std);
         assert!(q.algo.validate().is_ok());
         assert_ne!(q, shared);
     }

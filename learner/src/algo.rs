@@ -124,6 +124,13 @@ pub struct PolycConfig {
     /// many times the advantages, and the policy learns only to keep V from rising,
     /// which sampling noise always does, so its σ collapses (README).
     pub balance_lyapunov_term: bool,
+    /// Let the Lyapunov term shape the exploration σ too (Algorithm 1: one advantage for
+    /// the whole policy). Off, the log-std's gradient is the PPO loss's on the unshaped
+    /// GAE advantages Â, and A_L shapes the mean only: V_θ grows along a noisy step on
+    /// average wherever it is convex (Jensen), so min(0, −L V_θ) penalises the noise
+    /// itself, and on the quadrotor σ collapsed to a few hundredths before the mean had
+    /// learnt to fly (README). The certificate is of the mean.
+    pub lyapunov_shapes_std: bool,
 }
 
 impl Default for PolycConfig {
@@ -160,6 +167,7 @@ impl Default for PolycConfig {
             risk_stall_speed: 0.5,
             equilibrium_from_data: true,
             balance_lyapunov_term: false,
+            lyapunov_shapes_std: true,
         }
     }
 }
@@ -559,7 +567,10 @@ impl Polyc {
         stats.metrics.beta = self.beta as f64;
 
         // Lines 18–21: PPO-clip on the policy, regression of V^r on the returns.
-        self.train_policy_and_value(&obs, &actions, &old_logp, &adv_l, &returns, &mut stats);
+        let std_adv = (!self.cfg.lyapunov_shapes_std && self.beta > 0.0).then_some(&adv[..]);
+        self.train_policy_and_value(
+            &obs, &actions, &old_logp, &adv_l, std_adv, &returns, &mut stats,
+        );
         Ok(stats)
     }
 
@@ -866,12 +877,16 @@ impl Polyc {
         (d2 / (r * r)).min(1.0)
     }
 
+    /// PPO-clip epochs on `adv` and value regression on `returns`; with `std_adv`, the
+    /// log-std's gradient comes from the loss on those advantages instead.
+    #[allow(clippy::too_many_arguments)]
     fn train_policy_and_value(
         &mut self,
         obs: &Mat,
         actions: &Mat,
         old_logp: &Vector,
         adv: &[f32],
+        std_adv: Option<&[f32]>,
         returns: &[f32],
         stats: &mut UpdateStats,
     ) {
@@ -896,19 +911,43 @@ impl Polyc {
                 let m = chunk.len();
                 let x = gather(obs, chunk, od);
                 let a = gather(actions, chunk, ad);
-                let mut adv_mb: Vec<f32> = chunk.iter().map(|&i| adv[i]).collect();
-                if self.cfg.norm_adv && m > 1 {
-                    let mean = adv_mb.iter().sum::<f32>() / m as f32;
-                    let var =
-                        adv_mb.iter().map(|x| (x - mean).powi(2)).sum::<f32>() / (m - 1) as f32;
-                    let sd = var.sqrt() + 1e-8;
-                    adv_mb.iter_mut().for_each(|x| *x = (*x - mean) / sd);
-                }
+                let normalised = |adv: &[f32]| -> Vec<f32> {
+                    let mut adv_mb: Vec<f32> = chunk.iter().map(|&i| adv[i]).collect();
+                    if self.cfg.norm_adv && m > 1 {
+                        let mean = adv_mb.iter().sum::<f32>() / m as f32;
+                        let var =
+                            adv_mb.iter().map(|x| (x - mean).powi(2)).sum::<f32>() / (m - 1) as f32;
+                        let sd = var.sqrt() + 1e-8;
+                        adv_mb.iter_mut().for_each(|x| *x = (*x - mean) / sd);
+                    }
+                    adv_mb
+                };
+                let adv_mb = normalised(adv);
 
                 // Policy: L = −mean(min(r·A, clip(r)·A)) − c_ent·H, until the policy
                 // has moved target_kl away from the one that collected the batch.
                 if !policy_stopped {
                     let old_lp: Vec<f32> = chunk.iter().map(|&i| old_logp[i]).collect();
+                    // The log-std's gradient on the unshaped advantages, if asked for
+                    // (the net's gradient of this pass is overwritten below).
+                    let std_grad = std_adv.map(|std_adv| {
+                        let std_mb = normalised(std_adv);
+                        let batch = PolicyBatch {
+                            obs: &x,
+                            actions: &a,
+                            old_log_probs: &old_lp,
+                            advantages: &std_mb,
+                        };
+                        policy_gradient(
+                            &self.policy,
+                            &self.dist,
+                            &batch,
+                            clip,
+                            self.cfg.ent_coef,
+                            &mut pgrads,
+                        )
+                        .d_log_std
+                    });
                     let batch = PolicyBatch {
                         obs: &x,
                         actions: &a,
@@ -933,7 +972,7 @@ impl Polyc {
                         cf += loss.clipped as f64;
                         policy_steps += 1;
                         policy_samples += m;
-                        let mut g_logstd = loss.d_log_std;
+                        let mut g_logstd = std_grad.unwrap_or(loss.d_log_std);
                         let mut gs = pgrads.slices_mut();
                         gs.push(g_logstd.as_mut_slice());
                         let norm = clip_global_norm(&mut gs, self.cfg.max_grad_norm);
