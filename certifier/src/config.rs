@@ -207,10 +207,13 @@ impl CertifyConfig {
         let d = spec.state_dim;
         let resolved = self.for_env(spec);
         let grid = &resolved.grid;
-        if self.method == Method::Grid && grid.len() != d || grid.iter().any(|&n| n < 3) {
+        // The sampling method's grid is for display only: 1 cell on an axis draws the
+        // slice through the domain's centre there (the quadrotor's 12-D landscape).
+        let least = if self.method == Method::Grid { 3 } else { 1 };
+        if self.method == Method::Grid && grid.len() != d || grid.iter().any(|&n| n < least) {
             let given: Vec<String> = grid.iter().map(|n| n.to_string()).collect();
             bail!(
-                "grid {} must give at least 3 cells for each of the {d} state axes of {} (e.g. {})",
+                "grid {} must give at least {least} cells for each of the {d} state axes of {} (e.g. {})",
                 if given.is_empty() {
                     "(none)".into()
                 } else {
@@ -335,6 +338,31 @@ mod tests {
             ..Default::default()
         };
         assert_eq!(given.for_env(&spec).grid, vec![11, 13, 15]);
+    }
+
+    /// One cell on an axis is a slice through the domain's centre: allowed for the
+    /// sampling method's display grid (the quadrotor's 2-D landscape), never for the
+    /// grid method, whose conditions need every axis resolved.
+    #[test]
+    fn a_one_cell_axis_is_a_display_slice_for_sampling_only() {
+        let spec = envs::make("quadrotor").unwrap().spec().clone();
+        let mut slice = vec![1; 12];
+        (slice[0], slice[2]) = (101, 101);
+        let sampling = CertifyConfig {
+            mode: Mode::Almost,
+            method: Method::Sampling,
+            grid: slice.clone(),
+            ..Default::default()
+        };
+        assert!(sampling.validate(&spec).is_ok());
+        let grid = CertifyConfig {
+            mode: Mode::Almost,
+            method: Method::Grid,
+            grid: slice,
+            ..Default::default()
+        };
+        let e = grid.validate(&spec).unwrap_err().to_string();
+        assert!(e.contains("at least 3 cells"), "{e}");
     }
 
     /// A car checkpoint is certified on the straight at 8 m/s unless told otherwise; a

@@ -152,9 +152,11 @@ pub fn grid(s: &str) -> Result<Vec<usize>, String> {
     }
     s.split('x')
         .map(|p| match p.parse::<usize>() {
-            Ok(v) if v >= 3 => Ok(v),
+            // 1: a slice through the domain's centre on that axis, for the sampling
+            // method's display grid (the grid method needs 3 or more everywhere).
+            Ok(v) if v == 1 || v >= 3 => Ok(v),
             _ => Err(format!(
-                "grid {s:?}: {p:?} is not an integer ≥ 3 (write e.g. 301x301, or auto)"
+                "grid {s:?}: {p:?} is neither 1 nor an integer ≥ 3 (write e.g. 301x301, or auto)"
             )),
         })
         .collect()

@@ -116,7 +116,9 @@ pub struct CertArgs {
     /// Cells per state axis, e.g. 301x301 (default: the same odd count on every axis,
     /// at most 301² cells: 301x301 for Pendulum, 43x43x43 for the car slices). With
     /// `--cert-method sampling` only the grid the landscape is drawn and exported on (if
-    /// it does not fit the domain, the default).
+    /// it does not fit the domain, the default), where 1 on an axis draws the slice
+    /// through the domain's centre: 101x1x101x1x1x1x1x1x1x1x1x1 for the quadrotor's
+    /// e_x–e_z plane.
     // The full path keeps clap from reading `Vec` as "repeatable flag": `grid` parses
     // one value into the whole vector.
     #[arg(long, value_parser = grid)]
