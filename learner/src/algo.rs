@@ -928,15 +928,12 @@ impl Polyc {
                 // has moved target_kl away from the one that collected the batch.
                 if !policy_stopped {
                     let old_lp: Vec<f32> = chunk.iter().map(|&i| old_logp[i]).collect();
-                    // The log-std's gradient on the unshaped advantages, if asked for
-                    // (the net's gradient of this pass is overwritten below).
-                    let std_grad = std_adv.map(|std_adv| {
-                        let std_mb = normalised(std_adv);
+                    let mut loss_on = |advantages: &[f32]| {
                         let batch = PolicyBatch {
                             obs: &x,
                             actions: &a,
                             old_log_probs: &old_lp,
-                            advantages: &std_mb,
+                            advantages,
                         };
                         policy_gradient(
                             &self.policy,
@@ -946,22 +943,11 @@ impl Polyc {
                             self.cfg.ent_coef,
                             &mut pgrads,
                         )
-                        .d_log_std
-                    });
-                    let batch = PolicyBatch {
-                        obs: &x,
-                        actions: &a,
-                        old_log_probs: &old_lp,
-                        advantages: &adv_mb,
                     };
-                    let loss = policy_gradient(
-                        &self.policy,
-                        &self.dist,
-                        &batch,
-                        clip,
-                        self.cfg.ent_coef,
-                        &mut pgrads,
-                    );
+                    // The log-std's gradient on the unshaped advantages, if asked for
+                    // (the net's gradient of this pass is overwritten by the next).
+                    let std_grad = std_adv.map(|std_adv| loss_on(&normalised(std_adv)).d_log_std);
+                    let loss = loss_on(&adv_mb);
                     let target = self.cfg.target_kl as f64;
                     if target > 0.0 && loss.kl_sum / m as f64 > 1.5 * target {
                         policy_stopped = true;
