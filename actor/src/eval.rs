@@ -32,6 +32,10 @@ pub struct EvalReport {
     /// empty for a system without them. For pictures, not for the JSON report.
     #[serde(skip)]
     pub trajectories_xy: Vec<Vec<(f64, f64)>>,
+    /// Per episode, a tracking task's tested error (`Tracking::index`, signed) at the
+    /// start and after each step; empty for other tasks. For pictures, like the above.
+    #[serde(skip)]
+    pub tested_errors: Vec<Vec<f64>>,
 }
 
 /// How well a tracking task's episodes tracked.
@@ -70,6 +74,8 @@ struct TrackingTally {
     terminated: Vec<bool>,
     /// The errors of the state recorded last.
     errors: Vec<f64>,
+    /// Per episode, the tested error of every state recorded.
+    series: Vec<Vec<f64>>,
 }
 
 impl TrackingTally {
@@ -87,6 +93,7 @@ impl TrackingTally {
             last_outside: vec![None; episodes],
             terminated: vec![false; episodes],
             errors: vec![0.0; k],
+            series: vec![Vec::new(); episodes],
         }
     }
 
@@ -99,6 +106,7 @@ impl TrackingTally {
             self.max_abs[k] = self.max_abs[k].max(x.abs());
         }
         self.samples += 1;
+        self.series[e].push(self.errors[self.spec.index]);
         let i = self.states[e];
         self.states[e] += 1;
         let capture = match self.spec.test {
@@ -117,7 +125,7 @@ impl TrackingTally {
         self.terminated[e] |= terminated;
     }
 
-    fn report(self, max_steps: u32) -> TrackingReport {
+    fn report(&self, max_steps: u32) -> TrackingReport {
         let n = self.samples.max(1) as f64;
         let passed: Vec<bool> = (0..self.states.len())
             .map(|e| {
@@ -138,7 +146,7 @@ impl TrackingTally {
         TrackingReport {
             names: self.spec.names.iter().map(|s| s.to_string()).collect(),
             rms: self.sum_sq.iter().map(|s| (s / n).sqrt()).collect(),
-            max_abs: self.max_abs,
+            max_abs: self.max_abs.clone(),
             test: self.spec.describe(),
             pass_fraction: passed.iter().filter(|&&p| p).count() as f64
                 / passed.len().max(1) as f64,
@@ -279,8 +287,9 @@ pub fn evaluate(
         fell_over_fraction: angle.map(|_| fell.iter().filter(|&&f| f).count() as f64 / n),
         max_abs_angle: if angle.is_some() { max_abs } else { Vec::new() },
         fell_over: if angle.is_some() { fell } else { Vec::new() },
-        tracking: tally.map(|t| t.report(spec.max_episode_steps)),
+        tracking: tally.as_ref().map(|t| t.report(spec.max_episode_steps)),
         trajectories_xy: xy,
+        tested_errors: tally.map(|t| t.series).unwrap_or_default(),
     })
 }
 

@@ -47,6 +47,17 @@ pub fn certify_checkpoint_with(
             ),
         );
     }
+    if let Some(why) = env.sound_infeasible_because() {
+        if cert.soundness != "sound" {
+            cert.claim = format!(
+                "{} No sound certificate exists for {}: {why}.",
+                cert.claim,
+                env.spec().id
+            );
+            cert.assumptions
+                .push(format!("heuristic only, no sound certificate: {why}"));
+        }
+    }
     Ok((cert, landscape))
 }
 

@@ -1200,6 +1200,20 @@ pub struct TrackingPicture {
     pub axes: [String; 2],
     /// Both axes at the same scale (a map); else each fitted to the data.
     pub equal_scale: bool,
+    /// The tested error against time, drawn below the map when given.
+    pub error: Option<ErrorPanel>,
+}
+
+/// A tracking test's error against time, one curve per episode (same order and pass
+/// flags as [`TrackingPicture::trajectories`]), with the tolerance band.
+pub struct ErrorPanel {
+    /// The error's name (units in the name), e.g. `lateral_error_m`.
+    pub name: String,
+    pub tolerance: f64,
+    /// Seconds per step.
+    pub dt: f64,
+    /// Per episode: the error at the start and after each step.
+    pub series: Vec<Vec<f64>>,
 }
 
 const PASSED: RGBColor = RGBColor(31, 85, 180);
@@ -1207,6 +1221,15 @@ const PASSED: RGBColor = RGBColor(31, 85, 180);
 impl Figure for TrackingPicture {
     fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> Result<()> {
         let (plot, legend_area) = split(root, &self.title)?;
+        let plot = match &self.error {
+            Some(panel) => {
+                let (_, h) = plot.dim_in_pixel();
+                let (map, below) = plot.split_vertically(h * 3 / 5);
+                self.draw_error_panel(&below, panel)?;
+                map
+            }
+            None => plot,
+        };
         let points = || {
             self.reference
                 .iter()
@@ -1285,6 +1308,12 @@ impl Figure for TrackingPicture {
             ),
             (Swatch::Dot(PASSED, true), "start".into()),
         ];
+        if let Some(panel) = &self.error {
+            rows.push((
+                Swatch::Line(BLACK, 1, false),
+                format!("below: ±{} tolerance", panel.tolerance),
+            ));
+        }
         let mut line = String::from("test:");
         for word in self.test.split_whitespace() {
             if line.len() + word.len() > 30 {
@@ -1302,6 +1331,62 @@ impl Figure for TrackingPicture {
 }
 
 impl TrackingPicture {
+    /// The tested error against time, failed episodes on top, and the tolerance band.
+    fn draw_error_panel<DB: DrawingBackend>(
+        &self,
+        area: &DrawingArea<DB, Shift>,
+        panel: &ErrorPanel,
+    ) -> Result<()> {
+        let finite = panel.series.iter().flatten().filter(|e| e.is_finite());
+        let peak = finite.fold(panel.tolerance, |m, e| m.max(e.abs())) * 1.05;
+        let steps = panel.series.iter().map(Vec::len).max().unwrap_or(1).max(2);
+        let t_end = (steps - 1) as f64 * panel.dt;
+        let mut chart = ChartBuilder::on(area)
+            .margin(14)
+            .x_label_area_size(48)
+            .y_label_area_size(64)
+            .build_cartesian_2d(0.0..t_end, -peak..peak)
+            .map_err(perr)?;
+        chart
+            .configure_mesh()
+            .disable_mesh()
+            .x_desc("time (s)")
+            .y_desc(panel.name.as_str())
+            .label_style(font(14))
+            .axis_desc_style(font(16))
+            .draw()
+            .map_err(perr)?;
+        for bound in [-panel.tolerance, panel.tolerance] {
+            chart
+                .draw_series(std::iter::once(PathElement::new(
+                    vec![(0.0, bound), (t_end, bound)],
+                    BLACK.stroke_width(1),
+                )))
+                .map_err(perr)?;
+        }
+        for passed in [true, false] {
+            let col = if passed { PASSED } else { DIVERGED };
+            for (k, series) in panel.series.iter().enumerate() {
+                if self.trajectories.get(k).is_none_or(|t| t.1 != passed) {
+                    continue;
+                }
+                let points: Vec<(f64, f64)> = series
+                    .iter()
+                    .enumerate()
+                    .filter(|(_, e)| e.is_finite())
+                    .map(|(i, &e)| (i as f64 * panel.dt, e.clamp(-peak, peak)))
+                    .collect();
+                chart
+                    .draw_series(std::iter::once(PathElement::new(
+                        points,
+                        col.stroke_width(1),
+                    )))
+                    .map_err(perr)?;
+            }
+        }
+        Ok(())
+    }
+
     pub fn png(&self, width: u32, height: u32) -> Result<Vec<u8>> {
         png(self, width, height)
     }

@@ -19,6 +19,12 @@ use zenoh::bytes::{Encoding, ZBytes};
 use zenoh::handlers::RingChannel;
 use zenoh::Session;
 
+/// The share of the configured sound budget (boxes and seconds) an intermediate
+/// checkpoint's proof gets. The run will supersede that checkpoint, and a proof cannot
+/// be interrupted, so a full-budget one (the car's takes about 10 min) would hold back
+/// the final checkpoint's, which is the one the run's summary waits for.
+pub const INTERMEDIATE_SOUND_SHARE: f64 = 0.25;
+
 /// What the certifier process is told.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct CertifierConfig {
@@ -208,6 +214,12 @@ pub async fn run(
                     extra.mode = mode;
                     passes.insert(passes.len() - 1, extra);
                 }
+            }
+        }
+        if !is_final {
+            for p in passes.iter_mut().filter(|p| p.mode == crate::Mode::Sound) {
+                p.sound_time_limit_s *= INTERMEDIATE_SOUND_SHARE;
+                p.sound_max_boxes = (p.sound_max_boxes as f64 * INTERMEDIATE_SOUND_SHARE) as u64;
             }
         }
         let ckpt = Arc::new(ckpt);

@@ -354,8 +354,11 @@ pub struct RunArgs {
     /// Anneal the critic's learning rate linearly to 0 over the polish updates.
     #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
     pub critic_polish_anneal: bool,
-    /// Seconds to wait for the final checkpoint's certificate (0 = do not wait).
-    #[arg(long, default_value_t = 600)]
+    /// Seconds to wait for the final checkpoint's certificate (0 = do not wait). The
+    /// default covers the certifier's worst case at its default budgets: an intermediate
+    /// checkpoint's sound proof at a quarter budget still running, then the final one's
+    /// level search and extension at up to 600 s each.
+    #[arg(long, default_value_t = 1800)]
     pub certify_timeout_s: u64,
     /// Learning algorithm: polyc (PPO with the Lyapunov-shaped advantage), ppo (the
     /// same with β = 0), sac or lac (off-policy; their controllers' Lyapunov critic V_θ

@@ -570,11 +570,20 @@ fn write_tracking_picture(
             .as_ref()
             .map(|t| t.test.clone())
             .unwrap_or_default(),
+        error: env
+            .tracking()
+            .filter(|_| !e.report.tested_errors.is_empty())
+            .map(|t| certifier::plot::ErrorPanel {
+                name: t.names[t.index].to_string(),
+                tolerance: t.tolerance,
+                dt: env.spec().dt,
+                series: e.report.tested_errors[..shown].to_vec(),
+            }),
     };
     let bytes = if path.extension().is_some_and(|x| x == "svg") {
-        picture.svg(1200, 760)?.into_bytes()
+        picture.svg(1200, 1100)?.into_bytes()
     } else {
-        picture.png(1200, 760)?
+        picture.png(1200, 1100)?
     };
     runfiles::write_atomic(path, &bytes)
 }

@@ -205,6 +205,12 @@ pub trait Env: Send + Sync {
     fn certification_scope(&self) -> Option<String> {
         None
     }
+    /// Why no certificate of this environment can be sound, when that is so (no interval
+    /// extension, and no sub-system to certify instead): heuristic certificates say it,
+    /// so a reader does not take their absence of a proof for an oversight.
+    fn sound_infeasible_because(&self) -> Option<String> {
+        None
+    }
 }
 
 /// Whether `env` has the interval extensions sound certification needs (of its

@@ -399,6 +399,13 @@ impl Env for Quadrotor {
         &self.spec
     }
 
+    fn sound_infeasible_because(&self) -> Option<String> {
+        Some(
+            "the 12-state step has no interval extension here (a paving of 12 dimensions at a useful resolution is out of reach), and no 2-D slice through the equilibrium can stand in for it: no 2-D subspace is invariant under a learned policy, so a slice's closed loop would be a different system from the one flown"
+                .into(),
+        )
+    }
+
     fn reset(&self, rng: &mut dyn RngCore, state: &mut [f64]) {
         let [pos, vel, angle, rate] = RESET;
         for (k, x) in state.iter_mut().enumerate().take(12) {

@@ -48,7 +48,7 @@ impl Default for RunPlan {
             heldout_episodes: 100,
             early_stop: true,
             final_cert_mode: "sound".into(),
-            certify_timeout_s: 600,
+            certify_timeout_s: 1800,
         }
     }
 }

@@ -352,6 +352,13 @@ pub struct SoundReport {
     pub extension_truncated: bool,
     #[serde(default)]
     pub extension_s: f64,
+    /// The funnel into E: leaves of S near E proven to fall into E (the enclosure of F
+    /// over the leaf meets only E and funnel leaves accepted before it), and the most
+    /// steps any of them needs to be in E.
+    #[serde(default)]
+    pub funnel_leaves: u64,
+    #[serde(default)]
+    pub funnel_max_steps: u64,
 }
 
 /// Counterexample states for one checkpoint, published by the certifier on

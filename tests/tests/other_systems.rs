@@ -122,6 +122,29 @@ async fn the_car_runs_end_to_end_is_certified_on_its_slice_and_evaluates_on_unse
     }
     let bytes = std::fs::read(&png).unwrap();
     assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n");
+    // Below the map, the tested error against time with its tolerance band.
+    let svg = c.dir.path().join("s.svg");
+    let out = std::process::Command::new(polyc_bin())
+        .args(["eval", "--checkpoint"])
+        .arg(&ckpt)
+        .args(["--env", "car-lane-change", "--episodes", "4", "--picture"])
+        .arg(&svg)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = std::fs::read_to_string(&svg).unwrap();
+    for label in [
+        "x (m)",
+        "time (s)",
+        "lateral_error_m",
+        "below: ±0.5 tolerance",
+    ] {
+        assert!(text.contains(label), "{label} missing from the picture");
+    }
 
     // Not on a system whose networks it does not fit.
     let out = std::process::Command::new(polyc_bin())
@@ -158,6 +181,13 @@ async fn the_quadrotor_runs_end_to_end_with_a_labelled_heuristic_certificate_by_
             .as_str()
             .unwrap()
             .starts_with("Heuristic, not a proof"));
+        // ... and says why no proof exists, slices included (issue 14).
+        let claim = cert["claim"].as_str().unwrap();
+        assert!(
+            claim.contains("No sound certificate exists for quadrotor")
+                && claim.contains("no 2-D subspace is invariant"),
+            "{claim}"
+        );
         // A heuristic certificate that validates still certified something.
         if cert["verdict"] == "validated" {
             assert!(cert["cells_certified"].as_u64().unwrap() > 0, "{cert}");

@@ -29,6 +29,7 @@
 
 pub mod bounds;
 pub mod fixed;
+pub mod funnel;
 pub mod local;
 pub mod paving;
 pub mod reach;
@@ -57,6 +58,8 @@ struct LevelSearch {
     leaves: Vec<Cells>,
     bounds: Vec<BoxBounds>,
     exempt: Vec<bool>,
+    /// Per leaf, its rank in the funnel into E (0: not in it).
+    funnel: Vec<u32>,
     join: Vec<f64>,
     c2: f64,
     evaluated: u64,
@@ -222,13 +225,16 @@ fn level_search(
             .collect()
     };
     let mut exempt: Vec<bool> = leaves.iter().map(is_exempt).collect();
+    let (funnel_lo, funnel_hi) = funnel::region(ellipsoid, funnel::FUNNEL_REACH);
+    let (inner_lo, inner_hi) = funnel::region(ellipsoid, funnel::FUNNEL_REFINE);
     // The search's result, from wherever it ends.
     macro_rules! finish {
-        ($join:expr) => {
+        ($join:expr, $funnel:expr) => {
             LevelSearch {
                 leaves,
                 bounds,
                 exempt,
+                funnel: $funnel,
                 join: $join,
                 c2,
                 evaluated,
@@ -237,22 +243,66 @@ fn level_search(
             }
         };
     }
+    // V_lo of every leaf, the levels at which leaves join the equilibrium's component,
+    // and the index of the leaves: recomputed only after a split (lowering c2 changes
+    // none of them).
+    let mut cache: Option<(Vec<f64>, Vec<f64>, Index)> = None;
     loop {
-        let levels: Vec<f64> = bounds.iter().map(vlo).collect();
-        let join = paving::join_levels(geo, &leaves, &levels, &start_leaves(&leaves));
+        if cache.is_none() {
+            let levels: Vec<f64> = bounds.iter().map(vlo).collect();
+            let join = paving::join_levels(geo, &leaves, &levels, &start_leaves(&leaves));
+            cache = Some((levels, join, Index::build(geo, &leaves)));
+        }
+        let (levels, join, index) = cache.as_ref().expect("just filled");
+        let (levels, join) = (levels.clone(), join.clone());
         let out_of_budget = evaluated >= cfg.sound_max_boxes || Instant::now() > deadline;
+        // Near E, leaves proven to fall into E (stage 3a) count as proven.
+        let in_s = |i: usize| join[i] <= c2 && bounds[i].v.hi <= c2;
+        let funnel = funnel::ranks(
+            geo, &leaves, &bounds, &exempt, &in_s, index, ellipsoid, faces, domain,
+        );
         // Leaves of the component at c2 that are not proven yet.
         let undecided: Vec<usize> = (0..leaves.len())
-            .filter(|&i| join[i] <= c2 && !good(&bounds[i], exempt[i]))
+            .filter(|&i| join[i] <= c2 && !good(&bounds[i], exempt[i]) && funnel[i] == 0)
             .collect();
         let to_split: Vec<usize> = if out_of_budget {
             Vec::new()
         } else {
-            undecided
+            let all: Vec<usize> = undecided
                 .iter()
                 .copied()
                 .filter(|&i| splittable(&leaves[i]))
-                .collect()
+                .collect();
+            // Next to E first: there the funnel needs boxes a fraction of E's size, and
+            // every level c2 the search could settle on needs them decided, while the
+            // budget spent far out only matters if they are.
+            let near: Vec<usize> = all
+                .iter()
+                .copied()
+                .filter(|&i| {
+                    let (lo, hi) = geo.real(&leaves[i]);
+                    (0..d).all(|k| funnel_lo[k] <= hi[k] && lo[k] <= funnel_hi[k])
+                })
+                .collect();
+            if near.is_empty() {
+                all
+            } else {
+                // The funnel's way into E: boxes just outside E that are proven (or
+                // undecided) but not in the funnel block every funnel box whose
+                // enclosure meets them, so they are cut until they join it.
+                let mut near = near;
+                near.extend((0..leaves.len()).filter(|&i| {
+                    let (lo, hi) = geo.real(&leaves[i]);
+                    join[i] <= c2
+                        && !exempt[i]
+                        && funnel[i] == 0
+                        && splittable(&leaves[i])
+                        && (0..d).all(|k| inner_lo[k] <= hi[k] && lo[k] <= inner_hi[k])
+                }));
+                near.sort_unstable();
+                near.dedup();
+                near
+            }
         };
         if !to_split.is_empty() {
             split_leaves(
@@ -266,6 +316,7 @@ fn level_search(
             );
             evaluated += 2 * to_split.len() as u64;
             splits += to_split.len() as u64;
+            cache = None;
             continue;
         }
         if let Some(&worst) = undecided
@@ -297,16 +348,61 @@ fn level_search(
             );
             c2 = join[worst].next_down();
             if !(c2 > ellipsoid.v.hi) {
-                return finish!(join);
+                return finish!(join, funnel);
             }
             continue;
         }
         // Jumps: F(box) must meet no leaf with V_lo ≤ c2 outside the component.
-        let index = Index::build(geo, &leaves);
+        if out_of_budget {
+            // No leaf will be split again, so join is final and the highest level
+            // without a jump follows in one pass: leaf i (in the component from
+            // join[i]) jumps into leaf j (foreign while V_lo(j) ≤ c2 < join[j]) exactly
+            // for c2 in [max(V_lo(j), join[i]), join[j]). Lowering c2 one jumping leaf
+            // at a time instead rescans every leaf per step (minutes on the car).
+            let mut blocks: Vec<(f64, f64, usize)> = Vec::new();
+            for i in 0..leaves.len() {
+                if join[i] > c2 || exempt[i] || funnel[i] > 0 {
+                    continue;
+                }
+                let ranges: Vec<(i64, i64)> =
+                    (0..d).map(|k| geo.cell_range(k, bounds[i].f[k])).collect();
+                index.visit(geo, &ranges, |j| {
+                    let j = j as usize;
+                    let a = levels[j].max(join[i]);
+                    if a < join[j] && a <= c2 {
+                        blocks.push((a, join[j], i));
+                    }
+                });
+            }
+            blocks.sort_by(|x, y| y.0.total_cmp(&x.0));
+            let mut blocker = None;
+            for &(a, b, i) in &blocks {
+                if a <= c2 && c2 < b {
+                    c2 = a.next_down();
+                    blocker = Some((i, a));
+                }
+            }
+            if let Some((i, a)) = blocker {
+                let (lo, hi) = geo.real(&leaves[i]);
+                limited_by = format!(
+                    "c2 stops below the box [{}] (V = {a:.6}): one step from it may land in another component of the sublevel set (box budget or time limit reached, so it was not split further)",
+                    fmt_box(&lo, &hi),
+                );
+                // The funnel holds only leaves wholly in S: if the lower c2 cuts one
+                // off, the funnel and what it proves are taken again at that level.
+                let still_in_s = (0..leaves.len())
+                    .filter(|&i| funnel[i] > 0)
+                    .all(|i| join[i] <= c2 && bounds[i].v.hi <= c2);
+                if !(c2 > ellipsoid.v.hi) || still_in_s {
+                    return finish!(join, funnel);
+                }
+                continue;
+            }
+        }
         let foreign = |j: usize| levels[j] <= c2 && join[j] > c2;
         let mut jumping: Vec<usize> = Vec::new();
         for i in 0..leaves.len() {
-            if join[i] > c2 || exempt[i] {
+            if join[i] > c2 || exempt[i] || funnel[i] > 0 {
                 continue;
             }
             let ranges: Vec<(i64, i64)> =
@@ -331,7 +427,7 @@ fn level_search(
                     "nothing: every box of D is proven, and c2 = {c2:.6} is V's largest bound over them"
                 );
             }
-            return finish!(join);
+            return finish!(join, funnel);
         }
         let splittable_jumps: Vec<usize> = if out_of_budget {
             Vec::new()
@@ -368,6 +464,7 @@ fn level_search(
             );
             evaluated += 2 * all.len() as u64;
             splits += all.len() as u64;
+            cache = None;
             continue;
         }
         let worst = *jumping
@@ -382,7 +479,7 @@ fn level_search(
         );
         c2 = join[worst].next_down();
         if !(c2 > ellipsoid.v.hi) {
-            return finish!(join);
+            return finish!(join, funnel);
         }
     }
 }
@@ -852,9 +949,24 @@ pub fn certify_sound(
     } else {
         format!("V − {v_offset:.6}")
     };
+    // The funnel's leaves in S, and the most steps any of them needs to be in E.
+    let funnel_in_s: (u64, u64) = match (&search, c2) {
+        (Some(s), Some(c2v)) => (0..s.leaves.len())
+            .filter(|&i| s.funnel[i] > 0 && s.join[i] <= c2v && s.bounds[i].v.hi <= c2v)
+            .fold((0, 0), |(n, m), i| (n + 1, m.max(s.funnel[i] as u64))),
+        _ => (0, 0),
+    };
+    let funnel_words = if funnel_in_s.0 > 0 {
+        format!(
+            "either falls into E — {} boxes next to E, each proven (the interval enclosure of F over the whole box meets only E and such boxes accepted before it, never the box itself) to be in E within at most {} steps — or has ",
+            funnel_in_s.0, funnel_in_s.1
+        )
+    } else {
+        String::new()
+    };
     let claim = match (&ellipsoid, c2) {
         (Ok(e), Some(c2v)) if validated => format!(
-            "Every trajectory of the closed loop as simulated — the policy mean of checkpoint {version} with actions clipped to [{:?}, {:?}], the deployed f32 inference included (its actions lie within {:.2e} of the exact network's), and the environment's f64 step — that starts in S = {{x in D : V(x) ≤ {c2v:.6}}} ∩ (the equilibrium's component, as paved) stays in S and converges to the fixed point x* ≈ {:?}: outside the ellipsoid E = {{‖R(x − x*)‖ ≤ {:.4e}}}, W = {w_def} is non-negative and W(F(x)) < (1 − {}·{dt})·W(x), and F(x) stays in S; inside E the closed loop contracts at rate {:.4} per step (the deployed one into a ball of radius {:.2e}). Proven over the whole continuum of every box by interval arithmetic with outward rounding (mean-value form, {} boxes evaluated); the proven part of S is {:.4} of D and counts only boxes on which V ≤ c2 is proven. No fixed point other than x* lies in S.{}",
+            "Every trajectory of the closed loop as simulated — the policy mean of checkpoint {version} with actions clipped to [{:?}, {:?}], the deployed f32 inference included (its actions lie within {:.2e} of the exact network's), and the environment's f64 step — that starts in S = {{x in D : V(x) ≤ {c2v:.6}}} ∩ (the equilibrium's component, as paved) stays in S and converges to the fixed point x* ≈ {:?}: outside the ellipsoid E = {{‖R(x − x*)‖ ≤ {:.4e}}}, every box of S {funnel_words}W = {w_def} non-negative and W(F(x)) < (1 − {}·{dt})·W(x), and F(x) stays in S; inside E the closed loop contracts at rate {:.4} per step (the deployed one into a ball of radius {:.2e}). Proven over the whole continuum of every box by interval arithmetic with outward rounding (mean-value form, {} boxes evaluated); the proven part of S is {:.4} of D and counts only boxes on which V ≤ c2 is proven. No fixed point other than x* lies in S.{}",
             sp.action_low,
             sp.action_high,
             cl.policy.action_error.iter().fold(0.0f64, |a, &b| a.max(b)),
@@ -978,6 +1090,8 @@ pub fn certify_sound(
         extension_max_steps: extension.as_ref().map_or(0, |e| e.0.max_steps() as u64),
         extension_truncated: extension.as_ref().is_some_and(|e| e.0.truncated),
         extension_s: extension.as_ref().map_or(0.0, |e| e.0.seconds),
+        funnel_leaves: funnel_in_s.0,
+        funnel_max_steps: funnel_in_s.1,
     };
     let subject = Subject {
         spec: &sp,

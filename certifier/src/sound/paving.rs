@@ -112,93 +112,211 @@ impl Geometry {
 }
 
 /// Leaves bucketed on a coarse grid, for adjacency and for "which leaves can F(X) hit".
+/// A crowded bucket (the boxes the search cut to the minimum width next to E) is cut
+/// again, recursively, so a visit there costs what it costs elsewhere.
 pub struct Index {
     bits: u32,
     shift: u32,
     per_axis: u32,
-    buckets: Vec<Vec<u32>>,
+    buckets: Vec<Bucket>,
     d: usize,
+}
+
+/// One bucket: its leaves, or, when crowded, a grid of `2^SUB_BITS` sub-buckets per
+/// axis over its cells (`shift`: log2 of a sub-bucket's width in the paving's units).
+enum Bucket {
+    Leaves(Vec<u32>),
+    Grid {
+        lo: [u32; MAX_DIM],
+        shift: u32,
+        children: Vec<Bucket>,
+    },
+}
+
+/// A bucket with more leaves than this is cut into sub-buckets (when it can be).
+const CROWDED: usize = 64;
+/// Sub-buckets per axis of a crowded bucket: 2^SUB_BITS.
+const SUB_BITS: u32 = 1;
+
+impl Bucket {
+    /// Sorts the leaves `items` of the box at `lo`, `2^width_shift` units wide per axis,
+    /// into a bucket, cutting it while crowded.
+    fn build(
+        d: usize,
+        leaves: &[Cells],
+        lo: [u32; MAX_DIM],
+        width_shift: u32,
+        items: Vec<u32>,
+    ) -> Bucket {
+        if items.len() <= CROWDED || width_shift < SUB_BITS {
+            return Bucket::Leaves(items);
+        }
+        let shift = width_shift - SUB_BITS;
+        let per = 1u32 << SUB_BITS;
+        let last = (1u32 << width_shift) - 1;
+        let mut lists: Vec<Vec<u32>> = vec![Vec::new(); (per as usize).pow(d as u32)];
+        // Leaves that cover the whole bucket land in every child, and cutting would not
+        // thin the lists: when they are most of it, stop here.
+        let mut spanning = 0usize;
+        for &i in &items {
+            let c = &leaves[i as usize];
+            let mut child = [(0u32, 0u32); MAX_DIM];
+            let mut all = true;
+            for k in 0..d {
+                let a = (c.lo[k].max(lo[k]) - lo[k]) >> shift;
+                let b = ((c.hi[k] - 1).min(lo[k] + last) - lo[k]) >> shift;
+                child[k] = (a, b);
+                all &= a == 0 && b == per - 1;
+            }
+            spanning += all as usize;
+            for_product(d, per, &child, |b| lists[b].push(i));
+        }
+        if spanning * 2 > items.len() {
+            return Bucket::Leaves(items);
+        }
+        let children = lists
+            .into_iter()
+            .enumerate()
+            .map(|(b, list)| {
+                let mut clo = lo;
+                let mut rem = b;
+                for k in (0..d).rev() {
+                    clo[k] = lo[k] + ((rem % per as usize) as u32) * (1 << shift);
+                    rem /= per as usize;
+                }
+                Bucket::build(d, leaves, clo, shift, list)
+            })
+            .collect();
+        Bucket::Grid {
+            lo,
+            shift,
+            children,
+        }
+    }
+
+    /// Calls `f` for the leaves of this bucket that can meet the unit ranges `r`.
+    fn visit(&self, d: usize, r: &[(u32, u32); MAX_DIM], f: &mut impl FnMut(u32)) {
+        match self {
+            Bucket::Leaves(list) => list.iter().for_each(|&i| f(i)),
+            Bucket::Grid {
+                lo,
+                shift,
+                children,
+            } => {
+                let per = 1u32 << SUB_BITS;
+                let top = (1u32 << (shift + SUB_BITS)) - 1;
+                let mut child = [(0u32, 0u32); MAX_DIM];
+                for k in 0..d {
+                    let a = r[k].0.max(lo[k]);
+                    let b = r[k].1.min(lo[k] + top);
+                    if a > b {
+                        return;
+                    }
+                    child[k] = ((a - lo[k]) >> shift, (b - lo[k]) >> shift);
+                }
+                for_product(d, per, &child, |c| children[c].visit(d, r, f));
+            }
+        }
+    }
+}
+
+/// Calls `f` with the row-major index of every cell of a grid with `per` cells per axis
+/// in the inclusive ranges.
+fn for_product(d: usize, per: u32, ranges: &[(u32, u32)], mut f: impl FnMut(usize)) {
+    let mut cur: Vec<u32> = ranges[..d].iter().map(|r| r.0).collect();
+    loop {
+        let mut b = 0usize;
+        for k in 0..d {
+            b = b * per as usize + cur[k] as usize;
+        }
+        f(b);
+        let mut k = d;
+        loop {
+            if k == 0 {
+                return;
+            }
+            k -= 1;
+            if cur[k] < ranges[k].1 {
+                cur[k] += 1;
+                break;
+            }
+            cur[k] = ranges[k].0;
+        }
+    }
 }
 
 impl Index {
     pub fn build(geo: &Geometry, leaves: &[Cells]) -> Self {
-        let budget_bits = (16 / geo.d as u32).max(1);
+        let d = geo.d;
+        let budget_bits = (16 / d as u32).max(1);
         let bits = geo.levels.min(budget_bits);
         let shift = geo.levels - bits;
         let per_axis = 1u32 << bits;
-        let total = (per_axis as usize).pow(geo.d as u32);
-        let mut buckets = vec![Vec::new(); total];
-        let mut idx = Self {
+        let total = (per_axis as usize).pow(d as u32);
+        let mut lists: Vec<Vec<u32>> = vec![Vec::new(); total];
+        for (i, c) in leaves.iter().enumerate() {
+            let mut ranges = [(0u32, 0u32); MAX_DIM];
+            for k in 0..d {
+                ranges[k] = (c.lo[k] >> shift, (c.hi[k] - 1) >> shift);
+            }
+            for_product(d, per_axis, &ranges, |b| lists[b].push(i as u32));
+        }
+        let buckets = lists
+            .into_iter()
+            .enumerate()
+            .map(|(b, list)| {
+                let mut lo = [0u32; MAX_DIM];
+                let mut rem = b;
+                for k in (0..d).rev() {
+                    lo[k] = ((rem % per_axis as usize) as u32) << shift;
+                    rem /= per_axis as usize;
+                }
+                Bucket::build(d, leaves, lo, shift, list)
+            })
+            .collect();
+        Self {
             bits,
             shift,
             per_axis,
-            buckets: Vec::new(),
-            d: geo.d,
-        };
-        for (i, c) in leaves.iter().enumerate() {
-            let ranges: Vec<(u32, u32)> = (0..geo.d)
-                .map(|k| (c.lo[k] >> shift, (c.hi[k] - 1) >> shift))
-                .collect();
-            idx.for_product(&ranges, |b| buckets[b].push(i as u32));
-        }
-        idx.buckets = buckets;
-        idx
-    }
-    fn for_product(&self, ranges: &[(u32, u32)], mut f: impl FnMut(usize)) {
-        let d = self.d;
-        let mut cur: Vec<u32> = ranges.iter().map(|r| r.0).collect();
-        loop {
-            let mut b = 0usize;
-            for k in 0..d {
-                b = b * self.per_axis as usize + cur[k] as usize;
-            }
-            f(b);
-            let mut k = d;
-            loop {
-                if k == 0 {
-                    return;
-                }
-                k -= 1;
-                if cur[k] < ranges[k].1 {
-                    cur[k] += 1;
-                    break;
-                }
-                cur[k] = ranges[k].0;
-            }
+            buckets,
+            d,
         }
     }
     /// Calls `f` for every leaf in the buckets covering cell ranges `ranges` (inclusive;
     /// periodic axes wrap, others are clipped), possibly more than once.
     pub fn visit(&self, geo: &Geometry, ranges: &[(i64, i64)], mut f: impl FnMut(u32)) {
-        // Bucket ranges per axis, as a list of (lo, hi) pieces after wrapping.
+        // Unit ranges per axis, as a list of (lo, hi) pieces after wrapping.
         let n = geo.n as i64;
         let mut pieces: Vec<Vec<(u32, u32)>> = Vec::with_capacity(self.d);
         for (k, &(a, b)) in ranges.iter().enumerate() {
             let mut p = Vec::new();
             if b - a + 1 >= n {
-                p.push((0, self.per_axis - 1));
+                p.push((0, geo.n - 1));
             } else if geo.periodic[k] {
                 let (a2, b2) = (a.rem_euclid(n), b.rem_euclid(n));
                 if a2 <= b2 {
-                    p.push(((a2 as u32) >> self.shift, (b2 as u32) >> self.shift));
+                    p.push((a2 as u32, b2 as u32));
                 } else {
-                    p.push(((a2 as u32) >> self.shift, self.per_axis - 1));
-                    p.push((0, (b2 as u32) >> self.shift));
+                    p.push((a2 as u32, geo.n - 1));
+                    p.push((0, b2 as u32));
                 }
             } else {
                 let (a2, b2) = (a.clamp(0, n - 1), b.clamp(0, n - 1));
-                p.push(((a2 as u32) >> self.shift, (b2 as u32) >> self.shift));
+                p.push((a2 as u32, b2 as u32));
             }
             pieces.push(p);
         }
         // Every combination of pieces.
         let mut choice = vec![0usize; self.d];
         loop {
-            let ranges: Vec<(u32, u32)> = (0..self.d).map(|k| pieces[k][choice[k]]).collect();
-            self.for_product(&ranges, |b| {
-                for &i in &self.buckets[b] {
-                    f(i);
-                }
+            let mut units = [(0u32, 0u32); MAX_DIM];
+            let mut buckets = [(0u32, 0u32); MAX_DIM];
+            for k in 0..self.d {
+                units[k] = pieces[k][choice[k]];
+                buckets[k] = (units[k].0 >> self.shift, units[k].1 >> self.shift);
+            }
+            for_product(self.d, self.per_axis, &buckets, |b| {
+                self.buckets[b].visit(self.d, &units, &mut f)
             });
             let mut k = self.d;
             loop {
