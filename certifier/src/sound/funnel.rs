@@ -26,7 +26,6 @@
 
 use super::local::Ellipsoid;
 use super::paving::{BoxBounds, Cells, Geometry, Index};
-use std::collections::VecDeque;
 
 /// How far from E the funnel looks: leaves inside E's bounding box scaled by this
 /// factor about its centre. Farther out V's decrease margin has grown to what the
@@ -130,72 +129,15 @@ pub fn ranks(
                 if bad {
                     succ.truncate(start);
                     hopeless[n] = true;
-                } else {
-                    let list = &mut succ[start..];
-                    list.sort_unstable();
-                    let mut w = 0;
-                    for r in 0..list.len() {
-                        if r == 0 || list[r] != list[w - 1] {
-                            list[w] = list[r];
-                            w += 1;
-                        }
-                    }
-                    succ.truncate(start + w);
                 }
             }
         }
         succ_start[n + 1] = succ.len() as u32;
     }
-    // Predecessor lists (CSR), then the backward search from the leaves that land in
-    // E directly.
-    let mut pending: Vec<u32> = (0..nc)
-        .map(|n| {
-            if hopeless[n] {
-                u32::MAX
-            } else {
-                succ_start[n + 1] - succ_start[n]
-            }
-        })
-        .collect();
-    let mut pred_start = vec![0u32; nc + 1];
-    for &t in &succ {
-        pred_start[t as usize + 1] += 1;
-    }
-    for n in 0..nc {
-        pred_start[n + 1] += pred_start[n];
-    }
-    let mut fill = pred_start.clone();
-    let mut pred = vec![0u32; succ.len()];
-    for n in 0..nc {
-        for &t in &succ[succ_start[n] as usize..succ_start[n + 1] as usize] {
-            pred[fill[t as usize] as usize] = n as u32;
-            fill[t as usize] += 1;
-        }
-    }
-    let mut rank = vec![0u32; nc];
-    let mut queue: VecDeque<u32> = (0..nc as u32)
-        .filter(|&n| pending[n as usize] == 0)
-        .collect();
-    for &n in &queue {
-        rank[n as usize] = 1;
-    }
-    while let Some(n) = queue.pop_front() {
-        for &p in &pred[pred_start[n as usize] as usize..pred_start[n as usize + 1] as usize] {
-            let p = p as usize;
-            if pending[p] == u32::MAX || pending[p] == 0 {
-                continue;
-            }
-            rank[p] = rank[p].max(rank[n as usize] + 1);
-            pending[p] -= 1;
-            if pending[p] == 0 {
-                queue.push_back(p as u32);
-            }
-        }
-    }
+    // The backward search from the leaves that land in E directly.
+    let rank = super::reach::backward_ranks(&succ_start, &mut succ, &hopeless);
     for (n, &i) in candidates.iter().enumerate() {
-        if pending[n] == 0 {
-            ranks[i] = rank[n];
-        }
+        ranks[i] = rank[n];
     }
     ranks
 }

@@ -287,8 +287,25 @@ fn extend_level(
         }
     }
 
-    // Predecessor lists (CSR), then the backward search.
-    let nc = candidates.len();
+    let rank = backward_ranks(&succ_start, &mut succ, &hopeless);
+    let accepted: Vec<usize> = (0..candidates.len()).filter(|&n| rank[n] > 0).collect();
+    let cells = accepted.iter().map(|&n| cell_of(candidates[n])).collect();
+    let steps = accepted.iter().map(|&n| rank[n]).collect();
+    LevelPass {
+        cells,
+        steps,
+        evaluated,
+        truncated,
+    }
+}
+
+/// The backward breadth-first search of the extension and of the funnel: node n's
+/// successors are `succ[succ_start[n]..succ_start[n + 1]]` (sorted here, duplicates
+/// allowed), and a node is accepted once every successor is, at rank 1 + the highest
+/// successor rank (1 with none). A hopeless node, and any node whose successors
+/// include itself or a node never accepted, gets rank 0: not accepted.
+pub(super) fn backward_ranks(succ_start: &[u32], succ: &mut [u32], hopeless: &[bool]) -> Vec<u32> {
+    let nc = hopeless.len();
     let mut pending = vec![0u32; nc];
     let mut pred_start = vec![0u32; nc + 1];
     for n in 0..nc {
@@ -327,9 +344,7 @@ fn extend_level(
     for &n in &queue {
         rank[n as usize] = 1;
     }
-    let mut accepted: Vec<u32> = Vec::new();
     while let Some(n) = queue.pop_front() {
-        accepted.push(n);
         for &p in &pred[pred_start[n as usize] as usize..pred_start[n as usize + 1] as usize] {
             let p = p as usize;
             if pending[p] == u32::MAX || pending[p] == 0 {
@@ -342,17 +357,12 @@ fn extend_level(
             }
         }
     }
-    let cells = accepted
-        .iter()
-        .map(|&n| cell_of(candidates[n as usize]))
-        .collect();
-    let steps = accepted.iter().map(|&n| rank[n as usize]).collect();
-    LevelPass {
-        cells,
-        steps,
-        evaluated,
-        truncated,
+    for n in 0..nc {
+        if pending[n] != 0 {
+            rank[n] = 0;
+        }
     }
+    rank
 }
 
 /// Calls `f` with every integer point of the box `lo..=hi` (odometer order).
