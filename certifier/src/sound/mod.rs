@@ -962,7 +962,7 @@ pub fn certify_sound(
             funnel_in_s.0, funnel_in_s.1
         )
     } else {
-        String::new()
+        "has ".to_string()
     };
     let claim = match (&ellipsoid, c2) {
         (Ok(e), Some(c2v)) if validated => format!(
