@@ -769,6 +769,8 @@ mod tests {
             extension_max_steps: 0,
             extension_truncated: false,
             extension_s: 0.0,
+            funnel_leaves: 0,
+            funnel_max_steps: 0,
         };
         let json = serde_json::to_value(&report).unwrap();
         assert!(json["local_contraction"].is_null(), "{json}");
