@@ -40,26 +40,14 @@ pub const FUNNEL_REFINE: f64 = 2.0;
 /// E's bounding box scaled by `factor` about its centre ([`FUNNEL_REACH`]: the region
 /// the funnel's leaves must lie in).
 pub fn region(e: &Ellipsoid, factor: f64) -> (Vec<f64>, Vec<f64>) {
-    let d = e.box_lo.len();
-    let lo = (0..d)
-        .map(|k| {
-            let (c, h) = (
-                0.5 * (e.box_lo[k] + e.box_hi[k]),
-                0.5 * (e.box_hi[k] - e.box_lo[k]),
-            );
-            c - factor * h
+    e.box_lo
+        .iter()
+        .zip(&e.box_hi)
+        .map(|(&lo, &hi)| {
+            let (c, h) = (0.5 * (lo + hi), 0.5 * (hi - lo));
+            (c - factor * h, c + factor * h)
         })
-        .collect();
-    let hi = (0..d)
-        .map(|k| {
-            let (c, h) = (
-                0.5 * (e.box_lo[k] + e.box_hi[k]),
-                0.5 * (e.box_hi[k] - e.box_lo[k]),
-            );
-            c + factor * h
-        })
-        .collect();
-    (lo, hi)
+        .unzip()
 }
 
 /// Funnel ranks of the leaves: 0 for a leaf not in the funnel, r ≥ 1 for one from

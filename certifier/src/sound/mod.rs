@@ -254,7 +254,6 @@ fn level_search(
             cache = Some((levels, join, Index::build(geo, &leaves)));
         }
         let (levels, join, index) = cache.as_ref().expect("just filled");
-        let (levels, join) = (levels.clone(), join.clone());
         let out_of_budget = evaluated >= cfg.sound_max_boxes || Instant::now() > deadline;
         // Near E, leaves proven to fall into E (stage 3a) count as proven.
         let in_s = |i: usize| join[i] <= c2 && bounds[i].v.hi <= c2;
@@ -348,7 +347,7 @@ fn level_search(
             );
             c2 = join[worst].next_down();
             if !(c2 > ellipsoid.v.hi) {
-                return finish!(join, funnel);
+                return finish!(join.clone(), funnel);
             }
             continue;
         }
@@ -394,7 +393,7 @@ fn level_search(
                     .filter(|&i| funnel[i] > 0)
                     .all(|i| join[i] <= c2 && bounds[i].v.hi <= c2);
                 if !(c2 > ellipsoid.v.hi) || still_in_s {
-                    return finish!(join, funnel);
+                    return finish!(join.clone(), funnel);
                 }
                 continue;
             }
@@ -427,7 +426,7 @@ fn level_search(
                     "nothing: every box of D is proven, and c2 = {c2:.6} is V's largest bound over them"
                 );
             }
-            return finish!(join, funnel);
+            return finish!(join.clone(), funnel);
         }
         let splittable_jumps: Vec<usize> = if out_of_budget {
             Vec::new()
@@ -479,7 +478,7 @@ fn level_search(
         );
         c2 = join[worst].next_down();
         if !(c2 > ellipsoid.v.hi) {
-            return finish!(join, funnel);
+            return finish!(join.clone(), funnel);
         }
     }
 }
