@@ -702,6 +702,58 @@ fn the_extension_proves_every_state_of_a_contracting_system_reaches_s() {
     assert_eq!(cert.mc_success_fraction, 1.0, "{}", summary(&cert));
 }
 
+/// Known answer 5c: a candidate whose minimum is not at the fixed point. F(x) = x/2 on
+/// D = [−1, 1]², V(x) = |x − m|² with m = (½, 0). At m no motion lowers V, and
+/// V(F(x)) − V(x) = x·(m − ¾x) ≥ 0 on the whole disc with diameter from 0 to 4m/3, so no
+/// box of that disc outside E (here the disc of radius 0.2) can be proven by V, at any
+/// budget. E's own quadratic falls by ¾ of itself every step, so the basin T grows to
+/// the largest ellipsoid of E's shape in D (radius 0.99), which holds that disc; outside
+/// T V falls everywhere and F(D) ⊂ D, so all of D is certified, through T.
+#[test]
+fn a_critic_whose_minimum_is_off_the_fixed_point_is_certified_through_the_basin() {
+    let env = Affine::env(
+        [[0.5, 0.0], [0.0, 0.5]],
+        vec![[0.0, 0.0]],
+        0.01,
+        [(-1.0, 1.0), (-1.0, 1.0)],
+    );
+    let cand = Quadratic {
+        name: "offset".into(),
+        p: DMatrix::identity(2, 2),
+        equilibrium: vec![0.5, 0.0],
+    };
+    let cfg = sound_config(16, 6);
+    let (cert, _) = certify(&env, &linear_policy(&[[0.0, 0.0]]), &cand, &cfg, "t", 0).unwrap();
+    assert_eq!(cert.verdict, "validated", "{}", summary(&cert));
+    let report = cert.sound.as_ref().unwrap();
+    // E is the disc of radius 0.2 (a tenth of D), T that of radius 0.99 (R = √1.8·I).
+    let r = 1.8f64.sqrt();
+    assert!(
+        (report.local_radius / r - 0.2).abs() < 1e-9,
+        "E's radius {}",
+        report.local_radius / r
+    );
+    assert!(
+        (report.basin_radius / r - 0.99).abs() < 1e-6,
+        "T's radius {}: {}",
+        report.basin_radius / r,
+        summary(&cert)
+    );
+    assert!(report.basin_boxes > 0 && report.basin_max_steps >= 1);
+    assert!(
+        cert.claim.contains("outside the ellipsoid T = ") && cert.claim.contains("outside E"),
+        "{}",
+        cert.claim
+    );
+    assert!(
+        cert.certified_volume_fraction > 0.999,
+        "{} of D: {}",
+        cert.certified_volume_fraction,
+        summary(&cert)
+    );
+    assert_eq!(cert.mc_success_fraction, 1.0, "{}", summary(&cert));
+}
+
 /// x' = −x³ + 1.5x² + 0.5x (the Euler step of −x(x − ½)(x − 1) with h·k = 1), y' = y/2:
 /// fixed points at x = 0 (stable, the equilibrium), ½ (unstable) and 1 (stable again),
 /// each with y = 0. D = [−½, 3/2] × [−1, 1], shifted by half a cell of the 256² grid so
@@ -976,6 +1028,8 @@ fn pendulum_fixture_certificate_lists_its_saddles() {
     // Beyond S, the backward-reachability extension R: most of D, none of the saddles
     // or the hanging point (checked above: no fixed point but x* is in the set).
     let report = cert.sound.as_ref().unwrap();
+    // The critic's minimum lies in E: no basin T is needed, none is built.
+    assert_eq!(report.basin_radius, 0.0, "{}", summary(&cert));
     assert!(
         report.sublevel_volume_fraction > 0.1 && report.sublevel_volume_fraction < 0.3,
         "{}",

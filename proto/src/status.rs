@@ -359,6 +359,17 @@ pub struct SoundReport {
     pub funnel_leaves: u64,
     #[serde(default)]
     pub funnel_max_steps: u64,
+    /// The quadratic basin T = {x : ‖R(x − local_centre)‖₂ ≤ basin_radius} ⊇ E, proven
+    /// when V's minimum near x* lies outside E: ‖R(x − x*)‖² falls every step on T \ E,
+    /// and the level search works outside T instead of E. 0 when T was not needed.
+    #[serde(default)]
+    pub basin_radius: f64,
+    /// Boxes covering T \ E with the decrease proven, and the most steps any trajectory
+    /// from T needs to be in E.
+    #[serde(default)]
+    pub basin_boxes: u64,
+    #[serde(default)]
+    pub basin_max_steps: u64,
 }
 
 /// Counterexample states for one checkpoint, published by the certifier on
@@ -771,6 +782,9 @@ mod tests {
             extension_s: 0.0,
             funnel_leaves: 0,
             funnel_max_steps: 0,
+            basin_radius: 0.0,
+            basin_boxes: 0,
+            basin_max_steps: 0,
         };
         let json = serde_json::to_value(&report).unwrap();
         assert!(json["local_contraction"].is_null(), "{json}");

@@ -332,17 +332,28 @@ pub fn v_over_box(
     hi: &[f64],
     sub: usize,
 ) -> Iv {
-    let d = lo.len();
-    let subs = sub_boxes(lo, hi, sub);
-    let count = subs.len();
+    v_over_boxes(env, candidate, &sub_boxes(lo, hi, sub))
+}
+
+/// V over the union of `boxes`, as the hull of their mean-value enclosures.
+pub fn v_over_boxes(
+    env: &dyn Env,
+    candidate: &dyn Candidate,
+    boxes: &[(Vec<f64>, Vec<f64>)],
+) -> Iv {
+    let Some((first, _)) = boxes.first() else {
+        return Iv::new(f64::INFINITY, f64::NEG_INFINITY);
+    };
+    let d = first.len();
+    let count = boxes.len();
     let mut xs = Vec::with_capacity(count * d);
     let mut cs = Vec::with_capacity(count * d);
-    let mut boxes = Vec::with_capacity(count);
-    for (a, b) in subs {
-        xs.extend(Tv::box_coordinates(&a, &b));
-        let c: Vec<f64> = a.iter().zip(&b).map(|(p, q)| 0.5 * (p + q)).collect();
+    let mut centres = Vec::with_capacity(count);
+    for (a, b) in boxes {
+        xs.extend(Tv::box_coordinates(a, b));
+        let c: Vec<f64> = a.iter().zip(b).map(|(p, q)| 0.5 * (p + q)).collect();
         cs.extend(c.iter().map(|&v| Tv::constant(Iv::point(v), 0)));
-        boxes.push((a, b, c));
+        centres.push(c);
     }
     let (Some(vx), Some(vc)) = (
         candidate.enclose(env, &xs, count, d),
@@ -351,7 +362,7 @@ pub fn v_over_box(
         return Iv::ENTIRE;
     };
     let mut out = Iv::new(f64::INFINITY, f64::NEG_INFINITY);
-    for (i, (a, b, c)) in boxes.iter().enumerate() {
+    for (i, ((a, b), c)) in boxes.iter().zip(&centres).enumerate() {
         let xiv: Vec<Iv> = (0..d).map(|k| Iv::new(a[k], b[k])).collect();
         let v = vx[i].mean_value(vc[i].v, &xiv, c);
         out = Iv::new(out.lo.min(v.lo), out.hi.max(v.hi));
@@ -361,7 +372,7 @@ pub fn v_over_box(
 
 /// The `sub`^d boxes that split `lo..hi` evenly along every axis (the last one per axis
 /// ends exactly at `hi`, so they cover the box).
-fn sub_boxes(lo: &[f64], hi: &[f64], sub: usize) -> Vec<(Vec<f64>, Vec<f64>)> {
+pub(crate) fn sub_boxes(lo: &[f64], hi: &[f64], sub: usize) -> Vec<(Vec<f64>, Vec<f64>)> {
     let d = lo.len();
     (0..sub.pow(d as u32))
         .map(|s| {

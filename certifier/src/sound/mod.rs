@@ -6,7 +6,10 @@
 //!    form with interval slopes) of the policy, the environment's step with its clips,
 //!    and the candidate V, for batches of boxes.
 //! 2. [`local`]: a contraction ellipsoid E around the closed loop's fixed point near the
-//!    equilibrium (local exponential stability, proven on E's boxes).
+//!    equilibrium (local exponential stability, proven on E's boxes); then (2b)
+//!    [`basin`]: when V's minimum near x* lies outside E, the larger ellipsoid T ⊇ E of
+//!    E's own quadratic, proven by boxes to fall every step on T \ E. The stages below
+//!    then read T for E.
 //! 3. The level search here: a dyadic branch-and-bound paving of D. For the level c2 it
 //!    settles on, every leaf of the equilibrium's component of {leaves with V_lo ≤ c2}
 //!    that is not inside E has W = V − v_offset ≥ 0 and W(F(x)) < (1 − aΔt)·W(x) on the
@@ -27,6 +30,7 @@
 // so that a NaN bound fails them (proves nothing).
 #![allow(clippy::needless_range_loop, clippy::neg_cmp_op_on_partial_ord)]
 
+pub mod basin;
 pub mod bounds;
 pub mod fixed;
 pub mod funnel;
@@ -162,6 +166,9 @@ fn vlo(b: &BoxBounds) -> f64 {
     }
 }
 
+/// Undecided boxes split per round, at least, when they are split lowest-joining first.
+const LOWEST_FIRST_MIN: usize = 4096;
+
 /// The branch-and-bound level search (stage 3).
 #[allow(clippy::too_many_arguments)]
 fn level_search(
@@ -173,6 +180,7 @@ fn level_search(
     start_level: f64,
     faces: &[bool],
     deadline: Instant,
+    funnel_refine: bool,
 ) -> LevelSearch {
     let d = geo.d;
     let n0 = cfg.sound_initial as u32;
@@ -283,7 +291,16 @@ fn level_search(
                     (0..d).all(|k| funnel_lo[k] <= hi[k] && lo[k] <= funnel_hi[k])
                 })
                 .collect();
-            if near.is_empty() {
+            if !funnel_refine {
+                // With T as the target every level the search could settle on is
+                // above V's maximum over T, and the boxes that join lowest decide
+                // whether any is provable: they get the budget first, a quarter of the
+                // undecided ones per round.
+                let mut all = all;
+                all.sort_by(|&a, &b| join[a].total_cmp(&join[b]));
+                all.truncate((all.len() / 4).max(LOWEST_FIRST_MIN).min(all.len()));
+                all
+            } else if near.is_empty() {
                 all
             } else {
                 // The funnel's way into E: boxes just outside E that are proven (or
@@ -638,15 +655,51 @@ pub fn certify_sound(
     // Stage 2: local stability.
     let search_started = Instant::now();
     let ellipsoid = local::contraction_ellipsoid(env.as_ref(), &cl, candidate);
+    // Stage 2b: where V's minimum near x* lies outside E, the quadratic basin T ⊇ E.
+    let basin_started = Instant::now();
+    let mut basin_failed = None;
+    let basin = match &ellipsoid {
+        Ok(e) => basin::quadratic_basin(env.as_ref(), policy, candidate, e).unwrap_or_else(|why| {
+            basin_failed = Some(why);
+            None
+        }),
+        Err(_) => None,
+    };
+    if let Some(b) = &basin {
+        tracing::info!(
+            radius = b.set.radius,
+            boxes = b.proven_boxes,
+            max_steps = b.max_steps,
+            seconds = basin_started.elapsed().as_secs_f64(),
+            "quadratic basin T around E"
+        );
+    }
+    // What the level search works outside of: T where it was needed, else E.
+    let target: Result<&local::Ellipsoid, String> = match (&basin, &ellipsoid) {
+        (Some(b), _) => Ok(&b.set),
+        (None, Ok(e)) => Ok(e),
+        (None, Err(why)) => Err(why.clone()),
+    };
+    let target_name = if basin.is_some() { "T" } else { "E" };
     let deadline = started + std::time::Duration::from_secs_f64(cfg.sound_time_limit_s);
-    let (search, v_offset) = match &ellipsoid {
+    let (search, v_offset) = match &target {
         Ok(e) => {
             let v_offset = e.v.lo;
             let skip = |x: &[f64]| e.contains_box(x, x);
             let start = heuristic_start_level(&sp, &cfg.grid, &values, &decrease, &skip);
             (
                 Some(level_search(
-                    &geo, &ev, cfg, e, v_offset, start, &faces, deadline,
+                    &geo,
+                    &ev,
+                    cfg,
+                    e,
+                    v_offset,
+                    start,
+                    &faces,
+                    deadline,
+                    // Cutting every box next to E for the funnel's sake is moot when
+                    // T, which holds E with room to spare, is the target.
+                    basin.is_none(),
                 )),
                 v_offset,
             )
@@ -664,7 +717,7 @@ pub fn certify_sound(
     let mut c2 = None;
     let mut counterexamples: Vec<Counterexample> = Vec::new();
     let mut c1 = None;
-    if let (Some(s), Ok(e)) = (&search, &ellipsoid) {
+    if let (Some(s), Ok(e)) = (&search, &target) {
         if s.c2 > e.v.hi {
             c2 = Some(s.c2);
             for i in 0..s.leaves.len() {
@@ -680,10 +733,18 @@ pub fn certify_sound(
                 .fold(f64::INFINITY, f64::min);
             c1 = Some(t.min(s.c2).next_down());
         } else {
+            let set = if basin.is_some() {
+                "the quadratic basin T"
+            } else {
+                "the local-stability ellipsoid E"
+            };
             reasons.push(format!(
-                "no level c2 above V's maximum on the local-stability ellipsoid E ({:.6}) could be proven: {}",
+                "no level c2 above V's maximum on {set} ({:.6}) could be proven: {}",
                 e.v.hi, s.limited_by
             ));
+            if let Some(why) = &basin_failed {
+                reasons.push(format!("no quadratic basin T around E was proven: {why}"));
+            }
         }
         // Counterexamples: proven violations at box centres, lowest V first.
         let off = (1.0 - contraction) * v_offset;
@@ -856,7 +917,7 @@ pub fn certify_sound(
     // Monte-Carlo inside S (deployed arithmetic): a consistency check of the proof.
     let mut rng = StdRng::seed_from_u64(cfg.seed);
     let (mut mc_success, mut mc_trials, mut mc_lower) = (0.0, 0u64, None);
-    if let (Some(c2v), Ok(e)) = (c2, &ellipsoid) {
+    if let (Some(c2v), Ok(e)) = (c2, &target) {
         if !certified_leaves.is_empty() && cfg.mc_trials > 0 {
             let vols: Vec<f64> = certified_leaves.iter().map(|c| geo.volume(c)).collect();
             let total: f64 = vols.iter().sum();
@@ -906,7 +967,7 @@ pub fn certify_sound(
             mc_lower = Some(clopper_pearson_lower(success, n as u64, cfg.mc_confidence));
             if success < n as u64 {
                 reasons.push(format!(
-                    "Monte-Carlo contradicts the proof: {} of {n} trajectories from the certified set were outside {{V ≤ c2}} after the steps it allows them or did not reach E in {horizon} steps; the certificate is withheld",
+                    "Monte-Carlo contradicts the proof: {} of {n} trajectories from the certified set were outside {{V ≤ c2}} after the steps it allows them or did not reach {target_name} in {horizon} steps; the certificate is withheld",
                     n as u64 - success
                 ));
             }
@@ -957,20 +1018,40 @@ pub fn certify_sound(
     };
     let funnel_words = if funnel_in_s.0 > 0 {
         format!(
-            "either falls into E — {} boxes next to E, each proven (the interval enclosure of F over the whole box meets only E and such boxes accepted before it, never the box itself) to be in E within at most {} steps — or has ",
-            funnel_in_s.0, funnel_in_s.1
+            "either falls into {t} — {} boxes next to {t}, each proven (the interval enclosure of F over the whole box meets only {t} and such boxes accepted before it, never the box itself) to be in {t} within at most {} steps — or has ",
+            funnel_in_s.0,
+            funnel_in_s.1,
+            t = target_name
         )
     } else {
         "has ".to_string()
     };
+    // Outside which set V's decrease is proven, and how that set reaches E.
+    let target_words = match (&basin, &ellipsoid) {
+        (Some(b), _) => format!(
+            "outside the ellipsoid T = {{‖R(x − x*)‖ ≤ {:.4e}}} (R and x* as E's, below)",
+            b.set.radius
+        ),
+        (None, Ok(e)) => format!(
+            "outside the ellipsoid E = {{‖R(x − x*)‖ ≤ {:.4e}}}",
+            e.radius
+        ),
+        _ => String::new(),
+    };
+    let basin_words = match (&basin, &ellipsoid) {
+        (Some(b), Ok(e)) => format!(
+            "inside T but outside E = {{‖R(x − x*)‖ ≤ {:.4e}}}, ‖R(x − x*)‖² is proven to fall every step ({} boxes, the deployed inference included), so T is forward invariant, holds no fixed point but x*, and every trajectory from T is in E within {} steps (V's minimum near x* lies at R-distance {:.4e}, outside E, which is why T is needed); ",
+            e.radius, b.proven_boxes, b.max_steps, b.v_minimum_radius
+        ),
+        _ => String::new(),
+    };
     let claim = match (&ellipsoid, c2) {
         (Ok(e), Some(c2v)) if validated => format!(
-            "Every trajectory of the closed loop as simulated — the policy mean of checkpoint {version} with actions clipped to [{:?}, {:?}], the deployed f32 inference included (its actions lie within {:.2e} of the exact network's), and the environment's f64 step — that starts in S = {{x in D : V(x) ≤ {c2v:.6}}} ∩ (the equilibrium's component, as paved) stays in S and converges to the fixed point x* ≈ {:?}: outside the ellipsoid E = {{‖R(x − x*)‖ ≤ {:.4e}}}, every box of S {funnel_words}W = {w_def} non-negative and W(F(x)) < (1 − {}·{dt})·W(x), and F(x) stays in S; inside E the closed loop contracts at rate {:.4} per step (the deployed one into a ball of radius {:.2e}). Proven over the whole continuum of every box by interval arithmetic with outward rounding (mean-value form, {} boxes evaluated); the proven part of S is {:.4} of D and counts only boxes on which V ≤ c2 is proven. No fixed point other than x* lies in S.{}",
+            "Every trajectory of the closed loop as simulated — the policy mean of checkpoint {version} with actions clipped to [{:?}, {:?}], the deployed f32 inference included (its actions lie within {:.2e} of the exact network's), and the environment's f64 step — that starts in S = {{x in D : V(x) ≤ {c2v:.6}}} ∩ (the equilibrium's component, as paved) stays in S and converges to the fixed point x* ≈ {:?}: {target_words}, every box of S {funnel_words}W = {w_def} non-negative and W(F(x)) < (1 − {}·{dt})·W(x), and F(x) stays in S; {basin_words}inside E the closed loop contracts at rate {:.4} per step (the deployed one into a ball of radius {:.2e}). Proven over the whole continuum of every box by interval arithmetic with outward rounding (mean-value form, {} boxes evaluated); the proven part of S is {:.4} of D and counts only boxes on which V ≤ c2 is proven. No fixed point other than x* lies in S.{}",
             sp.action_low,
             sp.action_high,
             cl.policy.action_error.iter().fold(0.0f64, |a, &b| a.max(b)),
             e.centre,
-            e.radius,
             cfg.rate_a,
             e.contraction,
             e.ultimate_radius,
@@ -1091,6 +1172,9 @@ pub fn certify_sound(
         extension_s: extension.as_ref().map_or(0.0, |e| e.0.seconds),
         funnel_leaves: funnel_in_s.0,
         funnel_max_steps: funnel_in_s.1,
+        basin_radius: basin.as_ref().map_or(0.0, |b| b.set.radius),
+        basin_boxes: basin.as_ref().map_or(0, |b| b.proven_boxes),
+        basin_max_steps: basin.as_ref().map_or(0, |b| b.max_steps),
     };
     let subject = Subject {
         spec: &sp,

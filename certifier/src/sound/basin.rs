@@ -1,0 +1,315 @@
+//! Stage 2b: the quadratic basin T ⊇ E, for a critic whose minimum is not at x*.
+//!
+//! At a local minimum of V no motion lowers V, so a box holding one cannot be proven to
+//! satisfy the decrease condition. When V's minimum near the closed loop's fixed point
+//! x* lies outside the contraction ellipsoid E (the car's critic has its minimum 3 mm
+//! from x*, just outside E), no level above V's maximum on E can be proven from V, at
+//! any budget. What is provable there is the decrease of E's own quadratic,
+//! Q(x) = ‖R(x − x*)‖²: it has its minimum at x* by construction, and it falls along
+//! the closed loop well beyond E, because E asks for a contraction bound on every
+//! Jacobian over the whole set while Q's decrease is a condition at each point.
+//!
+//! So T = {Q ≤ ρ_T²} is proven here by boxes, as S is by the level search: every box
+//! that meets T and is not inside E has Q(F(x)) − Q(x) ≤ −ε_box < 0 over the whole box
+//! (interval arithmetic, mean-value form, the deployed inference's action error
+//! included). Then F maps T into itself (Q falls), no fixed point lies in T \ E, and a
+//! trajectory from T is in E within ⌈(ρ_T² − ρ_E²)/ε⌉ steps, ε the smallest margin.
+//! T lies in D. The level search then uses T where it would use E: V's decrease is
+//! needed only outside T, and the level must exceed V's maximum over T, so T ⊂ S.
+//!
+//! T is grown only when V's minimum near x* lies outside E, and only as far as needed to
+//! hold that minimum with a margin: a larger T raises the lowest level the search may
+//! settle on. Pendulum's critic has its minimum in E, and its certificate is unchanged.
+
+use super::bounds::ClosedLoopBound;
+use super::local::Ellipsoid;
+use super::paving::Evaluator;
+use crate::candidates::Candidate;
+use envs::interval::{Iv, Tv};
+use envs::Env;
+use nalgebra::DMatrix;
+
+/// How far T may reach: at most this many times E's R-radius. Beyond, V's own decrease
+/// has the margin the paving resolves, or the critic is too far off x* to be helped.
+pub const BASIN_REACH: f64 = 16.0;
+
+/// T's radius is this many times the R-distance of V's minimum from x* (capped by what
+/// is proven): the boxes around the minimum where V cannot fall must lie inside T too.
+pub const BASIN_MARGIN: f64 = 2.0;
+
+/// Boxes the proof of T may evaluate.
+pub const BASIN_MAX_BOXES: u64 = 400_000;
+
+/// Bisections of T's bounding box per axis, at most: a box this small that is still
+/// undecided caps T's radius below it.
+pub const BASIN_MAX_DEPTH: u32 = 12;
+
+/// Q(x) = ‖R(x − x*)‖², E's quadratic, as a candidate with an interval extension.
+pub struct EllipsoidQuadratic {
+    pub centre: Vec<f64>,
+    pub r: DMatrix<f64>,
+}
+
+impl EllipsoidQuadratic {
+    pub fn of(e: &Ellipsoid) -> Self {
+        Self {
+            centre: e.centre.clone(),
+            r: e.r.clone(),
+        }
+    }
+    /// The R-norm ‖R(x − x*)‖ at a point (floating point, for choosing radii only).
+    pub fn norm_at(&self, x: &[f64]) -> f64 {
+        let d = self.centre.len();
+        let dx = DMatrix::from_fn(d, 1, |i, _| x[i] - self.centre[i]);
+        (&self.r * dx).norm()
+    }
+}
+
+impl Candidate for EllipsoidQuadratic {
+    fn name(&self) -> &str {
+        "ellipsoid-quadratic"
+    }
+    fn values(&self, _env: &dyn Env, states: &[f64]) -> Vec<f64> {
+        let d = self.centre.len();
+        states.chunks(d).map(|x| self.norm_at(x).powi(2)).collect()
+    }
+    fn enclose(&self, _env: &dyn Env, x: &[Tv], n: usize, nd: usize) -> Option<Vec<Tv>> {
+        let d = self.centre.len();
+        Some(
+            (0..n)
+                .map(|b| {
+                    let dx: Vec<Tv> = (0..d)
+                        .map(|k| x[b * d + k].add_scalar(-self.centre[k]))
+                        .collect();
+                    let mut q = Tv::constant(Iv::ZERO, nd);
+                    for i in 0..d {
+                        let mut row = Tv::constant(Iv::ZERO, nd);
+                        for k in 0..d {
+                            row = row.add(dx[k].scale(self.r[(i, k)]));
+                        }
+                        q = q.add(row.sqr());
+                    }
+                    q
+                })
+                .collect(),
+        )
+    }
+}
+
+/// A box as its lower and upper corners.
+type BoxPair = (Vec<f64>, Vec<f64>);
+
+/// What the proof of T established.
+pub struct Basin {
+    /// T itself, with E's centre and R, T's radius and bounding box, and V's bounds over
+    /// the boxes that cover T.
+    pub set: Ellipsoid,
+    /// Boxes evaluated, and the boxes that cover T \ E with Q's decrease proven.
+    pub evaluated: u64,
+    pub proven_boxes: u64,
+    /// Every trajectory from T is in E after at most this many steps.
+    pub max_steps: u64,
+    /// The R-distance from x* of V's minimum near x*, which T was grown to hold.
+    pub v_minimum_radius: f64,
+    /// Why T is not larger.
+    pub limited_by: String,
+}
+
+/// V's lowest point near x*: a pattern search from x* in E's coordinates, within
+/// `reach`·ρ_E. Returns the point and its R-distance from x*.
+fn v_minimum_near(
+    env: &dyn Env,
+    candidate: &dyn Candidate,
+    q: &EllipsoidQuadratic,
+    e: &Ellipsoid,
+    reach: f64,
+) -> (Vec<f64>, f64) {
+    let d = e.centre.len();
+    let r_inv =
+        e.r.clone()
+            .try_inverse()
+            .unwrap_or_else(|| DMatrix::zeros(d, d));
+    let mut best = e.centre.clone();
+    let mut best_v = candidate.values(env, &best)[0];
+    let mut step = 0.5 * e.radius;
+    while step > 1e-3 * e.radius {
+        // The 2d axis moves of R-length `step` (along R⁻¹'s columns).
+        let mut probes = Vec::with_capacity(2 * d * d);
+        for k in 0..d {
+            for s in [-1.0, 1.0] {
+                for i in 0..d {
+                    probes.push(best[i] + s * step * r_inv[(i, k)]);
+                }
+            }
+        }
+        let vs = candidate.values(env, &probes);
+        let mut moved = false;
+        for (p, &v) in probes.chunks(d).zip(&vs) {
+            if v < best_v && q.norm_at(p) <= reach * e.radius {
+                best_v = v;
+                best = p.to_vec();
+                moved = true;
+            }
+        }
+        if !moved {
+            step *= 0.5;
+        }
+    }
+    let r = q.norm_at(&best);
+    (best, r)
+}
+
+/// Proves T, or returns None when V's minimum near x* lies in E (T is not needed).
+pub fn quadratic_basin(
+    env: &dyn Env,
+    policy: &nn::Policy,
+    candidate: &dyn Candidate,
+    e: &Ellipsoid,
+) -> Result<Option<Basin>, String> {
+    let sp = env.spec();
+    let d = sp.state_dim;
+    let q = EllipsoidQuadratic::of(e);
+    let (_, v_min_r) = v_minimum_near(env, candidate, &q, e, BASIN_REACH);
+    if v_min_r <= e.radius {
+        return Ok(None);
+    }
+    // T's bounding box must lie in D: T ⊂ D, so F maps T into T ⊂ D.
+    let p_inv = (e.r.transpose() * &e.r)
+        .try_inverse()
+        .ok_or("E's quadratic is singular")?;
+    let axis = |k: usize| p_inv[(k, k)].sqrt();
+    let in_domain = (0..d)
+        .map(|k| {
+            let room = (e.centre[k] - sp.domain[k].0).min(sp.domain[k].1 - e.centre[k]);
+            0.99 * room / axis(k)
+        })
+        .fold(f64::INFINITY, f64::min);
+    let cap = (BASIN_REACH * e.radius)
+        .min(BASIN_MARGIN * v_min_r)
+        .min(in_domain);
+    let half: Vec<f64> = (0..d).map(|k| cap * axis(k)).collect();
+    let lo: Vec<f64> = (0..d)
+        .map(|k| (e.centre[k] - half[k].next_up()).next_down())
+        .collect();
+    let hi: Vec<f64> = (0..d)
+        .map(|k| (e.centre[k] + half[k].next_up()).next_up())
+        .collect();
+    let min_width: Vec<f64> = (0..d)
+        .map(|k| (hi[k] - lo[k]) / f64::from(1u32 << BASIN_MAX_DEPTH))
+        .collect();
+    let ev = Evaluator {
+        env,
+        closed_loop: ClosedLoopBound::new(env, policy).map_err(|e| e.to_string())?,
+        candidate: &q,
+        contraction: 1.0,
+        invariant: sp.invariant.clone(),
+        domain: sp.domain.clone(),
+    };
+    // ρ² so far: every box that meets {Q ≤ rho2} and is not in E is proven.
+    let mut rho2 = Iv::point(cap).sqr().lo;
+    let mut limited_by = format!(
+        "nothing below its cap, {BASIN_MARGIN}× the R-distance of V's minimum near x* ({v_min_r:.4e}) or {BASIN_REACH}× E's radius"
+    );
+    let mut pending: Vec<BoxPair> = super::local::sub_boxes(&lo, &hi, 4);
+    // Proven boxes with Q's lower bound over them and their margin ε_box.
+    let mut proven: Vec<(BoxPair, f64, f64)> = Vec::new();
+    let mut evaluated = 0u64;
+    while !pending.is_empty() {
+        let bounds = ev.evaluate(&pending);
+        evaluated += pending.len() as u64;
+        let mut next = Vec::new();
+        for (b, bb) in pending.into_iter().zip(bounds) {
+            // bb.v encloses Q over the box, bb.g_hi bounds Q(F(x)) − Q(x).
+            if bb.v.lo > rho2 || e.contains_box(&b.0, &b.1) {
+                continue;
+            }
+            if bb.g_hi < 0.0 {
+                proven.push((b, bb.v.lo, -bb.g_hi));
+                continue;
+            }
+            let splittable = (0..d).any(|k| b.1[k] - b.0[k] > 1.5 * min_width[k]);
+            if splittable && evaluated + 2 * (next.len() as u64 + 1) <= BASIN_MAX_BOXES {
+                let k = (0..d)
+                    .max_by(|&a, &c| {
+                        ((b.1[a] - b.0[a]) / min_width[a])
+                            .total_cmp(&((b.1[c] - b.0[c]) / min_width[c]))
+                    })
+                    .expect("d ≥ 1");
+                let mid = 0.5 * (b.0[k] + b.1[k]);
+                let (mut left, mut right) = (b.clone(), b.clone());
+                left.1[k] = mid;
+                right.0[k] = mid;
+                next.push(left);
+                next.push(right);
+            } else {
+                // Undecided at the smallest width or the budget: T stops short of it.
+                let below = bb.v.lo.max(0.0).next_down();
+                if below < rho2 {
+                    rho2 = below;
+                    let why = if bb.g_centre_lo >= 0.0 {
+                        "Q does not fall at its centre"
+                    } else if splittable {
+                        "the box budget was spent before it was decided"
+                    } else {
+                        "Q's decrease could not be decided at the smallest width"
+                    };
+                    limited_by = format!(
+                        "the box [{}] at R-distance {:.4e}: {why}",
+                        super::fmt_box(&b.0, &b.1),
+                        below.max(0.0).sqrt()
+                    );
+                }
+            }
+        }
+        pending = next;
+    }
+    // The square root rounded down, and below the cap's, which the first boxes cover
+    // with a hair to spare.
+    let rho = rho2.max(0.0).sqrt().next_down().min(cap.next_down());
+    if !(rho > e.radius) {
+        return Err(format!(
+            "V's minimum near x* lies at R-distance {v_min_r:.4e}, outside E (radius {:.4e}), and Q's decrease could not be proven beyond E: {limited_by}",
+            e.radius
+        ));
+    }
+    proven.retain(|(_, q_lo, _)| *q_lo <= rho2);
+    let margin = proven
+        .iter()
+        .map(|(_, _, m)| *m)
+        .fold(f64::INFINITY, f64::min);
+    let covering: Vec<BoxPair> = proven.into_iter().map(|(b, _, _)| b).collect();
+    let gap = Iv::point(rho).sqr().sub(Iv::point(e.radius).sqr()).hi;
+    let max_steps = if margin.is_finite() && margin > 0.0 {
+        (gap / margin).ceil().max(1.0) as u64
+    } else {
+        1
+    };
+    let half: Vec<f64> = (0..d).map(|k| rho * axis(k)).collect();
+    let box_lo: Vec<f64> = (0..d)
+        .map(|k| (e.centre[k] - half[k]).next_down())
+        .collect();
+    let box_hi: Vec<f64> = (0..d).map(|k| (e.centre[k] + half[k]).next_up()).collect();
+    // V over T: over the proven boxes that meet T, and over E's bounding box.
+    let mut v = e.v;
+    for chunk in covering.chunks(4096) {
+        let w = super::local::v_over_boxes(env, candidate, chunk);
+        v = Iv::new(v.lo.min(w.lo), v.hi.max(w.hi));
+    }
+    Ok(Some(Basin {
+        set: Ellipsoid {
+            centre: e.centre.clone(),
+            r: e.r.clone(),
+            radius: rho,
+            contraction: e.contraction,
+            ultimate_radius: e.ultimate_radius,
+            box_lo,
+            box_hi,
+            v,
+        },
+        evaluated,
+        proven_boxes: covering.len() as u64,
+        max_steps,
+        v_minimum_radius: v_min_r,
+        limited_by,
+    }))
+}
