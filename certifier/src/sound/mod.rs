@@ -298,7 +298,7 @@ fn level_search(
                 // undecided ones per round.
                 let mut all = all;
                 all.sort_by(|&a, &b| join[a].total_cmp(&join[b]));
-                all.truncate((all.len() / 4).max(LOWEST_FIRST_MIN).min(all.len()));
+                all.truncate((all.len() / 2).max(LOWEST_FIRST_MIN).min(all.len()));
                 all
             } else if near.is_empty() {
                 all
