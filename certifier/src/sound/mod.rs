@@ -294,8 +294,9 @@ fn level_search(
             if !funnel_refine {
                 // With T as the target every level the search could settle on is
                 // above V's maximum over T, and the boxes that join lowest decide
-                // whether any is provable: they get the budget first, a quarter of the
-                // undecided ones per round.
+                // whether any is provable: they get the budget first, half of the
+                // undecided ones per round (a quarter cost the car twice the rounds,
+                // each of which redoes the join levels, the index and the funnel).
                 let mut all = all;
                 all.sort_by(|&a, &b| join[a].total_cmp(&join[b]));
                 all.truncate((all.len() / 2).max(LOWEST_FIRST_MIN).min(all.len()));
