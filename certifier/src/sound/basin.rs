@@ -23,7 +23,7 @@
 
 use super::bounds::ClosedLoopBound;
 use super::local::Ellipsoid;
-use super::paving::Evaluator;
+use super::paving::{BoxBounds, Evaluator};
 use crate::candidates::Candidate;
 use envs::interval::{Iv, Tv};
 use envs::Env;
@@ -38,7 +38,7 @@ pub const BASIN_REACH: f64 = 16.0;
 pub const BASIN_MARGIN: f64 = 2.0;
 
 /// Boxes the proof of T may evaluate.
-pub const BASIN_MAX_BOXES: u64 = 400_000;
+pub const BASIN_MAX_BOXES: u64 = 1_600_000;
 
 /// Bisections of T's bounding box per axis, at most: a box this small that is still
 /// undecided caps T's radius below it.
@@ -217,8 +217,12 @@ pub fn quadratic_basin(
     while !pending.is_empty() {
         let bounds = ev.evaluate(&pending);
         evaluated += pending.len() as u64;
+        // Inner boxes first: where the budget runs out, it caps T's radius at the
+        // innermost box left undecided, so it is spent from the inside out.
+        let mut round: Vec<(BoxPair, BoxBounds)> = pending.into_iter().zip(bounds).collect();
+        round.sort_by(|a, b| a.1.v.lo.total_cmp(&b.1.v.lo));
         let mut next = Vec::new();
-        for (b, bb) in pending.into_iter().zip(bounds) {
+        for (b, bb) in round {
             // bb.v encloses Q over the box, bb.g_hi bounds Q(F(x)) − Q(x).
             if bb.v.lo > rho2 || e.contains_box(&b.0, &b.1) {
                 continue;
