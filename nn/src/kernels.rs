@@ -353,7 +353,7 @@ unsafe fn tanh_inplace_avx2_fma(xs: &mut [f32]) {
 /// an odd degree-13 numerator over an even degree-6 denominator, with |x| clamped to
 /// 7.905 (where the approximation has reached 1 to within f32 rounding). The absolute
 /// error against the exact tanh is below 1e-6 everywhere (relative below 1e-6 for
-/// |x| ≥ 1e-30) and the result is clamped to [−1, 1]; unlike libm's `tanhf` it is
+/// |x| ≥ 1e-30, tested on the same sweeps) and the result is clamped to [−1, 1]; unlike libm's `tanhf` it is
 /// branch-free, so the loop vectorises (≈ 20× faster). NaN propagates. It is monotone
 /// only up to its error: the rational function wiggles by a few ulp (≤ 6e-7 absolute)
 /// near |x| ≈ 7.8.
@@ -429,6 +429,31 @@ mod tests {
                 assert_eq!(tn, -t, "not odd at {x}");
             }
             assert!(max_err < 1e-6, "max abs error {max_err}");
+        }
+        // Relative accuracy, which the certifier's per-box error bound relies on: on the
+        // whole sweep, and on a logarithmic one from 1e-30 to 12.
+        for ts in both(&xs) {
+            for (&x, &t) in xs.iter().zip(&ts) {
+                let exact = (x as f64).tanh();
+                assert!(
+                    (t as f64 - exact).abs() <= 1e-6 * exact.abs(),
+                    "relative error {} at {x}",
+                    ((t as f64 - exact) / exact).abs()
+                );
+            }
+        }
+        let logs: Vec<f32> = (0..=200_000)
+            .map(|i| 10f64.powf(-30.0 + 31.08 * i as f64 / 200_000.0) as f32)
+            .collect();
+        for ts in both(&logs) {
+            for (&x, &t) in logs.iter().zip(&ts) {
+                let exact = (x as f64).tanh();
+                assert!(
+                    (t as f64 - exact).abs() <= 1e-6 * exact,
+                    "relative error {} at {x}",
+                    ((t as f64 - exact) / exact).abs()
+                );
+            }
         }
         // Relative accuracy near zero.
         let small = [1e-30f32, 1e-8, 3e-4, 5e-4, 1e-3, 0.1];

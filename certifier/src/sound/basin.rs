@@ -17,9 +17,14 @@
 //! T lies in D. The level search then uses T where it would use E: V's decrease is
 //! needed only outside T, and the level must exceed V's maximum over T, so T ⊂ S.
 //!
-//! T is grown only when V's minimum near x* lies outside E, and only as far as needed to
-//! hold that minimum with a margin: a larger T raises the lowest level the search may
-//! settle on. Pendulum's critic has its minimum in E, and its certificate is unchanged.
+//! T is grown only when V's minimum near x* lies outside E, and only as far as needed: a
+//! larger T raises the lowest level the search may settle on. Two things say how far V
+//! fails near x*, both only to choose T's radius (nothing sampled enters the proof):
+//! V's minimum (no box holding it can be proven), and the farthest point of a sample
+//! around E where V does not fall along the closed loop. Sampled violations alone do
+//! not call for T: next to E the funnel proves what V cannot, and a T built for them
+//! raised the level past what the search could prove on Pendulum's fixture. Pendulum's
+//! critic has its minimum in E, and its certificate is unchanged.
 
 use super::bounds::ClosedLoopBound;
 use super::local::Ellipsoid;
@@ -37,7 +42,16 @@ pub const BASIN_REACH: f64 = 16.0;
 /// is proven): the boxes around the minimum where V cannot fall must lie inside T too.
 pub const BASIN_MARGIN: f64 = 2.0;
 
-/// Boxes the proof of T may evaluate.
+/// T's radius is at least this many times the R-distance of the farthest sampled point
+/// where V does not fall: the level search needs V's decrease over whole boxes outside
+/// T, so the region where it fails must lie inside T with room for those boxes.
+pub const BASIN_VIOLATION_MARGIN: f64 = 1.5;
+
+/// Points sampled between E and [`BASIN_REACH`]·ρ_E to find where V does not fall.
+pub const BASIN_SAMPLES: usize = 20_000;
+
+/// Boxes the proof of T may evaluate. A box at whose centre Q does not fall caps T's
+/// radius at once, so the budget goes to boxes that can still be proven.
 pub const BASIN_MAX_BOXES: u64 = 1_600_000;
 
 /// Bisections of T's bounding box per axis, at most: a box this small that is still
@@ -111,19 +125,22 @@ pub struct Basin {
     pub max_steps: u64,
     /// The R-distance from x* of V's minimum near x*, which T was grown to hold.
     pub v_minimum_radius: f64,
+    /// The R-distance from x* of the farthest sampled point near E where V does not
+    /// fall (0 when there is none), which T was grown to hold too.
+    pub violation_radius: f64,
     /// Why T is not larger.
     pub limited_by: String,
 }
 
 /// V's lowest point near x*: a pattern search from x* in E's coordinates, within
-/// `reach`·ρ_E. Returns the point and its R-distance from x*.
+/// `reach`·ρ_E. Returns its R-distance from x*.
 fn v_minimum_near(
     env: &dyn Env,
     candidate: &dyn Candidate,
     q: &EllipsoidQuadratic,
     e: &Ellipsoid,
     reach: f64,
-) -> (Vec<f64>, f64) {
+) -> f64 {
     let d = e.centre.len();
     let r_inv =
         e.r.clone()
@@ -155,21 +172,84 @@ fn v_minimum_near(
             step *= 0.5;
         }
     }
-    let r = q.norm_at(&best);
-    (best, r)
+    q.norm_at(&best)
 }
 
-/// Proves T, or returns None when V's minimum near x* lies in E (T is not needed).
+/// The R-distance of the farthest of [`BASIN_SAMPLES`] points between E and
+/// `reach`·ρ_E (in D) where V does not fall as the level search needs it to,
+/// V(F(x)) − v_lo ≥ contraction·(V(x) − v_lo) with v_lo V's lower bound on E; 0 if
+/// none. The radii are log-uniform, so every shell near E is looked at as closely as
+/// the far ones. A fixed seed: the same checkpoint gets the same T.
+fn farthest_violation_near(
+    env: &dyn Env,
+    policy: &nn::Policy,
+    candidate: &dyn Candidate,
+    e: &Ellipsoid,
+    reach: f64,
+    contraction: f64,
+) -> f64 {
+    use rand::{Rng, SeedableRng};
+    let sp = env.spec();
+    let d = e.centre.len();
+    let Some(r_inv) = e.r.clone().try_inverse() else {
+        return 0.0;
+    };
+    let mut rng = rand::rngs::StdRng::seed_from_u64(0x7ba5_1a00);
+    let mut points = Vec::with_capacity(BASIN_SAMPLES * d);
+    let mut radii = Vec::with_capacity(BASIN_SAMPLES);
+    while radii.len() < BASIN_SAMPLES {
+        // A direction uniform on the sphere (rejection from the cube), a log-uniform
+        // R-radius, and the point x* + R⁻¹u.
+        let u: Vec<f64> = (0..d).map(|_| rng.gen_range(-1.0..1.0)).collect();
+        let n = u.iter().map(|x| x * x).sum::<f64>().sqrt();
+        if !(n > 1e-3 && n <= 1.0) {
+            continue;
+        }
+        let r = e.radius * reach.powf(rng.gen_range(0.0..1.0));
+        let x: Vec<f64> = (0..d)
+            .map(|i| e.centre[i] + (0..d).map(|k| r_inv[(i, k)] * u[k] * r / n).sum::<f64>())
+            .collect();
+        if (0..d).any(|k| !(x[k] >= sp.domain[k].0 && x[k] <= sp.domain[k].1)) {
+            continue;
+        }
+        points.extend_from_slice(&x);
+        radii.push(r);
+    }
+    let v = candidate.values(env, &points);
+    let mut next = points;
+    crate::closed_loop::closed_loop_step(env, policy, &mut next);
+    for x in next.chunks_mut(d) {
+        env.canonicalize(x);
+    }
+    let v_next = candidate.values(env, &next);
+    let v_lo = e.v.lo;
+    radii
+        .iter()
+        .zip(v.iter().zip(&v_next))
+        .filter(|(_, (v, vn))| !(**vn - v_lo < contraction * (**v - v_lo)))
+        .map(|(r, _)| *r)
+        .fold(0.0, f64::max)
+}
+
+/// Proves T, or returns None when V's minimum near x* lies in E and V falls at every
+/// sampled point outside E (T is not needed). `contraction` is the level search's
+/// decrease factor for W = V − v_offset.
 pub fn quadratic_basin(
     env: &dyn Env,
     policy: &nn::Policy,
     candidate: &dyn Candidate,
     e: &Ellipsoid,
+    contraction: f64,
 ) -> Result<Option<Basin>, String> {
     let sp = env.spec();
     let d = sp.state_dim;
     let q = EllipsoidQuadratic::of(e);
-    let (_, v_min_r) = v_minimum_near(env, candidate, &q, e, BASIN_REACH);
+    let v_min_r = v_minimum_near(env, candidate, &q, e, BASIN_REACH);
+    let violation_r = farthest_violation_near(env, policy, candidate, e, BASIN_REACH, contraction);
+    // Only V's minimum decides whether T is built: next to E the funnel proves what V
+    // cannot, and a T built for sampled violations alone raised the level past what the
+    // search could prove on the README's worked example. Once T is needed, the
+    // violations size it.
     if v_min_r <= e.radius {
         return Ok(None);
     }
@@ -185,7 +265,7 @@ pub fn quadratic_basin(
         })
         .fold(f64::INFINITY, f64::min);
     let cap = (BASIN_REACH * e.radius)
-        .min(BASIN_MARGIN * v_min_r)
+        .min((BASIN_MARGIN * v_min_r).max(BASIN_VIOLATION_MARGIN * violation_r))
         .min(in_domain);
     let half: Vec<f64> = (0..d).map(|k| cap * axis(k)).collect();
     let lo: Vec<f64> = (0..d)
@@ -208,7 +288,7 @@ pub fn quadratic_basin(
     // ρ² so far: every box that meets {Q ≤ rho2} and is not in E is proven.
     let mut rho2 = Iv::point(cap).sqr().lo;
     let mut limited_by = format!(
-        "nothing below its cap, {BASIN_MARGIN}× the R-distance of V's minimum near x* ({v_min_r:.4e}) or {BASIN_REACH}× E's radius"
+        "nothing below its cap: {BASIN_MARGIN}× the R-distance of V's minimum near x* ({v_min_r:.4e}) or {BASIN_VIOLATION_MARGIN}× that of the farthest sampled point where V does not fall ({violation_r:.4e}), at most {BASIN_REACH}× E's radius"
     );
     let mut pending: Vec<BoxPair> = super::local::sub_boxes(&lo, &hi, 4);
     // Proven boxes with Q's lower bound over them and their margin ε_box.
@@ -231,14 +311,31 @@ pub fn quadratic_basin(
                 proven.push((b, bb.v.lo, -bb.g_hi));
                 continue;
             }
+            if bb.g_centre_lo >= 0.0 && bb.v_centre < rho2 {
+                // Q does not fall at the centre: T stops short of it now, so the budget
+                // is not spent refining what lies beyond. The rest of the box below the
+                // new radius is still to be proven (lowering ρ² never undoes a proof).
+                rho2 = (bb.v_centre * (1.0 - 1e-12)).max(0.0);
+                limited_by = format!(
+                    "Q does not fall at the centre of the box [{}], at R-distance {:.4e}",
+                    super::fmt_box(&b.0, &b.1),
+                    rho2.sqrt()
+                );
+            }
             let splittable = (0..d).any(|k| b.1[k] - b.0[k] > 1.5 * min_width[k]);
             if splittable && evaluated + 2 * (next.len() as u64 + 1) <= BASIN_MAX_BOXES {
-                let k = (0..d)
-                    .max_by(|&a, &c| {
-                        ((b.1[a] - b.0[a]) / min_width[a])
-                            .total_cmp(&((b.1[c] - b.0[c]) / min_width[c]))
-                    })
-                    .expect("d ≥ 1");
+                // Along the axis where the decrease bound's slope times the width is
+                // largest (as the level search splits), else the longest one.
+                let k = if b.1[bb.split] - b.0[bb.split] > 1.5 * min_width[bb.split] {
+                    bb.split
+                } else {
+                    (0..d)
+                        .max_by(|&a, &c| {
+                            ((b.1[a] - b.0[a]) / min_width[a])
+                                .total_cmp(&((b.1[c] - b.0[c]) / min_width[c]))
+                        })
+                        .expect("d ≥ 1")
+                };
                 let mid = 0.5 * (b.0[k] + b.1[k]);
                 let (mut left, mut right) = (b.clone(), b.clone());
                 left.1[k] = mid;
@@ -272,7 +369,7 @@ pub fn quadratic_basin(
     let rho = rho2.max(0.0).sqrt().next_down().min(cap.next_down());
     if !(rho > e.radius) {
         return Err(format!(
-            "V's minimum near x* lies at R-distance {v_min_r:.4e}, outside E (radius {:.4e}), and Q's decrease could not be proven beyond E: {limited_by}",
+            "V's minimum near x* lies at R-distance {v_min_r:.4e} and V does not fall at a sampled point at {violation_r:.4e}, one of them outside E (radius {:.4e}), and Q's decrease could not be proven beyond E: {limited_by}",
             e.radius
         ));
     }
@@ -314,6 +411,7 @@ pub fn quadratic_basin(
         proven_boxes: covering.len() as u64,
         max_steps,
         v_minimum_radius: v_min_r,
+        violation_radius: violation_r,
         limited_by,
     }))
 }

@@ -10,9 +10,10 @@
 //!
 //! The weights are the checkpoint's f32 numbers, taken exactly; tanh is the exact
 //! function (libm, widened by [`envs::interval::LIBM_SLACK`]). What the deployed f32
-//! policy computes differs from that by at most [`PolicyBound::action_error`], and the
-//! closed-loop enclosure widens the action by it, so the certificate covers the deployed
-//! controller, not only the exact-arithmetic one.
+//! policy computes differs from that by at most [`PolicyBound::action_error`] anywhere
+//! in the domain, and by at most a bound computed over each box where that is smaller
+//! ([`NetBound::enclose_deployed`]); the closed-loop enclosure widens the action by it,
+//! so the certificate covers the deployed controller, not only the exact-arithmetic one.
 
 use envs::interval::{Iv, Tv};
 use envs::Env;
@@ -105,6 +106,38 @@ impl NetBound {
     /// Encloses the net's output for `n` boxes: `inputs` holds `in_dim` quantities per
     /// box (box-major), each with `nd` slopes; returns `out_dim` per box.
     pub fn enclose(&self, inputs: &[Tv], n: usize, nd: usize) -> Vec<Tv> {
+        self.enclose_tracking(inputs, n, nd, None).0
+    }
+
+    /// As [`NetBound::enclose`], and per box a bound on how far nn's deployed f32 forward
+    /// pass (f32 dot products in any order, the fast tanh) can be from the exact net
+    /// anywhere in the box, given `e_in`, the inputs' deployed error (`in_dim` per box).
+    /// Returns `out_dim` error bounds per box, before [`PolicyBound`]'s safety factor.
+    ///
+    /// The same forward error analysis as [`PolicyBound::new`]'s, but with the box's own
+    /// magnitudes and slopes: the dot products' rounding scales with the inputs'
+    /// magnitudes over the box, a tanh passes on its input's error times its largest
+    /// slope over the box, and adds the fast tanh's relative error times its largest
+    /// output there. Near a fixed point, where a hidden unit's pre-activation is far from
+    /// 0, both are well below the domain-wide bound's 1 (on the car, about 7× smaller).
+    pub fn enclose_deployed(
+        &self,
+        inputs: &[Tv],
+        n: usize,
+        nd: usize,
+        e_in: &[f64],
+    ) -> (Vec<Tv>, Vec<f64>) {
+        assert_eq!(e_in.len(), n * self.in_dim);
+        self.enclose_tracking(inputs, n, nd, Some(e_in))
+    }
+
+    fn enclose_tracking(
+        &self,
+        inputs: &[Tv],
+        n: usize,
+        nd: usize,
+        e_in: Option<&[f64]>,
+    ) -> (Vec<Tv>, Vec<f64>) {
         let per = 1 + nd;
         let cols = n * per;
         let mut rows = self.in_dim;
@@ -123,9 +156,41 @@ impl NetBound {
             }
         }
         let mut spread = Vec::new();
-        for layer in &self.layers {
+        // The deployed error, column-major `rows × n` (one column per box).
+        let mut err: Vec<f64> = e_in.map(|e| e.to_vec()).unwrap_or_default();
+        for (li, layer) in self.layers.iter().enumerate() {
             let g = layer.gamma;
             let out = layer.rows;
+            // The deployed pre-activations' error: |W|·e for the inputs' error, and the
+            // f32 dot product's rounding γₙ₊₁·(|b| + |W|·|x̃|), |x̃| ≤ |x| + e the
+            // deployed inputs' magnitude (at most 1 after a tanh, which nn clamps).
+            let mut e_pre = Vec::new();
+            if e_in.is_some() {
+                let g32 = gamma(layer.cols + 1, U32);
+                let mag: Vec<f64> = (0..n * rows)
+                    .map(|q| {
+                        let (b, i) = (q / rows, q % rows);
+                        let c = b * per * rows + i;
+                        let m = (mid[c].abs() + rad[c] + err[q]).next_up();
+                        if li > 0 {
+                            m.min(1.0)
+                        } else {
+                            m
+                        }
+                    })
+                    .collect();
+                let mut prop = vec![0.0; out * n];
+                let mut size = vec![0.0; out * n];
+                dgemm(out, layer.cols, n, &layer.wabs, &err, &mut prop);
+                dgemm(out, layer.cols, n, &layer.wabs, &mag, &mut size);
+                e_pre = (0..out * n)
+                    .map(|q| {
+                        let total = prop[q] + g32 * (size[q] + layer.b[q % out].abs());
+                        // The f64 sums above round too: a relative hair covers them.
+                        (total * (1.0 + 1e-10)).next_up()
+                    })
+                    .collect();
+            }
             // r + γ|m|, rounded up.
             spread.clear();
             spread.extend(
@@ -159,6 +224,10 @@ impl NetBound {
                     for j in 0..out {
                         let (m0, r0) = (zm[c0 * out + j], zr[c0 * out + j]);
                         let z = Iv::mid_rad(m0, r0);
+                        if e_in.is_some() {
+                            let q = b * out + j;
+                            e_pre[q] = deployed_activation_error(act, z, e_pre[q]);
+                        }
                         let (t, slope) = match act {
                             Activation::Tanh => {
                                 let t = if r0 < 1e-9 {
@@ -204,6 +273,7 @@ impl NetBound {
             mid = zm;
             rad = zr;
             rows = out;
+            err = e_pre;
         }
         let mut res = Vec::with_capacity(n * self.out_dim);
         for b in 0..n {
@@ -217,7 +287,44 @@ impl NetBound {
                 res.push(t);
             }
         }
-        res
+        (res, err)
+    }
+}
+
+/// The deployed error after an activation whose exact input lies in `z` and whose
+/// deployed input is within `e` of it: the activation's largest slope over the widened
+/// interval times `e`, plus, for tanh, the fast tanh's error at its largest output there
+/// (relative [`FAST_TANH_RELATIVE_ERROR`], and [`FAST_TANH_ERROR_FLOOR`] absolute).
+fn deployed_activation_error(act: Activation, z: Iv, e: f64) -> f64 {
+    let lo = (z.lo - e).next_down();
+    let hi = (z.hi + e).next_up();
+    if !(lo <= hi) {
+        return f64::INFINITY;
+    }
+    match act {
+        Activation::Tanh => {
+            // |x| over the widened interval: its least and largest.
+            let least = if lo <= 0.0 && hi >= 0.0 {
+                0.0
+            } else {
+                lo.abs().min(hi.abs())
+            };
+            let largest = lo.abs().max(hi.abs());
+            // libm's tanh is within an ulp or two: shrink it before it bounds a slope
+            // from above, grow it before it bounds an output.
+            let t_least = (least.tanh() * (1.0 - 1e-14)).max(0.0);
+            let slope = (1.0 - t_least * t_least).next_up().min(1.0);
+            let t_largest = (largest.tanh() * (1.0 + 1e-14)).min(1.0);
+            (slope * e + FAST_TANH_RELATIVE_ERROR * t_largest + FAST_TANH_ERROR_FLOOR).next_up()
+        }
+        // max(0, x) is exact in f32 and 1-Lipschitz, and 0 where both inputs are ≤ 0.
+        Activation::Relu => {
+            if hi <= 0.0 {
+                0.0
+            } else {
+                e
+            }
+        }
     }
 }
 
@@ -292,6 +399,15 @@ impl NormBound {
 /// Error bound of the deployed fast tanh (nn's rational approximation) against tanh:
 /// the bound `nn` documents and tests on a dense sweep of f32 inputs.
 pub const FAST_TANH_ERROR: f64 = 1e-6;
+
+/// The fast tanh's relative error bound, |fast_tanh(x) − tanh(x)| ≤ 1e-6·|tanh(x)|
+/// for |x| ≥ 1e-30, as `nn` documents and tests on the same dense sweep and on a
+/// logarithmic one down to 1e-30.
+pub const FAST_TANH_RELATIVE_ERROR: f64 = 1e-6;
+
+/// An absolute term under the relative bound, for |x| < 1e-30 (where the fast tanh is
+/// x·(1 ± 1e-6) up to f32's subnormal rounding, far below this).
+pub const FAST_TANH_ERROR_FLOOR: f64 = 1e-30;
 
 /// The policy mean network with its normaliser.
 pub struct PolicyBound {
@@ -406,6 +522,22 @@ impl<'a> ClosedLoopBound<'a> {
     /// The actions and next states of `n` boxes (`x` holds `state_dim` coordinates per
     /// box, each with `nd` slopes), with the deployed action error handled as `how`.
     pub fn step(&self, x: &[Tv], n: usize, nd: usize, how: ActionError) -> (Vec<Tv>, Vec<Tv>) {
+        let (u, next, _) = self.step_deployed(x, n, nd, how);
+        (u, next)
+    }
+
+    /// As [`ClosedLoopBound::step`], and the deployed action error bound used for each
+    /// box (`act_dim` per box): the smaller of the domain-wide
+    /// [`PolicyBound::action_error`] and the box's own (see
+    /// [`NetBound::enclose_deployed`]). With [`ActionError::Slope`], slot
+    /// `state_dim + k` of box b ranges over ± the k-th of box b's bounds.
+    pub fn step_deployed(
+        &self,
+        x: &[Tv],
+        n: usize,
+        nd: usize,
+        how: ActionError,
+    ) -> (Vec<Tv>, Vec<Tv>, Vec<f64>) {
         let sp = self.env.spec();
         let (d, od, ad) = (sp.state_dim, sp.obs_dim, sp.act_dim);
         let mut obs = vec![Tv::constant(Iv::ZERO, nd); n * od];
@@ -415,12 +547,34 @@ impl<'a> ClosedLoopBound<'a> {
                 .observe_enclosure(&x[b * d..(b + 1) * d], &mut obs[b * od..(b + 1) * od]);
             debug_assert!(ok);
         }
+        // The deployed observation's error, as PolicyBound::new has it over the domain,
+        // from the box's own observation magnitudes.
+        let mut e_in = Vec::with_capacity(n * od);
+        for b in 0..n {
+            let mag: Vec<f64> = obs[b * od..(b + 1) * od]
+                .iter()
+                .map(|o| o.v.mag())
+                .collect();
+            let e_obs: Vec<f64> = mag.iter().map(|m| m * (U32 + 1e-15)).collect();
+            e_in.extend(self.policy.norm.deployed_error(&e_obs, &mag));
+        }
         self.policy.norm.apply(&mut obs);
-        let mut u = self.policy.net.enclose(&obs, n, nd);
+        let (mut u, e_net) = self.policy.net.enclose_deployed(&obs, n, nd, &e_in);
+        let errors: Vec<f64> = (0..n * ad)
+            .map(|q| {
+                let local = e_net[q] * 1.01 + 1e-12;
+                let global = self.policy.action_error[q % ad];
+                if local < global {
+                    local
+                } else {
+                    global
+                }
+            })
+            .collect();
         for b in 0..n {
             for k in 0..ad {
                 let t = &mut u[b * ad + k];
-                let e = self.policy.action_error[k];
+                let e = errors[b * ad + k];
                 let perturbed = match how {
                     ActionError::Exact => *t,
                     ActionError::Widen => t.widen(e),
@@ -440,7 +594,7 @@ impl<'a> ClosedLoopBound<'a> {
         for t in next.iter_mut() {
             *t = t.widen(self.rounding);
         }
-        (u, next)
+        (u, next, errors)
     }
 }
 
@@ -572,5 +726,55 @@ mod tests {
             );
         }
         assert!(worst > 0.0);
+    }
+
+    /// The per-box bound holds for the deployed policy at every state of the box, and it
+    /// is tighter than the domain-wide one (what makes E provable on the car).
+    #[test]
+    fn deployed_policy_within_each_boxs_own_action_error() {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(6);
+        let mlp = Mlp::new(&[3, 64, 64, 1], 1.0, &mut rng);
+        let mut norm = RunningNorm::new(3, 10.0, true);
+        norm.mean = vec![0.1, -0.2, 0.3];
+        norm.var = vec![0.5, 0.4, 9.0];
+        let policy = nn::Policy {
+            squashed: None,
+            version: 0,
+            norm,
+            mean: mlp,
+            dist: nn::DiagGaussian::new(1, 0.0),
+        };
+        let env = envs::Pendulum::default();
+        let cl = ClosedLoopBound::new(&env, &policy).unwrap();
+        let global = cl.policy.action_error[0];
+        let (mut tighter, mut boxes) = (0, 0);
+        for _ in 0..300 {
+            let w = [rng.gen_range(1e-4..0.1), rng.gen_range(1e-4..0.4)];
+            let lo = [rng.gen_range(-3.1..3.0), rng.gen_range(-7.9..7.5)];
+            let hi = [lo[0] + w[0], lo[1] + w[1]];
+            let (_, _, errors) =
+                cl.step_deployed(&Tv::box_coordinates(&lo, &hi), 1, 2, ActionError::Widen);
+            let bound = errors[0];
+            assert!(bound <= global);
+            boxes += 1;
+            tighter += usize::from(bound < 0.5 * global);
+            for _ in 0..20 {
+                let s = [rng.gen_range(lo[0]..hi[0]), rng.gen_range(lo[1]..hi[1])];
+                let mut o = [0.0f32; 3];
+                env.observe(&s, &mut o);
+                let dep = policy.act_mean(&nn::Mat::from_column_slice(3, 1, &o))[(0, 0)] as f64;
+                // The exact action, before the clip (the deployed one is compared unclipped).
+                let mut obs = vec![Tv::constant(Iv::ZERO, 0); 3];
+                env.observe_enclosure(&Tv::box_coordinates(&s, &s), &mut obs);
+                cl.policy.norm.apply(&mut obs);
+                let exact = cl.policy.net.enclose(&obs, 1, 0)[0].v;
+                let gap = (dep - exact.lo).abs().max((dep - exact.hi).abs());
+                assert!(gap <= bound + exact.width(), "{gap} > {bound} at {s:?}");
+            }
+        }
+        assert!(
+            tighter * 2 > boxes,
+            "{tighter} of {boxes} boxes have half the global bound"
+        );
     }
 }

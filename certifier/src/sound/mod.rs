@@ -660,10 +660,11 @@ pub fn certify_sound(
     let basin_started = Instant::now();
     let mut basin_failed = None;
     let basin = match &ellipsoid {
-        Ok(e) => basin::quadratic_basin(env.as_ref(), policy, candidate, e).unwrap_or_else(|why| {
-            basin_failed = Some(why);
-            None
-        }),
+        Ok(e) => basin::quadratic_basin(env.as_ref(), policy, candidate, e, contraction)
+            .unwrap_or_else(|why| {
+                basin_failed = Some(why);
+                None
+            }),
         Err(_) => None,
     };
     if let Some(b) = &basin {
@@ -671,6 +672,9 @@ pub fn certify_sound(
             radius = b.set.radius,
             boxes = b.proven_boxes,
             max_steps = b.max_steps,
+            v_minimum_radius = b.v_minimum_radius,
+            violation_radius = b.violation_radius,
+            limited_by = %b.limited_by,
             seconds = basin_started.elapsed().as_secs_f64(),
             "quadratic basin T around E"
         );
@@ -1200,7 +1204,7 @@ pub fn certify_sound(
         mc_success_fraction: mc_success,
         reasons,
         assumptions: vec![
-            format!("the closed loop is the policy mean with actions clipped to the action bounds, as the actors and the certifier's simulator run it; the deployed f32 forward pass differs from the exact-arithmetic network by at most {:?} per action (a forward error analysis with f32's unit roundoff and nn's fast tanh error bound of {:.0e}, which nn tests on a dense sweep), and every bound holds for any action within that distance", cl.policy.action_error, bounds::FAST_TANH_ERROR),
+            format!("the closed loop is the policy mean with actions clipped to the action bounds, as the actors and the certifier's simulator run it; the deployed f32 forward pass differs from the exact-arithmetic network by at most {:?} per action (a forward error analysis with f32's unit roundoff and nn's fast tanh error bound of {:.0e}, which nn tests on a dense sweep), and on each box by the same analysis over that box where it is smaller (the box's own magnitudes and tanh slopes, and the fast tanh's relative error bound of {:.0e}, tested on the same sweep and a logarithmic one); every bound holds for any action within that distance", cl.policy.action_error, bounds::FAST_TANH_ERROR, bounds::FAST_TANH_RELATIVE_ERROR),
             format!("V is the critic's exact real-valued function of its f32 weights (tanh from libm, widened by {:.0e} relative); the f64 simulator's step lies within {:.0e} of the exact step for canonical states", envs::interval::LIBM_SLACK, cl.rounding),
             "periodic axes are covered a hair past one f64 period, since the f64 value of 2π is below the true one".into(),
         ],

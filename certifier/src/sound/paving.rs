@@ -423,14 +423,17 @@ impl Evaluator<'_> {
             xs.extend((0..d).map(|k| Tv::coordinate(Iv::new(lo[k], hi[k]), k, nd)));
             cs.extend((0..d).map(|k| Tv::constant(Iv::point(0.5 * (lo[k] + hi[k])), 0)));
         }
-        let (_, fx) = self.closed_loop.step(&xs, n, nd, ActionError::Slope);
+        let (_, fx, errors) = self
+            .closed_loop
+            .step_deployed(&xs, n, nd, ActionError::Slope);
         let (_, fc) = self.closed_loop.step(&cs, n, 0, ActionError::Exact);
+        let ad = sp.act_dim;
         (0..n)
             .map(|b| {
                 let (lo, hi) = &boxes[b];
                 let mut c: Vec<f64> = lo.iter().zip(hi).map(|(a, b)| 0.5 * (a + b)).collect();
                 let mut xiv: Vec<Iv> = (0..d).map(|j| Iv::new(lo[j], hi[j])).collect();
-                for e in &self.closed_loop.policy.action_error {
+                for e in &errors[b * ad..(b + 1) * ad] {
                     xiv.push(Iv::new(-e, *e));
                     c.push(0.0);
                 }
@@ -462,8 +465,11 @@ impl Evaluator<'_> {
             cs.extend(c.iter().map(|&v| Tv::constant(Iv::point(v), 0)));
             centres.push(c);
         }
-        let (_, fx) = self.closed_loop.step(&xs, n, nd, ActionError::Slope);
+        let (_, fx, errors) = self
+            .closed_loop
+            .step_deployed(&xs, n, nd, ActionError::Slope);
         let (_, fc) = self.closed_loop.step(&cs, n, 0, ActionError::Exact);
+        let ad = sp.act_dim;
         let env = self.env;
         let none = || panic!("candidate without an interval extension");
         let vx = self.candidate.enclose(env, &xs, n, nd).unwrap_or_else(none);
@@ -476,7 +482,7 @@ impl Evaluator<'_> {
                 let (lo, hi) = &boxes[b];
                 let mut c = centres[b].clone();
                 let mut xiv: Vec<Iv> = (0..d).map(|j| Iv::new(lo[j], hi[j])).collect();
-                for e in &self.closed_loop.policy.action_error {
+                for e in &errors[b * ad..(b + 1) * ad] {
                     xiv.push(Iv::new(-e, *e));
                     c.push(0.0);
                 }
