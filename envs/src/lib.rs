@@ -17,7 +17,9 @@
 //! which has the interval extension that certification needs), and a [`Quadrotor`]
 //! (Luukkonen's 12-state Newton–Euler model, four rotor speeds) tracking a reference
 //! that flies at constant speed and altitude, in error coordinates; it has no interval
-//! extension and is certified by sampling. [`make`] builds them by id.
+//! extension and is certified by sampling. With the `mujoco` feature, gymnasium's
+//! MuJoCo Hopper-v5 and Walker2d-v5 too ([`mujoco::Locomotion`], bit-identical to
+//! gymnasium's on the same MuJoCo build; certified by sampling). [`make`] builds them by id.
 //!
 //! What it deliberately is not: a learner-facing API. The learner never sees equations,
 //! only the transitions actors send; nothing here is imported by the learner except
@@ -25,6 +27,8 @@
 
 pub mod car;
 pub mod interval;
+#[cfg(feature = "mujoco")]
+pub mod mujoco;
 mod pendulum;
 pub mod quadrotor;
 mod vec_env;
@@ -252,7 +256,15 @@ pub const ENV_IDS: &[&str] = &[
     "car-slice-v8",
     "car-slice-v11",
     "quadrotor",
+    #[cfg(feature = "mujoco")]
+    "hopper",
+    #[cfg(feature = "mujoco")]
+    "walker2d",
 ];
+
+/// The environments that need MuJoCo, known to [`make`] only in a build with the `mujoco`
+/// feature (`cargo build --release --features mujoco`; `envs/mujoco/setup.sh` first).
+pub const MUJOCO_ENV_IDS: &[&str] = &["hopper", "walker2d"];
 
 /// Looks an environment up by id.
 pub fn make(id: &str) -> anyhow::Result<Arc<dyn Env>> {
@@ -267,9 +279,58 @@ pub fn make(id: &str) -> anyhow::Result<Arc<dyn Env>> {
         "car-slice-v8" => Ok(Arc::new(CarSlice::new("car-slice-v8", 8.0))),
         "car-slice-v11" => Ok(Arc::new(CarSlice::new("car-slice-v11", 11.0))),
         "quadrotor" => Ok(Arc::new(Quadrotor::tracking())),
+        #[cfg(feature = "mujoco")]
+        "hopper" => Ok(Arc::new(mujoco::Locomotion::hopper()?)),
+        #[cfg(feature = "mujoco")]
+        "walker2d" => Ok(Arc::new(mujoco::Locomotion::walker2d()?)),
+        #[cfg(not(feature = "mujoco"))]
+        mujoco_id if MUJOCO_ENV_IDS.contains(&mujoco_id) => anyhow::bail!(
+            "{mujoco_id:?} is a MuJoCo environment, and this build has no MuJoCo: build with `--features mujoco` (for polyc: `cargo build --release --features mujoco`, after `eval \"$(envs/mujoco/setup.sh)\"`; README, \"MuJoCo environments\")"
+        ),
         other => anyhow::bail!(
             "unknown environment {other:?}; known: {}",
             ENV_IDS.join(", ")
         ),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    /// Without the feature, asking for a MuJoCo environment says how to get one.
+    #[cfg(not(feature = "mujoco"))]
+    #[test]
+    fn a_mujoco_id_without_the_feature_says_to_build_with_it() {
+        for id in super::MUJOCO_ENV_IDS {
+            assert!(!super::ENV_IDS.contains(id));
+            let Err(e) = super::make(id) else {
+                panic!("{id} made without MuJoCo");
+            };
+            let msg = e.to_string();
+            assert!(
+                msg.contains("--features mujoco") && msg.contains(id),
+                "{msg}"
+            );
+        }
+    }
+
+    #[cfg(feature = "mujoco")]
+    #[test]
+    fn the_mujoco_ids_are_registered_with_the_feature() {
+        for id in super::MUJOCO_ENV_IDS {
+            assert!(super::ENV_IDS.contains(id));
+            assert_eq!(super::make(id).unwrap().spec().id, *id);
+        }
+    }
+
+    #[test]
+    fn an_unknown_id_lists_the_known_ones() {
+        let Err(e) = super::make("hoper") else {
+            panic!("a misspelt id made an environment");
+        };
+        let msg = e.to_string();
+        assert!(
+            msg.contains("unknown environment") && msg.contains("pendulum"),
+            "{msg}"
+        );
     }
 }
