@@ -47,13 +47,13 @@ pub fn run_id(s: &str) -> Result<String, String> {
 
 pub fn env_id(s: &str) -> Result<String, String> {
     if envs::ENV_IDS.contains(&s) {
-        Ok(s.to_string())
-    } else {
-        Err(format!(
-            "unknown environment {s:?}; known: {}",
-            envs::ENV_IDS.join(", ")
-        ))
+        return Ok(s.to_string());
     }
+    // `make` says why: an unknown id, or a MuJoCo one in a build without `--features mujoco`.
+    Err(match envs::make(s) {
+        Err(e) => e.to_string(),
+        Ok(_) => format!("environment {s:?} is missing from envs::ENV_IDS"),
+    })
 }
 
 pub fn positive_usize(s: &str) -> Result<usize, String> {
