@@ -154,6 +154,28 @@ pub fn default_grid(d: usize) -> Vec<usize> {
     vec![k.max(3); d]
 }
 
+/// Cells the sampling method's default display grid has at most: the quadrotor's 3¹².
+pub const MAX_DISPLAY_GRID_CELLS: usize = 531_441;
+
+/// The sampling method's display grid of a `d`-dimensional domain when none is given:
+/// [`default_grid`], but with 1 cell (the slice through the domain's centre) on the axes
+/// past those whose 3 cells already make [`MAX_DISPLAY_GRID_CELLS`]. Three cells on each of
+/// 18 axes (the MuJoCo hopper's state) are 3.9e8 environment steps, on 27 (the walker's)
+/// 7.6e12, more than a display is worth or memory holds; up to 12 axes nothing changes.
+pub fn default_display_grid(d: usize) -> Vec<usize> {
+    let mut cells = 1usize;
+    default_grid(d)
+        .into_iter()
+        .map(|n| match cells.checked_mul(n) {
+            Some(t) if t <= MAX_DISPLAY_GRID_CELLS => {
+                cells = t;
+                n
+            }
+            _ => 1,
+        })
+        .collect()
+}
+
 /// The mode and method a certificate of `env` gets when none is asked for: a sound
 /// proof on a grid when the environment has interval extensions (Pendulum, the car's
 /// slices), else the paper's heuristic Almost Lyapunov check on uniform samples (the
@@ -171,7 +193,10 @@ impl CertifyConfig {
     pub fn for_env(&self, spec: &envs::EnvSpec) -> CertifyConfig {
         let mut c = self.clone();
         if c.grid.is_empty() {
-            c.grid = default_grid(spec.state_dim);
+            c.grid = match c.method {
+                Method::Grid => default_grid(spec.state_dim),
+                Method::Sampling => default_display_grid(spec.state_dim),
+            };
         }
         c
     }
@@ -331,6 +356,37 @@ mod tests {
         assert_eq!(default_grid(2), vec![301, 301]);
         assert_eq!(default_grid(3), vec![43; 3]);
         assert_eq!(default_grid(12), vec![3; 12]);
+    }
+
+    /// The sampling method's display grid stays within the quadrotor's 3¹² cells: past
+    /// 12 axes (the MuJoCo hopper's 18, the walker's 27) the rest are centre slices.
+    #[test]
+    fn default_display_grids_stop_at_the_quadrotors_cell_count() {
+        for d in [2, 3, 12] {
+            assert_eq!(default_display_grid(d), default_grid(d), "{d}");
+        }
+        for d in [13, 18, 27, 64] {
+            let g = default_display_grid(d);
+            assert_eq!(g.len(), d);
+            assert_eq!(g[..12], [3; 12], "{d}");
+            assert!(g[12..].iter().all(|&n| n == 1), "{d}: {g:?}");
+            assert_eq!(g.iter().product::<usize>(), MAX_DISPLAY_GRID_CELLS);
+        }
+        let mut spec = envs::make("quadrotor").unwrap().spec().clone();
+        let sampling = CertifyConfig {
+            mode: Mode::Almost,
+            method: Method::Sampling,
+            ..Default::default()
+        };
+        assert_eq!(sampling.for_env(&spec).grid, vec![3; 12]);
+        spec.state_dim = 18; // all for_env reads
+        let g = sampling.for_env(&spec).grid;
+        assert_eq!(
+            (g.len(), g.iter().product::<usize>()),
+            (18, MAX_DISPLAY_GRID_CELLS)
+        );
+        // The grid method keeps its own default (and its own check of ≥ 3 cells per axis).
+        assert_eq!(CertifyConfig::default().for_env(&spec).grid, vec![3; 18]);
         let spec = envs::make("car-slice-v8").unwrap().spec().clone();
         assert_eq!(CertifyConfig::default().for_env(&spec).grid, vec![43; 3]);
         let given = CertifyConfig {

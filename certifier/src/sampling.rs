@@ -26,12 +26,12 @@ use std::sync::Arc;
 use std::time::Instant;
 
 /// The grid the sampling method evaluates V and L V on for display: `cfg.grid` when it
-/// has one count per state axis, else [`crate::config::default_grid`].
+/// has one count per state axis, else [`crate::config::default_display_grid`].
 pub fn display_grid(sp: &EnvSpec, cfg: &CertifyConfig) -> Vec<usize> {
     if cfg.grid.len() == sp.state_dim {
         return cfg.grid.clone();
     }
-    crate::config::default_grid(sp.state_dim)
+    crate::config::default_display_grid(sp.state_dim)
 }
 
 /// Certifies with `cfg.samples` uniform samples of the domain instead of a grid; the
