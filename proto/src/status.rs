@@ -359,11 +359,15 @@ pub struct SoundReport {
     pub funnel_leaves: u64,
     #[serde(default)]
     pub funnel_max_steps: u64,
-    /// The quadratic basin T = {x : ‖R(x − local_centre)‖₂ ≤ basin_radius} ⊇ E, proven
-    /// when V's minimum near x* lies outside E: ‖R(x − x*)‖² falls every step on T \ E,
+    /// The quadratic basin T = {x : ‖R_T(x − local_centre)‖₂ ≤ basin_radius} ⊇ E, proven
+    /// when V's minimum near x* lies outside E: ‖R_T(x − x*)‖² falls every step on T \ E,
     /// and the level search works outside T instead of E. 0 when T was not needed.
     #[serde(default)]
     pub basin_radius: f64,
+    /// R_T, row-major: E's R, or another Lyapunov factor of the Jacobian at x* when that
+    /// reaches farther. Empty when T was not needed.
+    #[serde(default)]
+    pub basin_r: Vec<f64>,
     /// Boxes covering T \ E with the decrease proven, and the most steps any trajectory
     /// from T needs to be in E.
     #[serde(default)]
@@ -783,6 +787,7 @@ mod tests {
             funnel_leaves: 0,
             funnel_max_steps: 0,
             basin_radius: 0.0,
+            basin_r: vec![],
             basin_boxes: 0,
             basin_max_steps: 0,
         };

@@ -13,8 +13,16 @@
 //! that meets T and is not inside E has Q(F(x)) − Q(x) ≤ −ε_box < 0 over the whole box
 //! (interval arithmetic, mean-value form, the deployed inference's action error
 //! included). Then F maps T into itself (Q falls), no fixed point lies in T \ E, and a
-//! trajectory from T is in E within ⌈(ρ_T² − ρ_E²)/ε⌉ steps, ε the smallest margin.
-//! T lies in D. The level search then uses T where it would use E: V's decrease is
+//! trajectory from T is in E within ⌈ρ_T²/ε⌉ steps, ε the smallest margin. T lies in D.
+//!
+//! E's quadratic need not be the one that reaches far enough: on the car's seeds 1, 3
+//! and 4 it stops falling about 0.11 from x* (in E's R-norm) while V fails out to
+//! 0.12–0.16. So T's quadratic Q' = ‖R'(x − x*)‖² is chosen by a sample: E's own when it
+//! falls at every sampled point out to where T must reach, else, among the Lyapunov
+//! factors R' of the Jacobian at x* for the axis weights [`BASIN_WEIGHTS`] (every
+//! combination) and the γs of [`BASIN_GAMMAS`], the one that reaches farthest relative
+//! to what T needs. The sample only chooses; the proof is the boxes', and E ⊂ T is
+//! proven (λP − P' positive definite with λρ_E² ≤ ρ_T²), so that F(E) ⊂ E ⊂ T. The level search then uses T where it would use E: V's decrease is
 //! needed only outside T, and the level must exceed V's maximum over T, so T ⊂ S.
 //!
 //! T is grown only when V's minimum near x* lies outside E, and only as far as needed: a
@@ -133,14 +141,14 @@ pub struct Basin {
 }
 
 /// V's lowest point near x*: a pattern search from x* in E's coordinates, within
-/// `reach`·ρ_E. Returns its R-distance from x*.
+/// `reach`·ρ_E. Returns the point.
 fn v_minimum_near(
     env: &dyn Env,
     candidate: &dyn Candidate,
     q: &EllipsoidQuadratic,
     e: &Ellipsoid,
     reach: f64,
-) -> f64 {
+) -> Vec<f64> {
     let d = e.centre.len();
     let r_inv =
         e.r.clone()
@@ -172,32 +180,36 @@ fn v_minimum_near(
             step *= 0.5;
         }
     }
-    q.norm_at(&best)
+    best
 }
 
-/// The R-distance of the farthest of [`BASIN_SAMPLES`] points between E and
-/// `reach`·ρ_E (in D) where V does not fall as the level search needs it to,
-/// V(F(x)) − v_lo ≥ contraction·(V(x) − v_lo) with v_lo V's lower bound on E; 0 if
-/// none. The radii are log-uniform, so every shell near E is looked at as closely as
-/// the far ones. A fixed seed: the same checkpoint gets the same T.
-fn farthest_violation_near(
+/// [`BASIN_SAMPLES`] points between E and `reach`·ρ_E (in D), their images under the
+/// closed loop, and whether V does not fall there as the level search needs it to,
+/// V(F(x)) − v_lo ≥ contraction·(V(x) − v_lo) with v_lo V's lower bound on E. The radii
+/// are log-uniform, so every shell near E is looked at as closely as the far ones. A
+/// fixed seed: the same checkpoint gets the same T. Nothing sampled enters the proof.
+struct Sample {
+    points: Vec<f64>,
+    images: Vec<f64>,
+    v_fails: Vec<bool>,
+}
+
+fn sample_near(
     env: &dyn Env,
     policy: &nn::Policy,
     candidate: &dyn Candidate,
     e: &Ellipsoid,
     reach: f64,
     contraction: f64,
-) -> f64 {
+) -> Option<Sample> {
     use rand::{Rng, SeedableRng};
     let sp = env.spec();
     let d = e.centre.len();
-    let Some(r_inv) = e.r.clone().try_inverse() else {
-        return 0.0;
-    };
+    let r_inv = e.r.clone().try_inverse()?;
     let mut rng = rand::rngs::StdRng::seed_from_u64(0x7ba5_1a00);
     let mut points = Vec::with_capacity(BASIN_SAMPLES * d);
-    let mut radii = Vec::with_capacity(BASIN_SAMPLES);
-    while radii.len() < BASIN_SAMPLES {
+    let mut count = 0;
+    while count < BASIN_SAMPLES {
         // A direction uniform on the sphere (rejection from the cube), a log-uniform
         // R-radius, and the point x* + R⁻¹u.
         let u: Vec<f64> = (0..d).map(|_| rng.gen_range(-1.0..1.0)).collect();
@@ -213,27 +225,151 @@ fn farthest_violation_near(
             continue;
         }
         points.extend_from_slice(&x);
-        radii.push(r);
+        count += 1;
     }
     let v = candidate.values(env, &points);
-    let mut next = points;
-    crate::closed_loop::closed_loop_step(env, policy, &mut next);
-    for x in next.chunks_mut(d) {
+    let mut images = points.clone();
+    crate::closed_loop::closed_loop_step(env, policy, &mut images);
+    for x in images.chunks_mut(d) {
         env.canonicalize(x);
     }
-    let v_next = candidate.values(env, &next);
+    let v_next = candidate.values(env, &images);
     let v_lo = e.v.lo;
-    radii
+    let v_fails = v
         .iter()
-        .zip(v.iter().zip(&v_next))
-        .filter(|(_, (v, vn))| !(**vn - v_lo < contraction * (**v - v_lo)))
-        .map(|(r, _)| *r)
-        .fold(0.0, f64::max)
+        .zip(&v_next)
+        .map(|(v, vn)| !(*vn - v_lo < contraction * (*v - v_lo)))
+        .collect();
+    Some(Sample {
+        points,
+        images,
+        v_fails,
+    })
 }
 
-/// Proves T, or returns None when V's minimum near x* lies in E and V falls at every
-/// sampled point outside E (T is not needed). `contraction` is the level search's
-/// decrease factor for W = V − v_offset.
+/// The weights of the Lyapunov equations whose solutions are tried as T's quadratic,
+/// per state axis (all combinations, up to [`BASIN_WEIGHTED_MAX_DIM`] dimensions).
+pub const BASIN_WEIGHTS: [f64; 5] = [0.01, 0.1, 1.0, 10.0, 100.0];
+
+/// Where γ lies between the spectral radius at x* and 1 in the Lyapunov equations tried.
+pub const BASIN_GAMMAS: [f64; 3] = [0.5, 0.75, 0.9];
+
+/// Up to this many state dimensions, T's quadratic is chosen among the weighted
+/// Lyapunov solutions; above, T uses E's.
+pub const BASIN_WEIGHTED_MAX_DIM: usize = 4;
+
+/// What the sample says of one quadratic Q' = ‖R'(x − x*)‖² for T.
+struct QuadraticFit {
+    r: DMatrix<f64>,
+    /// The R'-radius T must reach: past V's minimum and the points where V does not
+    /// fall (with their margins), and past E.
+    needed: f64,
+    /// The R'-radius below which Q' falls at every sampled point and the sample reaches
+    /// everywhere.
+    front: f64,
+    /// That, and T's bounding box lies in D.
+    feasible: f64,
+    /// The R'-radius up to which T's bounding box lies in D and the sample reaches.
+    in_domain: f64,
+    v_min_r: f64,
+    violation_r: f64,
+}
+
+fn fit(
+    r: DMatrix<f64>,
+    e: &Ellipsoid,
+    sample: &Sample,
+    v_min: &[f64],
+    domain: &[(f64, f64)],
+) -> Option<QuadraticFit> {
+    let d = e.centre.len();
+    let q = EllipsoidQuadratic {
+        centre: e.centre.clone(),
+        r,
+    };
+    let e_r_inv = e.r.clone().try_inverse()?;
+    let r_inv = q.r.clone().try_inverse()?;
+    // ‖RR'⁻¹‖ says how far the sample (an R-ball) reaches in R'.
+    let shrink = (&e.r * &r_inv).singular_values().max();
+    let reach = BASIN_REACH * e.radius / shrink;
+    let mut front = reach;
+    let mut violation_r: f64 = 0.0;
+    for (i, (x, y)) in sample
+        .points
+        .chunks(d)
+        .zip(sample.images.chunks(d))
+        .enumerate()
+    {
+        let qx = q.norm_at(x);
+        if q.norm_at(y) >= qx && !e.contains_box(x, x) {
+            front = front.min(qx);
+        }
+        if sample.v_fails[i] && !e.contains_box(x, x) {
+            violation_r = violation_r.max(qx);
+        }
+    }
+    let p_inv = (q.r.transpose() * &q.r).try_inverse()?;
+    let in_domain = (0..d)
+        .map(|k| {
+            let room = (e.centre[k] - domain[k].0).min(domain[k].1 - e.centre[k]);
+            0.99 * room / p_inv[(k, k)].sqrt()
+        })
+        .fold(f64::INFINITY, f64::min);
+    let v_min_r = q.norm_at(v_min);
+    // ‖R'R⁻¹‖·ρ_E: how far E reaches in R'.
+    let e_reach = e.radius * (&q.r * &e_r_inv).singular_values().max();
+    Some(QuadraticFit {
+        needed: (BASIN_MARGIN * v_min_r)
+            .max(BASIN_VIOLATION_MARGIN * violation_r)
+            .max(1.05 * e_reach),
+        front,
+        feasible: front.min(in_domain),
+        in_domain: in_domain.min(reach),
+        v_min_r,
+        violation_r,
+        r: q.r,
+    })
+}
+
+/// Whether E ⊂ T' = {‖R'(x − x*)‖ ≤ ρ}: λ·P − P' is proven positive definite (interval
+/// Sylvester criterion, P = RᵀR and P' = R'ᵀR' in interval arithmetic) for a λ with
+/// λ·ρ_E² ≤ ρ², so Q' ≤ λ·Q ≤ λ·ρ_E² ≤ ρ² on E.
+fn contains_e(e: &Ellipsoid, r: &DMatrix<f64>, rho: f64) -> bool {
+    if r == &e.r {
+        // Q' is Q: E ⊂ T exactly when ρ_E ≤ ρ.
+        return Iv::point(e.radius).sqr().hi <= Iv::point(rho).sqr().lo;
+    }
+    let d = e.centre.len();
+    let gram = |m: &DMatrix<f64>| -> Vec<Iv> {
+        (0..d * d)
+            .map(|q| {
+                let (i, j) = (q / d, q % d);
+                let mut s = Iv::ZERO;
+                for k in 0..d {
+                    s = s.add(Iv::point(m[(k, i)]).mul(Iv::point(m[(k, j)])));
+                }
+                s
+            })
+            .collect()
+    };
+    let (p, p2) = (gram(&e.r), gram(r));
+    let Some(e_r_inv) = e.r.clone().try_inverse() else {
+        return false;
+    };
+    let top = (r * e_r_inv).singular_values().max().powi(2);
+    let lambda = top * (1.0 + 1e-6) + 1e-300;
+    if !(Iv::point(lambda).mul(Iv::point(e.radius).sqr()).hi <= Iv::point(rho).sqr().lo) {
+        return false;
+    }
+    let m: Vec<Iv> = (0..d * d).map(|q| p[q].scale(lambda).sub(p2[q])).collect();
+    (1..=d).all(|k| {
+        let rows: Vec<usize> = (0..k).collect();
+        super::local::determinant(&m, d, &rows, &rows).lo > 0.0
+    })
+}
+
+/// Proves T, or returns None when V's minimum near x* lies in E (T is not needed).
+/// `contraction` is the level search's decrease factor for W = V − v_offset.
 pub fn quadratic_basin(
     env: &dyn Env,
     policy: &nn::Policy,
@@ -243,30 +379,65 @@ pub fn quadratic_basin(
 ) -> Result<Option<Basin>, String> {
     let sp = env.spec();
     let d = sp.state_dim;
-    let q = EllipsoidQuadratic::of(e);
-    let v_min_r = v_minimum_near(env, candidate, &q, e, BASIN_REACH);
-    let violation_r = farthest_violation_near(env, policy, candidate, e, BASIN_REACH, contraction);
+    let v_min = v_minimum_near(env, candidate, &EllipsoidQuadratic::of(e), e, BASIN_REACH);
+    let Some(sample) = sample_near(env, policy, candidate, e, BASIN_REACH, contraction) else {
+        return Err("E's quadratic is singular".into());
+    };
+    let own =
+        fit(e.r.clone(), e, &sample, &v_min, &sp.domain).ok_or("E's quadratic is singular")?;
     // Only V's minimum decides whether T is built: next to E the funnel proves what V
     // cannot, and a T built for sampled violations alone raised the level past what the
-    // search could prove on the README's worked example. Once T is needed, the
-    // violations size it.
-    if v_min_r <= e.radius {
+    // search could prove on Pendulum's fixture and the README's worked example. Once T
+    // is needed, the violations size it too.
+    if own.v_min_r <= e.radius {
         return Ok(None);
     }
+    // T's quadratic: E's own where the sample says it falls as far as T must reach (it
+    // keeps T closest to E; D's faces limit every quadratic alike), else the weighted
+    // Lyapunov solution the sample likes best.
+    let mut chosen = own;
+    if chosen.front < chosen.needed && d <= BASIN_WEIGHTED_MAX_DIM {
+        let cl = ClosedLoopBound::new(env, policy).map_err(|e| e.to_string())?;
+        let (_, j) = super::local::at_point(&cl, &e.centre, super::bounds::ActionError::Exact);
+        let rho_j = j
+            .complex_eigenvalues()
+            .iter()
+            .map(|z| z.norm())
+            .fold(0.0, f64::max);
+        let mut best = chosen.feasible / chosen.needed;
+        for g in BASIN_GAMMAS {
+            let gamma = rho_j + g * (1.0 - rho_j);
+            for combo in 0..BASIN_WEIGHTS.len().pow(d as u32) {
+                let w: Vec<f64> = (0..d)
+                    .map(|k| {
+                        BASIN_WEIGHTS
+                            [combo / BASIN_WEIGHTS.len().pow(k as u32) % BASIN_WEIGHTS.len()]
+                    })
+                    .collect();
+                let Ok(r) = super::local::lyapunov_factor(&j, gamma, &w) else {
+                    continue;
+                };
+                if let Some(f) = fit(r, e, &sample, &v_min, &sp.domain) {
+                    let score = f.feasible / f.needed;
+                    if score > best {
+                        best = score;
+                        chosen = f;
+                    }
+                }
+            }
+        }
+    }
+    let (v_min_r, violation_r) = (chosen.v_min_r, chosen.violation_r);
+    let q = EllipsoidQuadratic {
+        centre: e.centre.clone(),
+        r: chosen.r,
+    };
     // T's bounding box must lie in D: T ⊂ D, so F maps T into T ⊂ D.
-    let p_inv = (e.r.transpose() * &e.r)
+    let p_inv = (q.r.transpose() * &q.r)
         .try_inverse()
-        .ok_or("E's quadratic is singular")?;
+        .ok_or("T's quadratic is singular")?;
     let axis = |k: usize| p_inv[(k, k)].sqrt();
-    let in_domain = (0..d)
-        .map(|k| {
-            let room = (e.centre[k] - sp.domain[k].0).min(sp.domain[k].1 - e.centre[k]);
-            0.99 * room / axis(k)
-        })
-        .fold(f64::INFINITY, f64::min);
-    let cap = (BASIN_REACH * e.radius)
-        .min((BASIN_MARGIN * v_min_r).max(BASIN_VIOLATION_MARGIN * violation_r))
-        .min(in_domain);
+    let cap = chosen.needed.min(chosen.in_domain);
     let half: Vec<f64> = (0..d).map(|k| cap * axis(k)).collect();
     let lo: Vec<f64> = (0..d)
         .map(|k| (e.centre[k] - half[k].next_up()).next_down())
@@ -367,10 +538,10 @@ pub fn quadratic_basin(
     // The square root rounded down, and below the cap's, which the first boxes cover
     // with a hair to spare.
     let rho = rho2.max(0.0).sqrt().next_down().min(cap.next_down());
-    if !(rho > e.radius) {
+    // T must hold E (then F(T) ⊂ T: E is forward invariant, and Q falls on T \ E).
+    if !contains_e(e, &q.r, rho) {
         return Err(format!(
-            "V's minimum near x* lies at R-distance {v_min_r:.4e} and V does not fall at a sampled point at {violation_r:.4e}, one of them outside E (radius {:.4e}), and Q's decrease could not be proven beyond E: {limited_by}",
-            e.radius
+            "V's minimum near x* lies at R-distance {v_min_r:.4e} and V does not fall at a sampled point at {violation_r:.4e} (in T's quadratic), one of them outside E, and Q's decrease could not be proven on an ellipsoid of it that holds E: {limited_by}"
         ));
     }
     proven.retain(|(_, q_lo, _)| *q_lo <= rho2);
@@ -379,7 +550,8 @@ pub fn quadratic_basin(
         .map(|(_, _, m)| *m)
         .fold(f64::INFINITY, f64::min);
     let covering: Vec<BoxPair> = proven.into_iter().map(|(b, _, _)| b).collect();
-    let gap = Iv::point(rho).sqr().sub(Iv::point(e.radius).sqr()).hi;
+    // Q' ≥ 0, so a trajectory can spend at most ρ²/ε steps in T \ E.
+    let gap = Iv::point(rho).sqr().hi;
     let max_steps = if margin.is_finite() && margin > 0.0 {
         (gap / margin).ceil().max(1.0) as u64
     } else {
@@ -399,7 +571,7 @@ pub fn quadratic_basin(
     Ok(Some(Basin {
         set: Ellipsoid {
             centre: e.centre.clone(),
-            r: e.r.clone(),
+            r: q.r.clone(),
             radius: rho,
             contraction: e.contraction,
             ultimate_radius: e.ultimate_radius,
@@ -414,4 +586,54 @@ pub fn quadratic_basin(
         violation_radius: violation_r,
         limited_by,
     }))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn ellipsoid(r: DMatrix<f64>, radius: f64) -> Ellipsoid {
+        let d = r.nrows();
+        Ellipsoid {
+            centre: vec![0.5; d],
+            r,
+            radius,
+            contraction: 0.9,
+            ultimate_radius: 0.0,
+            box_lo: vec![-10.0; d],
+            box_hi: vec![10.0; d],
+            v: Iv::ZERO,
+        }
+    }
+
+    /// E ⊂ T is what makes T forward invariant when T's quadratic is not E's, so it is
+    /// decided exactly where the answer is known: the unit disc lies in
+    /// {‖R'x‖ ≤ ρ} exactly when ρ ≥ ‖R'‖₂.
+    #[test]
+    fn e_lies_in_t_exactly_when_t_reaches_past_e_in_every_direction() {
+        let e = ellipsoid(DMatrix::identity(2, 2), 1.0);
+        // R' = diag(2, 0.5): ‖R'‖₂ = 2, reached along the first axis.
+        let r = DMatrix::from_row_slice(2, 2, &[2.0, 0.0, 0.0, 0.5]);
+        assert!(contains_e(&e, &r, 2.001));
+        assert!(!contains_e(&e, &r, 1.999));
+        // A rotation of it, off-diagonal: the same norm.
+        let (c, s) = (0.6f64, 0.8f64);
+        let rot = DMatrix::from_row_slice(2, 2, &[c, -s, s, c]);
+        let rr = &r * &rot;
+        assert!(contains_e(&e, &rr, 2.001));
+        assert!(!contains_e(&e, &rr, 1.999));
+        // E of radius 0.5 in the R-norm of diag(4, 1): the extreme point is (0.125, 0),
+        // where ‖R'x‖ = 0.25 for R' = diag(2, 0.5); along the second axis (0, 0.5) it is
+        // 0.25 as well.
+        let e2 = ellipsoid(DMatrix::from_row_slice(2, 2, &[4.0, 0.0, 0.0, 1.0]), 0.5);
+        assert!(contains_e(&e2, &r, 0.2501));
+        assert!(!contains_e(&e2, &r, 0.2499));
+        // T's quadratic equal to E's: ρ_T ≥ ρ_E, and nothing else, decides.
+        assert!(contains_e(&e, &DMatrix::identity(2, 2), 1.0 + 1e-12));
+        assert!(!contains_e(
+            &e,
+            &DMatrix::identity(2, 2),
+            1.0f64.next_down()
+        ));
+    }
 }

@@ -60,7 +60,11 @@ impl Ellipsoid {
 }
 
 /// Value and Jacobian (slope midpoints) of the closed loop at a point.
-fn at_point(cl: &ClosedLoopBound, x: &[f64], how: ActionError) -> (Vec<Iv>, DMatrix<f64>) {
+pub(crate) fn at_point(
+    cl: &ClosedLoopBound,
+    x: &[f64],
+    how: ActionError,
+) -> (Vec<Iv>, DMatrix<f64>) {
     let d = x.len();
     let xs = Tv::box_coordinates(x, x);
     let (_, f) = cl.step(&xs, 1, d, how);
@@ -163,7 +167,7 @@ fn verified_top_eigenvalue(a: &[Iv], d: usize) -> Option<f64> {
 
 /// The determinant of the submatrix of `b` (row-major, `d` columns) on `rows` × `cols`,
 /// in interval arithmetic by Laplace expansion along the first row.
-fn determinant(b: &[Iv], d: usize, rows: &[usize], cols: &[usize]) -> Iv {
+pub(crate) fn determinant(b: &[Iv], d: usize, rows: &[usize], cols: &[usize]) -> Iv {
     if rows.len() == 1 {
         return b[rows[0] * d + cols[0]];
     }
@@ -182,6 +186,36 @@ fn determinant(b: &[Iv], d: usize, rows: &[usize], cols: &[usize]) -> Iv {
 
 fn sqrt_up(x: f64) -> f64 {
     x.max(0.0).sqrt().next_up()
+}
+
+/// R (upper triangular) with RᵀR = P, P solving the discrete Lyapunov equation
+/// (J/γ)ᵀP(J/γ) − P = −W for the diagonal weights W, as (I − Jᵀ⊗Jᵀ/γ²) vec(P) = vec(W).
+/// Then ‖R J R⁻¹‖ < γ at the point where J is the Jacobian.
+pub(crate) fn lyapunov_factor(
+    j: &DMatrix<f64>,
+    gamma: f64,
+    weights: &[f64],
+) -> Result<DMatrix<f64>, &'static str> {
+    let d = j.nrows();
+    let jt = j.transpose() / gamma;
+    let kron = jt.kronecker(&jt);
+    let lhs = DMatrix::identity(d * d, d * d) - kron;
+    let rhs = DMatrix::from_fn(d * d, 1, |i, _| {
+        if i % (d + 1) == 0 {
+            weights[i / (d + 1)]
+        } else {
+            0.0
+        }
+    });
+    let p = lhs
+        .lu()
+        .solve(&rhs)
+        .ok_or("the Lyapunov equation at the equilibrium is singular")?;
+    let p = DMatrix::from_fn(d, d, |i, k| 0.5 * (p[(i + k * d, 0)] + p[(k + i * d, 0)]));
+    let chol = p
+        .cholesky()
+        .ok_or("the Lyapunov matrix at the equilibrium is not positive definite")?;
+    Ok(chol.l().transpose())
 }
 
 /// Finds the largest proven contraction ellipsoid around the fixed point near the
@@ -213,20 +247,8 @@ pub fn contraction_ellipsoid(
     // the fixed point itself, leaving room 1 − γ for how J varies over E.
     let spectral_radius = moduli.iter().copied().fold(0.0, f64::max);
     let gamma = 0.5 * (1.0 + spectral_radius);
-    let jt = j.transpose() / gamma;
-    let kron = jt.kronecker(&jt);
-    let lhs = DMatrix::identity(d * d, d * d) - kron;
-    let rhs = DMatrix::from_fn(d * d, 1, |i, _| if i % (d + 1) == 0 { 1.0 } else { 0.0 });
-    let p = lhs
-        .lu()
-        .solve(&rhs)
-        .ok_or("the Lyapunov equation at the equilibrium is singular")?;
-    let p = DMatrix::from_fn(d, d, |i, k| 0.5 * (p[(i + k * d, 0)] + p[(k + i * d, 0)]));
-    let chol = p
-        .clone()
-        .cholesky()
-        .ok_or("the Lyapunov matrix at the equilibrium is not positive definite")?;
-    let r = chol.l().transpose();
+    let r = lyapunov_factor(&j, gamma, &vec![1.0; d])?;
+    let p = r.transpose() * &r;
     let r_inv = r
         .clone()
         .try_inverse()

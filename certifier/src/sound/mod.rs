@@ -1034,7 +1034,7 @@ pub fn certify_sound(
     // Outside which set V's decrease is proven, and how that set reaches E.
     let target_words = match (&basin, &ellipsoid) {
         (Some(b), _) => format!(
-            "outside the ellipsoid T = {{‖R(x − x*)‖ ≤ {:.4e}}} (R and x* as E's, below)",
+            "outside the ellipsoid T = {{‖R_T(x − x*)‖ ≤ {:.4e}}} (R_T in sound.basin_r, x* as E's, below)",
             b.set.radius
         ),
         (None, Ok(e)) => format!(
@@ -1045,8 +1045,8 @@ pub fn certify_sound(
     };
     let basin_words = match (&basin, &ellipsoid) {
         (Some(b), Ok(e)) => format!(
-            "inside T but outside E = {{‖R(x − x*)‖ ≤ {:.4e}}}, ‖R(x − x*)‖² is proven to fall every step ({} boxes, the deployed inference included), so T is forward invariant, holds no fixed point but x*, and every trajectory from T is in E within {} steps (V's minimum near x* lies at R-distance {:.4e}, outside E, which is why T is needed); ",
-            e.radius, b.proven_boxes, b.max_steps, b.v_minimum_radius
+            "T holds E = {{‖R(x − x*)‖ ≤ {:.4e}}}, and inside T but outside E, ‖R_T(x − x*)‖² is proven to fall every step ({} boxes, the deployed inference included), so T is forward invariant, holds no fixed point but x*, and every trajectory from T is in E within {} steps (T is needed because V's minimum near x* lies at R_T-distance {:.4e} or V does not fall at sampled points out to {:.4e}); ",
+            e.radius, b.proven_boxes, b.max_steps, b.v_minimum_radius, b.violation_radius
         ),
         _ => String::new(),
     };
@@ -1178,6 +1178,9 @@ pub fn certify_sound(
         funnel_leaves: funnel_in_s.0,
         funnel_max_steps: funnel_in_s.1,
         basin_radius: basin.as_ref().map_or(0.0, |b| b.set.radius),
+        basin_r: basin
+            .as_ref()
+            .map_or_else(Vec::new, |b| b.set.r.transpose().as_slice().to_vec()),
         basin_boxes: basin.as_ref().map_or(0, |b| b.proven_boxes),
         basin_max_steps: basin.as_ref().map_or(0, |b| b.max_steps),
     };
