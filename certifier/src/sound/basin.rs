@@ -138,6 +138,27 @@ pub struct Basin {
     pub violation_radius: f64,
     /// Why T is not larger.
     pub limited_by: String,
+    /// V's least value at sampled points outside T: the points sampled around E and
+    /// [`BASIN_SAMPLES`] uniform points of D. Not a bound; the level search uses it only
+    /// to choose its offset (see [`Basin::level_offset`]), and checks W ≥ 0 box by box.
+    pub v_sampled_outside: f64,
+}
+
+impl Basin {
+    /// The offset v₀ of W = V − v₀ for the level search outside T: most of the way from
+    /// V's lower bound over T's covering boxes (loose: interval bounds over whole boxes)
+    /// up to V's least sampled value outside T. The rate condition W(F) < (1 − aΔt)·W asks
+    /// for a fall of aΔt·(V − v₀), so a loose v₀ makes it fail where V does fall (the
+    /// car's seed 3: a fall of 2.9e-4 where 1.1e-3 was asked). A v₀ above V somewhere in
+    /// S \ T is no unsoundness: the search checks W ≥ 0 on every box and stops there.
+    pub fn level_offset(&self) -> f64 {
+        let lo = self.set.v.lo;
+        if self.v_sampled_outside.is_finite() && self.v_sampled_outside > lo {
+            lo + 0.9 * (self.v_sampled_outside - lo)
+        } else {
+            lo
+        }
+    }
 }
 
 /// V's lowest point near x*: a pattern search from x* in E's coordinates, within
@@ -568,6 +589,24 @@ pub fn quadratic_basin(
         let w = super::local::v_over_boxes(env, candidate, chunk);
         v = Iv::new(v.lo.min(w.lo), v.hi.max(w.hi));
     }
+    // V's least sampled value outside T: around E, and uniform over D.
+    let v_sampled_outside = {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand::rngs::StdRng::seed_from_u64(0x7ba5_1a01);
+        let mut points = sample.points.clone();
+        for _ in 0..BASIN_SAMPLES {
+            for r in &sp.domain {
+                points.push(rng.gen_range(r.0..r.1));
+            }
+        }
+        let values = candidate.values(env, &points);
+        points
+            .chunks(d)
+            .zip(&values)
+            .filter(|(x, _)| q.norm_at(x) > rho)
+            .map(|(_, v)| *v)
+            .fold(f64::INFINITY, f64::min)
+    };
     Ok(Some(Basin {
         set: Ellipsoid {
             centre: e.centre.clone(),
@@ -585,6 +624,7 @@ pub fn quadratic_basin(
         v_minimum_radius: v_min_r,
         violation_radius: violation_r,
         limited_by,
+        v_sampled_outside,
     }))
 }
 

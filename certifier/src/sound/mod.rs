@@ -689,7 +689,8 @@ pub fn certify_sound(
     let deadline = started + std::time::Duration::from_secs_f64(cfg.sound_time_limit_s);
     let (search, v_offset) = match &target {
         Ok(e) => {
-            let v_offset = e.v.lo;
+            // With T, an offset nearer V's least value outside it (see level_offset).
+            let v_offset = basin.as_ref().map_or(e.v.lo, |b| b.level_offset());
             let skip = |x: &[f64]| e.contains_box(x, x);
             let start = heuristic_start_level(&sp, &cfg.grid, &values, &decrease, &skip);
             (
