@@ -688,21 +688,26 @@ mod tests {
         }
     }
 
-    /// The deployed f32 forward pass stays within the stated action error bound.
-    #[test]
-    fn deployed_policy_within_action_error() {
-        let mut rng = rand::rngs::StdRng::seed_from_u64(5);
-        let mlp = Mlp::new(&[3, 64, 64, 1], 1.0, &mut rng);
+    /// A random obs→64→64→1 tanh policy with a non-trivial normaliser, for Pendulum.
+    fn pendulum_test_policy(rng: &mut rand::rngs::StdRng) -> nn::Policy {
+        let mlp = Mlp::new(&[3, 64, 64, 1], 1.0, rng);
         let mut norm = RunningNorm::new(3, 10.0, true);
         norm.mean = vec![0.1, -0.2, 0.3];
         norm.var = vec![0.5, 0.4, 9.0];
-        let policy = nn::Policy {
+        nn::Policy {
             squashed: None,
             version: 0,
             norm,
             mean: mlp,
             dist: nn::DiagGaussian::new(1, 0.0),
-        };
+        }
+    }
+
+    /// The deployed f32 forward pass stays within the stated action error bound.
+    #[test]
+    fn deployed_policy_within_action_error() {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(5);
+        let policy = pendulum_test_policy(&mut rng);
         let env = envs::Pendulum::default();
         let pb = PolicyBound::new(&policy, &observation_magnitudes(&env).unwrap());
         assert!(pb.action_error[0] < 1e-2, "{:?}", pb.action_error);
@@ -733,17 +738,7 @@ mod tests {
     #[test]
     fn deployed_policy_within_each_boxs_own_action_error() {
         let mut rng = rand::rngs::StdRng::seed_from_u64(6);
-        let mlp = Mlp::new(&[3, 64, 64, 1], 1.0, &mut rng);
-        let mut norm = RunningNorm::new(3, 10.0, true);
-        norm.mean = vec![0.1, -0.2, 0.3];
-        norm.var = vec![0.5, 0.4, 9.0];
-        let policy = nn::Policy {
-            squashed: None,
-            version: 0,
-            norm,
-            mean: mlp,
-            dist: nn::DiagGaussian::new(1, 0.0),
-        };
+        let policy = pendulum_test_policy(&mut rng);
         let env = envs::Pendulum::default();
         let cl = ClosedLoopBound::new(&env, &policy).unwrap();
         let global = cl.policy.action_error[0];
