@@ -416,9 +416,9 @@ pub fn quadratic_basin(
     // T's quadratic: E's own where the sample says it falls as far as T must reach (it
     // keeps T closest to E; D's faces limit every quadratic alike), else the weighted
     // Lyapunov solution the sample likes best.
+    let cl = ClosedLoopBound::new(env, policy).map_err(|e| e.to_string())?;
     let mut chosen = own;
     if chosen.front < chosen.needed && d <= BASIN_WEIGHTED_MAX_DIM {
-        let cl = ClosedLoopBound::new(env, policy).map_err(|e| e.to_string())?;
         let (_, j) = super::local::at_point(&cl, &e.centre, super::bounds::ActionError::Exact);
         let rho_j = j
             .complex_eigenvalues()
@@ -471,7 +471,7 @@ pub fn quadratic_basin(
         .collect();
     let ev = Evaluator {
         env,
-        closed_loop: ClosedLoopBound::new(env, policy).map_err(|e| e.to_string())?,
+        closed_loop: cl,
         candidate: &q,
         contraction: 1.0,
         invariant: sp.invariant.clone(),
