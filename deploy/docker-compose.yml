@@ -14,6 +14,7 @@
 #   POLYC_BATCH_SIZE              transitions per update (auto: the env's default, 1024; quadrotor 4096)
 #   POLYC_CHECKPOINT_EVERY        updates between checkpoints (auto: 5; quadrotor 25)
 #   POLYC_MAX_ENV_STEPS           the learner's step budget (auto: 300000; quadrotor 2000000; 0 = none)
+#   POLYC_POLISH_UPDATES          critic-only updates on the final policy before its certificate (80)
 #   POLYC_N_ENVS, POLYC_N_STEPS   per actor: environments (2), steps per segment (1024)
 #   POLYC_CERT_GRID               certifier grid (auto: 301x301 for pendulum, 43x43x43 for the car's slice)
 #   POLYC_MC_TRIALS               certifier Monte-Carlo trials (1000)
@@ -55,6 +56,7 @@ services:
       - --batch-size=${POLYC_BATCH_SIZE:-auto}
       - --checkpoint-every=${POLYC_CHECKPOINT_EVERY:-auto}
       - --max-env-steps=${POLYC_MAX_ENV_STEPS:-auto}
+      - --critic-polish-updates=${POLYC_POLISH_UPDATES:-80}
       - --runs-dir=/runs
       - --resume
       - --linger

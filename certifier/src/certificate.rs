@@ -104,6 +104,9 @@ impl Subject<'_> {
             sound: None,
             mc_success_lower_bound: None,
             mc_confidence: None,
+            // Set by `certify_checkpoint_with`, which knows the environment's own
+            // coordinates of the equilibrium.
+            equilibrium_hold: None,
             elapsed_s: self.started.elapsed().as_secs_f64(),
         }
     }
@@ -133,8 +136,12 @@ fn heuristic_claim(cfg: &CertifyConfig, f: &Findings) -> String {
         ),
     };
     format!(
-        "Heuristic, not a proof: {what}; {rule}; fixed points of the closed loop are not excluded from the set; the Monte-Carlo figure is a sample of trajectories."
+        "{HEURISTIC_LABEL}{what}; {rule}; fixed points of the closed loop are not excluded from the set; the Monte-Carlo figure is a sample of trajectories."
     )
 }
+
+/// How every heuristic claim begins, so that whatever else a claim says, a reader (or a
+/// dashboard) sees first that it is no proof.
+pub const HEURISTIC_LABEL: &str = "Heuristic, not a proof: ";
 
 pub use proto::status::rfc3339_now;

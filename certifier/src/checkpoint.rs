@@ -35,6 +35,11 @@ pub fn certify_checkpoint_with(
     let env = cfg.certification_env(&ckpt.env)?;
     let policy = runfiles::policy_from_checkpoint(ckpt)?;
     let (mut cert, landscape) = certify_on(&env, &policy, ckpt, cfg, candidate)?;
+    note_equilibrium_hold(
+        &mut cert,
+        crate::closed_loop::equilibrium_hold(env.as_ref(), &policy, &cfg.for_env(env.spec())),
+        env.spec().dt,
+    );
     if let Some(scope) = env.certification_scope() {
         // A sub-system's certificate says so where a reader looks first.
         cert.claim = format!("Scope: {scope}. {}", cert.claim);
@@ -59,6 +64,37 @@ pub fn certify_checkpoint_with(
         }
     }
     Ok((cert, landscape))
+}
+
+/// Puts the equilibrium check into `cert`. A controller that leaves D from x* itself
+/// refutes every invariant set in D around x*: the verdict is `not_validated` whatever
+/// the level search found, with the reason first and in the claim.
+fn note_equilibrium_hold(cert: &mut Certificate, hold: proto::status::EquilibriumHold, dt: f64) {
+    if let Some(why) = crate::closed_loop::refuted_because(&hold, dt) {
+        if cert.verdict == "validated" {
+            // Cannot happen for a sound proof of the same model (its S is invariant and
+            // holds x*) unless the f64 simulation and the enclosure disagree: say so.
+            cert.reasons.push(format!(
+                "the level search validated a set that the simulation from the equilibrium leaves ({} certificate): the simulation wins",
+                cert.soundness
+            ));
+            cert.verdict = "not_validated".into();
+            cert.cells_certified = 0;
+            cert.certified_volume_fraction = 0.0;
+        }
+        cert.reasons.insert(0, why.clone());
+        // A heuristic claim keeps its label first; the refutation follows it.
+        use crate::certificate::HEURISTIC_LABEL;
+        cert.claim = match cert.claim.strip_prefix(HEURISTIC_LABEL) {
+            Some(rest) => format!("{HEURISTIC_LABEL}{why}. What was sampled: {rest}"),
+            None => {
+                let mut sentence = why;
+                sentence[..1].make_ascii_uppercase();
+                format!("{sentence}. {}", cert.claim)
+            }
+        };
+    }
+    cert.equilibrium_hold = Some(hold);
 }
 
 /// The candidate named, certified on `env` for `policy`.

@@ -230,7 +230,11 @@ pub async fn run(
             // run directory beside summary.json.
             let final_pictures =
                 (is_final && c.mode == cfg.certify.mode).then(|| cfg.run_dir.clone());
-            let cert = tokio::task::spawn_blocking(move || {
+            let mode = c.mode;
+            let proof = tokio::task::spawn_blocking(move || {
+                // Inside the computation: a stop test's moment (a proof that would
+                // run for ever).
+                proto::failpoint::hit("proving");
                 let (cert, land) = certify_checkpoint_landscape(&ck, &c)?;
                 if let Some(dir) = final_pictures {
                     let drawn = crate::plot::checkpoint_pictures_of(
@@ -260,9 +264,19 @@ pub async fn run(
                     })
                     .ok();
                 anyhow::Ok((cert, pictures))
-            })
-            .await
-            .context("certification task panicked")?;
+            });
+            // A proof cannot be interrupted (the car's final one takes ~10 min), so a
+            // stop does not wait for it: the computation is abandoned, nothing of it
+            // was recorded yet, and the process's runtime is shut down without waiting
+            // for its thread (`main`). The checkpoint is certified again by the next
+            // certifier, from the run directory or the learner.
+            let cert = tokio::select! {
+                r = proof => r.context("certification task panicked")?,
+                _ = stopped(&mut stop) => {
+                    tracing::info!(version, mode = mode.name(), "stopped while certifying; the computation is abandoned");
+                    return Ok(certified);
+                }
+            };
             let (mut cert, pictures) = match cert {
                 Ok(c) => c,
                 Err(e) => {
@@ -324,6 +338,13 @@ pub async fn run(
         }
     }
     Ok(certified)
+}
+
+/// Resolves when `stop` is (or turns) true, or its sender is gone; never otherwise.
+async fn stopped(stop: &mut watch::Receiver<bool>) {
+    if stop.wait_for(|s| *s).await.is_err() {
+        std::future::pending::<()>().await
+    }
 }
 
 /// Writes `landscape-v<version>.png` and `.svg` into the run directory (temp-then-rename)

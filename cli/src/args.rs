@@ -332,9 +332,15 @@ pub struct RunArgs {
     /// default: the environment's, 300000; the quadrotor's 2000000).
     #[arg(long, value_parser = budget_or_auto)]
     pub max_env_steps: Option<OrAuto<u64>>,
-    /// Deterministic evaluation episodes after every update that decide "solved".
-    #[arg(long, default_value_t = 100, value_parser = positive_usize)]
-    pub eval_episodes: usize,
+    /// Deterministic evaluation episodes after every update that decide "solved"
+    /// (default: the environment's, 100; hopper's and walker2d's 10).
+    #[arg(long, value_parser = positive_usize)]
+    pub eval_episodes: Option<usize>,
+    /// Training updates between those evaluations (the final policy is always
+    /// evaluated): the learning curve's resolution against the learner's time, which the
+    /// evaluation dominates on MuJoCo.
+    #[arg(long, default_value_t = 1, value_parser = positive_u64)]
+    pub eval_every: u64,
     /// Held-out evaluation episodes of the final policy (seeds the stop never saw).
     #[arg(long, default_value_t = 100, value_parser = positive_usize)]
     pub heldout_episodes: usize,
@@ -514,7 +520,8 @@ impl RunArgs {
             critic_polish_anneal: self.critic_polish_anneal,
             counterexample_buffer: learner::DEFAULT_COUNTEREXAMPLE_BUFFER,
             plan: learner::RunPlan {
-                eval_episodes: self.eval_episodes,
+                eval_episodes: self.eval_episodes.unwrap_or(defaults.eval_episodes),
+                eval_every: self.eval_every,
                 heldout_episodes: self.heldout_episodes,
                 early_stop: !self.no_early_stop,
                 final_cert_mode: final_cert_mode.to_string(),

@@ -7,7 +7,8 @@
 //! learner); a system without an entry gets the shared defaults, which are Pendulum's
 //! (`PolycConfig::default()`, 1024 transitions per update, 300 000 env steps, every
 //! episode started uniformly over the certification domain and cut at 50 steps) and
-//! which the car uses too: their README results were measured with exactly these.
+//! which the car uses too: their README results were measured with exactly these. The
+//! quadrotor and the MuJoCo tasks (hopper, walker2d) have their own.
 
 use crate::args::POLYC_BATCH;
 use learner::PolycConfig;
@@ -29,6 +30,9 @@ pub struct TrainingDefaults {
     /// The workers' cut of those episodes, steps (`--uniform-start-steps`; 0 = the
     /// environment's own limit).
     pub uniform_start_steps: u32,
+    /// Deterministic evaluation episodes after every update, the stop set
+    /// (`--eval-episodes`).
+    pub eval_episodes: usize,
 }
 
 impl Default for TrainingDefaults {
@@ -41,6 +45,7 @@ impl Default for TrainingDefaults {
             checkpoint_every: 5,
             uniform_starts: 1.0,
             uniform_start_steps: 50,
+            eval_episodes: 100,
         }
     }
 }
@@ -77,6 +82,39 @@ pub fn for_env(env: &str) -> TrainingDefaults {
             // flight that needs seconds to converge bootstraps almost all its return.
             uniform_starts: 0.0,
             uniform_start_steps: 0,
+            eval_episodes: 100,
+        },
+        // Gymnasium's MuJoCo tasks (`--features mujoco`), with the PPO settings their
+        // usual baselines use (SB3's defaults, CleanRL's `ppo_continuous_action.py`), so
+        // that plain PPO here is the peer's PPO. Why each value: README, "MuJoCo
+        // environments".
+        "hopper" | "walker2d" => TrainingDefaults {
+            algo: PolycConfig {
+                // 1000-step episodes at dt 0.008 s: γ 0.99 looks ~100 steps (0.8 s, a
+                // hop or two) ahead.
+                gamma: 0.99,
+                lr: 3e-4,
+                epochs: 10,
+                ent_coef: 0.0,
+                // SB3's and CleanRL's PPO have no KL stop.
+                target_kl: 0.0,
+                // As the quadrotor's: at dt 0.008 s the raw (V(s′) − V(s))/Δt swamps
+                // the advantages, and a term that prices the sampling noise collapses σ.
+                beta: 0.1,
+                balance_lyapunov_term: true,
+                lyapunov_shapes_std: false,
+                ..PolycConfig::default()
+            },
+            batch_size: 2048,
+            max_env_steps: 1_000_000,
+            checkpoint_every: 50,
+            // The task's own resets (±0.005 around the upright pose) and episodes to
+            // the time limit: a locomotion return is earned over the whole episode.
+            uniform_starts: 0.0,
+            uniform_start_steps: 0,
+            // An episode of a policy that hops lasts 1000 steps: 100 of them after every
+            // 2048-step update would be 50 times the training's own simulation.
+            eval_episodes: 10,
         },
         _ => TrainingDefaults::default(),
     }
@@ -100,7 +138,7 @@ mod tests {
             (1.0, 50)
         );
         for env in envs::ENV_IDS {
-            if *env != "quadrotor" {
+            if !["quadrotor", "hopper", "walker2d"].contains(env) {
                 assert_eq!(for_env(env), shared, "{env}");
             }
         }
@@ -109,5 +147,20 @@ mod tests {
         assert!(q.algo.balance_lyapunov_term && !q.algo.lyapunov_shapes_std);
         assert!(q.algo.validate().is_ok());
         assert_ne!(q, shared);
+    }
+
+    /// The MuJoCo tasks train as SB3's PPO would (the peer of Fig. 6), from the task's
+    /// own resets, with a stop set small enough not to dwarf the training.
+    #[test]
+    fn the_mujoco_tasks_train_from_their_own_resets_with_the_peers_ppo_settings() {
+        for env in ["hopper", "walker2d"] {
+            let m = for_env(env);
+            assert_eq!((m.algo.gamma, m.algo.lr, m.algo.epochs), (0.99, 3e-4, 10));
+            assert_eq!((m.algo.ent_coef, m.algo.target_kl), (0.0, 0.0));
+            assert_eq!((m.batch_size, m.max_env_steps), (2048, 1_000_000));
+            assert_eq!((m.uniform_starts, m.uniform_start_steps), (0.0, 0));
+            assert_eq!(m.eval_episodes, 10);
+            assert!(m.algo.validate().is_ok(), "{env}");
+        }
     }
 }

@@ -29,7 +29,7 @@ struct Cli {
 #[derive(Subcommand)]
 enum Cmd {
     /// Learner, certifier and actors in this process: train until solved, then certify.
-    Up(up::UpArgs),
+    Up(Box<up::UpArgs>),
     /// A rollout worker.
     Actor(ActorArgs),
     /// The learner.
@@ -148,6 +148,16 @@ pub struct CertArgs {
     /// Uniform samples for `--cert-method sampling`.
     #[arg(long, value_parser = positive_usize)]
     samples: Option<usize>,
+    /// Sound mode: how many times a box of the initial 32-per-axis paving may be halved
+    /// along one axis (default 9: the smallest box is 1/16384 of the domain's width per
+    /// axis; at most 11). Deeper decides boxes where V barely falls, at more boxes.
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=11))]
+    sound_max_depth: Option<u32>,
+    /// Sound mode: box evaluations the level search may spend (default 3000000; an
+    /// intermediate checkpoint of a run gets a quarter). Its time limit, 600 s, still
+    /// applies.
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
+    sound_max_boxes: Option<u64>,
     /// Treat every non-periodic face of the domain as a boundary to keep off, even
     /// where the dynamics cannot cross it (e.g. Pendulum's clipped speed).
     #[arg(long)]
@@ -201,6 +211,12 @@ impl CertArgs {
         }
         if let Some(s) = self.samples {
             c.samples = s;
+        }
+        if let Some(d) = self.sound_max_depth {
+            c.sound_max_depth = d;
+        }
+        if let Some(n) = self.sound_max_boxes {
+            c.sound_max_boxes = n;
         }
         c.use_invariant_faces = !self.no_invariant_faces;
         c.env = self.cert_env.clone();
@@ -300,7 +316,12 @@ fn main() {
         .enable_all()
         .build()
         .expect("tokio runtime");
-    if let Err(e) = rt.block_on(dispatch(cli.cmd)) {
+    let result = rt.block_on(dispatch(cli.cmd));
+    // Dropping a runtime waits for its blocking threads, and a certifier stopped in the
+    // middle of a proof has abandoned one that may run for many minutes more (nothing
+    // of it is recorded until it returns): exit without waiting for it.
+    rt.shutdown_background();
+    if let Err(e) = result {
         eprintln!("error: {e:#}");
         std::process::exit(1);
     }
@@ -357,7 +378,7 @@ fn stop_on_signal() -> watch::Receiver<bool> {
 
 async fn dispatch(cmd: Cmd) -> Result<()> {
     match cmd {
-        Cmd::Up(a) => up::run(a).await,
+        Cmd::Up(a) => up::run(*a).await,
         Cmd::Bench(a) => bench::run(a).await,
         Cmd::Router(a) => router::run(a, stop_on_signal()).await,
         Cmd::Plot(a) => plot::run(a).await,

@@ -47,6 +47,7 @@ services:
       - --batch-size=${POLYC_BATCH_SIZE:-auto}
       - --checkpoint-every=${POLYC_CHECKPOINT_EVERY:-auto}
       - --max-env-steps=${POLYC_MAX_ENV_STEPS:-auto}
+      - --critic-polish-updates=${POLYC_POLISH_UPDATES:-80}
       - --runs-dir=/runs
       - --resume
       - --linger

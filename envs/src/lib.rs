@@ -215,6 +215,14 @@ pub trait Env: Send + Sync {
     fn sound_infeasible_because(&self) -> Option<String> {
         None
     }
+    /// The state coordinates that define the equilibrium a certificate is about, which
+    /// the certifier checks the controller holds when started there; all of them by
+    /// default. A sub-space when the rest is free or no physical coordinate (MuJoCo's
+    /// locomotion: the hinge angles of the upright pose, as in the paper, since x walks
+    /// on and the solver's warm start is bookkeeping).
+    fn equilibrium_coordinates(&self) -> Vec<usize> {
+        (0..self.spec().state_dim).collect()
+    }
 }
 
 /// Whether `env` has the interval extensions sound certification needs (of its

@@ -401,6 +401,12 @@ impl Env for Locomotion {
         self.terminate_when_unhealthy && !self.is_healthy(state)
     }
 
+    /// The hinge angles (qpos from `rooty` on: the torso's pitch and every joint): the
+    /// joint-angle sub-space of the upright pose the paper's critic stabilises.
+    fn equilibrium_coordinates(&self) -> Vec<usize> {
+        (2..self.nq).collect()
+    }
+
     fn sound_infeasible_because(&self) -> Option<String> {
         Some(format!(
             "{} is a MuJoCo contact simulation (soft contacts, joint limits and an iterative constraint solver, 4 RK4 steps per step): its step has no interval extension, and its {} state coordinates are far beyond what a paving can cover at a useful resolution",

@@ -29,6 +29,12 @@ pub struct RunPlan {
     /// Deterministic evaluation episodes after every training update: the stop set that
     /// decides "solved".
     pub eval_episodes: usize,
+    /// Training updates between those evaluations (1: after every update). The final
+    /// policy is always evaluated. On MuJoCo, ten evaluation episodes cost several times
+    /// the batch they follow, and the learner runs them between updates (BENCHMARKS.md,
+    /// "Hopper with 1–8 actors"), so a coarser curve buys collection throughput.
+    #[serde(default = "every_update")]
+    pub eval_every: u64,
     /// Episodes of the held-out evaluation of the final policy (seeds never used for the
     /// stop decision), reported in the summary beside the stop-set figure.
     pub heldout_episodes: usize,
@@ -45,12 +51,17 @@ impl Default for RunPlan {
     fn default() -> Self {
         RunPlan {
             eval_episodes: 100,
+            eval_every: 1,
             heldout_episodes: 100,
             early_stop: true,
             final_cert_mode: "sound".into(),
             certify_timeout_s: 1800,
         }
     }
+}
+
+fn every_update() -> u64 {
+    1
 }
 
 /// Seed of the stop-set evaluation of a run with `seed` (`polyc eval`'s default for

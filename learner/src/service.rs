@@ -677,6 +677,9 @@ pub async fn run(
         serde_json::to_string_pretty(&cfg)?.as_bytes(),
     )?;
     let mut metrics_log = runfiles::JsonLines::open(&cfg.run_dir.join("metrics.jsonl"))?;
+    // The learning curve on disk: the published evaluations are gone for whoever was not
+    // subscribed, and a figure is drawn from the run directory long after.
+    let mut eval_log = runfiles::JsonLines::open(&cfg.run_dir.join("eval.jsonl"))?;
 
     let mut l = Learner {
         incarnation,
@@ -857,25 +860,37 @@ pub async fn run(
                 tracing::debug!(version = l.version, ?m.mean_return, risk = stats.metrics.lyapunov_risk, "update");
 
                 let before = l.counters.lifecycle.phase;
+                let mut eval_s = 0.0;
+                let mut evaluated = false;
                 match before {
                     RunPhase::Training => {
-                        let eval = tokio::task::block_in_place(|| {
-                            lifecycle::evaluate(
-                                &l.env,
-                                &weights,
-                                l.cfg.plan.eval_episodes,
-                                lifecycle::stop_set_seed(l.cfg.seed),
-                            )
-                        });
-                        let solved = match eval {
-                            Ok((mean, std)) => {
-                                l.counters.lifecycle.last_eval = Some((mean, std));
-                                mean >= spec.solved_return
+                        let budget_spent = l.cfg.max_env_steps.is_some_and(|m| l.counters.env_steps >= m);
+                        // Every `eval_every` updates, and always the final policy: the
+                        // curve and the stop-set figure end on it.
+                        let solved = if budget_spent || l.counters.updates.is_multiple_of(l.cfg.plan.eval_every.max(1)) {
+                            evaluated = true;
+                            let t = Instant::now();
+                            let eval = tokio::task::block_in_place(|| {
+                                lifecycle::evaluate(
+                                    &l.env,
+                                    &weights,
+                                    l.cfg.plan.eval_episodes,
+                                    lifecycle::stop_set_seed(l.cfg.seed),
+                                )
+                            });
+                            eval_s = t.elapsed().as_secs_f64();
+                            match eval {
+                                Ok((mean, std)) => {
+                                    l.counters.lifecycle.last_eval = Some((mean, std));
+                                    mean >= spec.solved_return
+                                }
+                                Err(e) => {
+                                    tracing::warn!("evaluation of version {} failed: {e:#}", l.version);
+                                    false
+                                }
                             }
-                            Err(e) => {
-                                tracing::warn!("evaluation of version {} failed: {e:#}", l.version);
-                                false
-                            }
+                        } else {
+                            false
                         };
                         let lc = &mut l.counters.lifecycle;
                         if solved && lc.solved_at_env_steps.is_none() {
@@ -883,7 +898,6 @@ pub async fn run(
                             lc.solved_at_wall_s = Some(w);
                             tracing::info!(version = l.version, env_steps = l.counters.env_steps, "solved");
                         }
-                        let budget_spent = l.cfg.max_env_steps.is_some_and(|m| l.counters.env_steps >= m);
                         if (solved && l.cfg.plan.early_stop) || budget_spent {
                             lc.phase = if l.cfg.critic_polish_updates > 0 {
                                 RunPhase::Polishing
@@ -908,9 +922,10 @@ pub async fn run(
                     }
                     RunPhase::Certifying | RunPhase::Done => unreachable!("the loop trains only"),
                 }
-                // The evaluation after every update; while polishing the policy is
-                // frozen, so its evaluation is the one it was frozen with.
-                if let Some((mean, std)) = l.counters.lifecycle.last_eval {
+                // The evaluation of this update, if it had one; while polishing the
+                // policy is frozen, so its evaluation is the one it was frozen with.
+                let polishing = before == RunPhase::Polishing;
+                if let Some((mean, std)) = l.counters.lifecycle.last_eval.filter(|_| evaluated || polishing) {
                     let e = EvalMetrics {
                         run: run.clone(),
                         policy_version: l.version,
@@ -918,7 +933,14 @@ pub async fn run(
                         mean_return: mean,
                         std_return: std,
                         episodes: l.cfg.plan.eval_episodes as u64,
+                        eval_s,
                     };
+                    // As metrics.jsonl: a full disk costs the curve, not the run. The
+                    // error shows in the next update's metrics (this one's are out).
+                    if let Err(err) = eval_log.append(&serde_json::to_string(&e)?) {
+                        l.counters.write_errors += 1;
+                        tracing::error!(version = l.version, errors = l.counters.write_errors, "could not append to eval.jsonl: {err:#}");
+                    }
                     proto::net::put_json(&session, &eval_key, &e).await?;
                 }
                 // A phase change is always checkpointed, so a restart continues in it.

@@ -14,7 +14,9 @@
 //! - `update` — in the learner, after the first epoch of an update has changed the nets
 //!   in memory and before the update is published or checkpointed;
 //! - `certify` — in the certifier, when a certificate is computed and not yet recorded
-//!   in `certificates.jsonl` or published (each pass, heuristic or sound, arrives once).
+//!   in `certificates.jsonl` or published (each pass, heuristic or sound, arrives once);
+//! - `proving` — in the certifier, at the start of each pass's computation (a proof that
+//!   never ends, for the tests of a stop in the middle of one).
 
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::OnceLock;

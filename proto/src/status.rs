@@ -225,7 +225,56 @@ pub struct Certificate {
     pub mc_success_lower_bound: Option<f64>,
     #[serde(default)]
     pub mc_confidence: Option<f64>,
+    /// The closed loop simulated from the equilibrium itself: whether the controller
+    /// holds the state the certificate is about (null in certificates written before it).
+    #[serde(default)]
+    pub equilibrium_hold: Option<EquilibriumHold>,
     pub elapsed_s: f64,
+}
+
+/// The closed loop simulated from the equilibrium x* with the policy mean, checking the
+/// coordinates that define the equilibrium. A trajectory from x* that leaves D proves that
+/// no set in D that contains x* is forward invariant, whatever the candidate V: nothing
+/// around this equilibrium is certifiable for this controller ("not certifiable here").
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EquilibriumHold {
+    /// Steps simulated: the certifier's ROA horizon, or fewer when the environment
+    /// terminated or the simulation diverged (it runs on past an exit from D).
+    pub steps: u64,
+    /// The state coordinates checked (`Env::equilibrium_coordinates`): all of them, or the
+    /// sub-space the equilibrium is about (the hinge angles of MuJoCo's upright pose).
+    pub coordinates: Vec<String>,
+    /// Whether the controller held x*: the checked coordinates stayed inside the target
+    /// neighbourhood E at every simulated step. Leaving E is no refutation (a trajectory
+    /// may come back); leaving D (`left_domain_at`) or terminating is.
+    pub held: bool,
+    /// Whether the checked coordinates were back in E for the last 20 steps of the
+    /// horizon (with no termination): the controller settles near x*, held or not.
+    #[serde(default)]
+    pub settled: bool,
+    /// The first step at which a checked coordinate was outside the target neighbourhood
+    /// E (null: never).
+    pub left_target_at: Option<u64>,
+    /// The first step at which a checked coordinate was outside D (null: never).
+    pub left_domain_at: Option<u64>,
+    /// The step at which the environment's own termination rule fired (null: never).
+    pub terminated_at: Option<u64>,
+    /// At `left_domain_at`: each checked coordinate outside its interval of D.
+    pub exits: Vec<CoordinateExit>,
+    /// Per checked coordinate, the largest |x_k − x*_k| over the steps simulated (the
+    /// largest f64 when the simulation diverged).
+    pub max_deviation: Vec<f64>,
+}
+
+/// One coordinate outside D, where a trajectory left it.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CoordinateExit {
+    pub name: String,
+    /// NaN (written as null) when the simulation diverged.
+    #[serde(deserialize_with = "nan_if_null")]
+    pub value: f64,
+    pub low: f64,
+    pub high: f64,
 }
 
 fn heuristic() -> String {
@@ -397,9 +446,10 @@ impl Certificate {
 }
 
 /// The learner's deterministic evaluation of a policy version, published after every
-/// update on `metrics/eval/<learner id>` (while polishing, the frozen policy's): the
-/// learning curve when training episodes report no return (every episode started
-/// uniformly over the domain), and the figure that decides "solved".
+/// update on `metrics/eval/<learner id>` and appended to the run directory's
+/// `eval.jsonl` (while polishing, the frozen policy's): the learning curve when
+/// training episodes report no return (every episode started uniformly over the
+/// domain), and the figure that decides "solved".
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct EvalMetrics {
     pub run: String,
@@ -411,6 +461,10 @@ pub struct EvalMetrics {
     pub mean_return: f64,
     pub std_return: f64,
     pub episodes: u64,
+    /// Seconds the learner spent on this evaluation, between updates; 0 while polishing,
+    /// where the message repeats the evaluation the policy was frozen with.
+    #[serde(default)]
+    pub eval_s: f64,
 }
 
 /// The learner's metrics, published after every update on `metrics/learner/<id>`.
@@ -429,9 +483,9 @@ pub struct LearnerMetrics {
     /// a network duplicate or a replay), or older than the last 128 of their worker.
     #[serde(default)]
     pub dropped_duplicate: u64,
-    /// Writes to the run directory that failed (metrics.jsonl, checkpoints): each is
-    /// logged as an error; training goes on from memory (a full disk must not cost the
-    /// run), but a reader can see the files are behind.
+    /// Writes to the run directory that failed (metrics.jsonl, eval.jsonl, checkpoints):
+    /// each is logged as an error; training goes on from memory (a full disk must not
+    /// cost the run), but a reader can see the files are behind.
     #[serde(default)]
     pub write_errors: u64,
     pub workers_seen: Vec<String>,

@@ -81,7 +81,7 @@ pub fn remove_temp_files(run_dir: &Path) -> Vec<PathBuf> {
     removed
 }
 
-/// An append-only log of one JSON record per line (`metrics.jsonl`,
+/// An append-only log of one JSON record per line (`metrics.jsonl`, `eval.jsonl`,
 /// `certificates.jsonl`). Opening it cuts off a half-written last line a killed writer
 /// left (logged), and each record goes out in one `write`, so a kill cannot glue two
 /// records into one line.

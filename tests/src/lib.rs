@@ -397,14 +397,18 @@ pub async fn wait_listening(port: u16, timeout: Duration, procs: &mut [&mut Proc
 }
 
 /// A learner for kill tests: small batches, a checkpoint after every update, and no
-/// stop at "solved" (the kills are what such a run is about; a solved run would go on to
-/// polish and certify).
-pub const KILL_TEST_LEARNER: [&str; 5] = [
+/// stop at "solved" or at a step budget (the kills are what such a run is about; a run
+/// that ends would go on to polish and certify, and on an idle machine Pendulum's
+/// 300 000 steps and the polish take about 12 s of a learner's time, less than the
+/// kill loop's eight lives).
+pub const KILL_TEST_LEARNER: [&str; 7] = [
     "--batch-size",
     "2048",
     "--checkpoint-every",
     "1",
     "--no-early-stop",
+    "--max-env-steps",
+    "0",
 ];
 
 /// Small, quick segments for an actor in a test: 2 envs × 1024 steps, and at most

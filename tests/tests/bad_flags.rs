@@ -85,6 +85,20 @@ fn bad_flag_values_are_named() {
             &["--cert-mode", "bogus", "almost, strict"],
         ),
         (
+            &[
+                "certify",
+                "--checkpoint",
+                "c.bin",
+                "--sound-max-depth",
+                "12",
+            ],
+            &["--sound-max-depth", "12", "1..=11"],
+        ),
+        (
+            &["certifier", "--run", "r", "--sound-max-boxes", "0"],
+            &["--sound-max-boxes", "0"],
+        ),
+        (
             &["certifier", "--run", "r", "--cert-method", "bogus"],
             &["--cert-method", "bogus", "grid, sampling"],
         ),

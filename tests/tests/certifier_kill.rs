@@ -8,7 +8,7 @@ use polyc_tests::*;
 use proto::status::{Certificate, LearnerMetrics};
 use std::time::Duration;
 
-const LEARNER: [&str; 5] = KILL_TEST_LEARNER;
+const LEARNER: [&str; 7] = KILL_TEST_LEARNER;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_killed_certifier_restarts_on_the_newest_checkpoint() {

@@ -195,5 +195,11 @@ async fn learner_certifier_and_two_actors() {
         Some(final_version),
         "the final checkpoint is not the stopped learner's version"
     );
+    // The certifier may still be writing the pictures of a checkpoint it took before the
+    // learner stopped (CI once caught `.landscape-v10.png.tmp-<pid>` mid-write): a clean
+    // stop lets that write finish, so what is checked is what a killed actor left.
+    c.proc("certifier")
+        .stop_cleanly(Duration::from_secs(60))
+        .await;
     assert_run_dir_whole(&c.run_dir(), "an actor kill and restart");
 }

@@ -9,7 +9,7 @@ use polyc_tests::*;
 use proto::status::{EvalMetrics, LearnerMetrics};
 use std::time::{Duration, Instant};
 
-const LEARNER: [&str; 5] = KILL_TEST_LEARNER;
+const LEARNER: [&str; 7] = KILL_TEST_LEARNER;
 const LIVES: usize = 8;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -137,12 +137,16 @@ async fn a_learner_killed_again_and_again_loses_nothing() {
     c.stop_and_check_whole(&name, &format!("{LIVES} kills"))
         .await;
 
-    // Training went on across the kills: the policy's evaluation improved.
+    // Training went on across the kills: the last quarter of the evaluations is well
+    // above the first life's first ones (a run that restarted from scratch with every
+    // life would keep falling back to them). Not the first quarter: on an idle machine
+    // the run solves within it, and a policy that trains on without a stop may drift
+    // back a little afterwards (CI saw −338.7 → −258.1 from a start at −1329).
     assert!(evaluations.len() >= 4, "{evaluations:?}");
     let k = evaluations.len() / 4;
     let mean = |xs: &[f64]| xs.iter().sum::<f64>() / xs.len() as f64;
     let (early, late) = (
-        mean(&evaluations[..k]),
+        mean(&evaluations[..3.min(k)]),
         mean(&evaluations[evaluations.len() - k..]),
     );
     assert!(

@@ -27,6 +27,10 @@ fn actors_on_other_networks_train_through_the_router() {
         // smaller batches would only mean more evaluations per env step.
         &[
             ("POLYC_CHECKPOINT_EVERY", "2".into()),
+            // Pendulum solves in about 15 000 env steps and the default polish takes
+            // about 20 s on an idle machine: less than the partition and the heal below,
+            // which need updates to go on until actor-b is back.
+            ("POLYC_POLISH_UPDATES", "320".into()),
             ("POLYC_CERT_GRID", "51x51".into()),
             ("POLYC_MC_TRIALS", "100".into()),
         ],

@@ -126,7 +126,17 @@ async fn roles_through_the_router_and_its_rest_plugin() {
         parsed.verdict.as_str(),
         "validated" | "not_validated"
     ));
-    assert_eq!(parsed.grid, [51, 51]);
+    // The latest certificate is either pass of the default `both` mode: the sampled
+    // check on the `--grid` it was given, or the proof, whose `grid` is its initial
+    // paving (32 boxes per axis by default).
+    match parsed.soundness.as_str() {
+        "heuristic" => assert_eq!(parsed.grid, [51, 51], "{cert}"),
+        "sound" => {
+            assert_eq!(parsed.method, "branch-and-bound", "{cert}");
+            assert_eq!(parsed.grid, [32, 32], "{cert}");
+        }
+        other => panic!("soundness {other:?}: {cert}"),
+    }
 
     // The router's admin space (through REST, as zenohd's) lists the three roles'
     // sessions, all three as clients.

@@ -4,8 +4,12 @@
 //! - A learner asked to continue (or start) a run whose checkpoints are all unreadable
 //!   refuses, names them, and leaves them as they are (it used to log "no checkpoint
 //!   yet", start at version 0 and overwrite them).
-//! - A failing write of `metrics.jsonl` is logged and counted in the published metrics
-//!   (`write_errors`), and training goes on (it used to be ignored without a word).
+//! - A failing write of `metrics.jsonl` or `eval.jsonl` is logged and counted in the
+//!   published metrics (`write_errors`), and training goes on (it used to be ignored
+//!   without a word).
+//! - `eval.jsonl` holds the learner's evaluation after every update, in order, and ends
+//!   with the evaluation `summary.json` reports: the learning curve a figure is drawn
+//!   from (it used to exist only on Zenoh, for whoever was subscribed).
 //! - A certifier with no learner up certifies the run directory's newest readable
 //!   checkpoint (a truncated newer file is skipped, named),
 //!   names the bytes it certified (`checkpoint_sha256` = the file's SHA-256), and
@@ -13,7 +17,7 @@
 //!   had certified, and to wait for a learner to publish).
 
 use polyc_tests::*;
-use proto::status::{Certificate, LearnerMetrics};
+use proto::status::{Certificate, EvalMetrics, LearnerMetrics, RunSummary};
 use proto::Checkpoint;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
@@ -97,8 +101,10 @@ async fn a_failing_metrics_log_is_counted_and_training_goes_on() {
     }
     let mut c = Cluster::builder("write-errors").start().await;
     std::fs::create_dir_all(c.run_dir()).unwrap();
-    // Every append to metrics.jsonl fails with ENOSPC, as on a full disk.
-    std::os::unix::fs::symlink("/dev/full", c.run_dir().join("metrics.jsonl")).unwrap();
+    // Every append to the two logs fails with ENOSPC, as on a full disk.
+    for log in ["metrics.jsonl", "eval.jsonl"] {
+        std::os::unix::fs::symlink("/dev/full", c.run_dir().join(log)).unwrap();
+    }
     c.start_learner(
         "learner",
         &[
@@ -117,21 +123,26 @@ async fn a_failing_metrics_log_is_counted_and_training_goes_on() {
         &metrics,
         Duration::from_secs(120),
         &mut c.all(),
-        "three updates, each with a failed metrics.jsonl write counted",
+        "three updates, each with its failed writes counted",
         |_, m| m.policy_version >= 3,
     )
     .await
     .unwrap_or_else(|e| panic!("{e:#}\n{}", c.reports()));
+    // Update v's metrics count its own metrics.jsonl write and the eval.jsonl writes of
+    // the updates before it: an update is evaluated after its metrics are published.
     assert_eq!(
-        m.write_errors, m.policy_version,
-        "one failed write per update: {m:?}"
+        m.write_errors,
+        2 * m.policy_version - 1,
+        "one failed write per log and update: {m:?}"
     );
     let log = c.proc("learner").stderr();
-    assert!(
-        log.contains("could not append to metrics.jsonl"),
-        "the failed writes were not logged:\n{log}"
-    );
-    // Checkpoints still go to disk: only the metrics log is broken.
+    for file in ["metrics.jsonl", "eval.jsonl"] {
+        assert!(
+            log.contains(&format!("could not append to {file}")),
+            "the failed writes of {file} were not logged:\n{log}"
+        );
+    }
+    // Checkpoints still go to disk: only the logs are broken.
     assert!(newest_checkpoint(&c.run_dir()).is_some(), "{}", c.reports());
 }
 
@@ -280,4 +291,143 @@ async fn garbage_at_a_future_checkpoint_path_is_replaced_by_the_checkpoint() {
             assert_eq!(ckpt.version, v, "{}", path.display());
         }
     }
+}
+
+/// Runs `polyc up` with `budget` and `eval` flags (and the quick certifier) to its end
+/// and returns the cluster, the summary, and eval.jsonl as text and as lines; the run
+/// directory holds no half-written file.
+async fn finished_run_and_its_curve(
+    name: &str,
+    budget: &[&str],
+    eval: &[&str],
+) -> (Cluster, RunSummary, String, Vec<EvalMetrics>) {
+    let mut c = Cluster::builder(name)
+        .up(&[budget, eval, &QUICK_CERTIFIER].concat())
+        .start()
+        .await;
+    let mut up = c.take("up");
+    let exit = up.wait_exit(Duration::from_secs(240)).await;
+    assert!(exit.is_some_and(|s| s.success()), "{}", up.report());
+    let run_dir = c.run_dir();
+    assert_run_dir_whole(&run_dir, "a finished run");
+    let summary: RunSummary = serde_json::from_str(
+        &std::fs::read_to_string(run_dir.join("summary.json")).expect("summary.json"),
+    )
+    .expect("summary.json is a RunSummary");
+    let path = run_dir.join("eval.jsonl");
+    let text = std::fs::read_to_string(&path)
+        .unwrap_or_else(|e| panic!("{}: {e}; {:?}", path.display(), list_dir(&run_dir)));
+    let evals = text
+        .lines()
+        .enumerate()
+        .map(|(i, l)| {
+            serde_json::from_str(l).unwrap_or_else(|e| {
+                panic!("eval.jsonl line {} is not an EvalMetrics: {e}\n{l}", i + 1)
+            })
+        })
+        .collect();
+    (c, summary, text, evals)
+}
+
+/// A whole run, as `polyc up` makes it, training and polishing: `eval.jsonl` has one
+/// line per update (the polishing ones repeat the frozen policy's evaluation under new
+/// versions), each an `EvalMetrics`, with versions and env steps rising line by line,
+/// at the env steps metrics.jsonl gives that version; its last line is the final
+/// policy, which `summary.json` evaluates again on the same episodes.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn eval_jsonl_is_the_learning_curve_and_ends_at_the_summary() {
+    let (c, summary, text, evals) = finished_run_and_its_curve(
+        "eval-log",
+        &["--critic-polish-updates", "2", "--max-env-steps", "16384"],
+        &["--eval-episodes", "10"],
+    )
+    .await;
+    let run_dir = c.run_dir();
+    assert_eq!(
+        evals.len() as u64,
+        summary.updates,
+        "one line per update:\n{text}"
+    );
+    assert!(
+        summary.updates > 2,
+        "no training update before the 2 polishing ones: {summary:#?}"
+    );
+    for (i, w) in evals.windows(2).enumerate() {
+        assert!(
+            w[1].policy_version > w[0].policy_version && w[1].env_steps > w[0].env_steps,
+            "eval.jsonl lines {} and {} do not rise:\n{text}",
+            i + 1,
+            i + 2
+        );
+    }
+    assert!(
+        evals.iter().all(|e| e.run == c.run && e.episodes == 10),
+        "{text}"
+    );
+    // Each training update's evaluation is timed; the 2 polishing lines repeat the
+    // frozen one and cost nothing.
+    let (training, polishing) = evals.split_at(evals.len() - 2);
+    assert!(
+        training.iter().all(|e| e.eval_s > 0.0) && polishing.iter().all(|e| e.eval_s == 0.0),
+        "{text}"
+    );
+    // The same version's env steps in both logs: the curve is drawn against the x the
+    // training metrics give.
+    let metrics: Vec<LearnerMetrics> = std::fs::read_to_string(run_dir.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    for e in &evals {
+        let m = metrics
+            .iter()
+            .find(|m| m.policy_version == e.policy_version)
+            .unwrap_or_else(|| panic!("metrics.jsonl has no version {}", e.policy_version));
+        assert_eq!(m.env_steps, e.env_steps, "version {}", e.policy_version);
+    }
+    // The last line is the final policy: the summary's version and env steps, and its
+    // stop-set evaluation (the same seeds, the same frozen policy mean: the same
+    // returns, up to the order they are summed in).
+    let last = evals.last().unwrap();
+    assert_eq!(
+        (last.policy_version, last.env_steps, last.episodes as usize),
+        (
+            summary.policy_version,
+            summary.env_steps,
+            summary.eval_episodes
+        ),
+        "the last line of eval.jsonl is not the summary's final policy:\n{text}\n{summary:#?}"
+    );
+    let close = |a: f64, b: f64| (a - b).abs() <= 1e-9 * a.abs().max(1.0);
+    assert!(
+        close(last.mean_return, summary.eval_mean_return)
+            && close(last.std_return, summary.eval_std_return),
+        "eval.jsonl ends at {} ± {}, summary.json says {} ± {}",
+        last.mean_return,
+        last.std_return,
+        summary.eval_mean_return,
+        summary.eval_std_return
+    );
+}
+
+/// `--eval-every 3`: the stop set is evaluated after every third training update and
+/// after the final one (the curve and the summary end on the final policy), and
+/// `eval.jsonl` has exactly those lines.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn eval_every_thins_the_curve_and_keeps_the_final_policy() {
+    let (_c, summary, text, evals) = finished_run_and_its_curve(
+        "eval-every",
+        &["--critic-polish-updates", "0", "--max-env-steps", "28672"],
+        &["--eval-every", "3", "--eval-episodes", "4"],
+    )
+    .await;
+    let versions: Vec<u64> = evals.iter().map(|e| e.policy_version).collect();
+    let updates = summary.updates;
+    assert!(updates >= 4, "{summary:#?}");
+    let mut expected: Vec<u64> = (1..=updates).filter(|v| v.is_multiple_of(3)).collect();
+    if !updates.is_multiple_of(3) {
+        expected.push(updates);
+    }
+    assert_eq!(versions, expected, "{text}");
+    assert_eq!(summary.policy_version, updates, "{summary:#?}");
 }

@@ -12,7 +12,7 @@ use polyc_tests::*;
 use proto::status::{EvalMetrics, LearnerMetrics};
 use std::time::{Duration, Instant};
 
-const LEARNER: [&str; 5] = KILL_TEST_LEARNER;
+const LEARNER: [&str; 7] = KILL_TEST_LEARNER;
 
 type Sub = zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>;
 

@@ -42,9 +42,12 @@ use envs::interval::{Iv, Tv};
 use envs::Env;
 use nalgebra::DMatrix;
 
-/// How far T may reach: at most this many times E's R-radius. Beyond, V's own decrease
-/// has the margin the paving resolves, or the critic is too far off x* to be helped.
-pub const BASIN_REACH: f64 = 16.0;
+/// How far T may reach: at most this many times E's R-radius, which is also how far the
+/// sample around E reaches. Beyond, V's own decrease has the margin the paving resolves,
+/// or the critic is too far off x* to be helped. T's quadratic may be more elongated than
+/// E's, and the sample reaches only ‖RR'⁻¹‖⁻¹ of this in its norm: at 16 the car's seed
+/// 3 got T out to 0.017 in the quadratic chosen, where it needed 0.027 (README).
+pub const BASIN_REACH: f64 = 48.0;
 
 /// T's radius is this many times the R-distance of V's minimum from x* (capped by what
 /// is proven): the boxes around the minimum where V cannot fall must lie inside T too.
@@ -154,11 +157,18 @@ impl Basin {
     pub fn level_offset(&self) -> f64 {
         let lo = self.set.v.lo;
         if self.v_sampled_outside.is_finite() && self.v_sampled_outside > lo {
-            lo + 0.9 * (self.v_sampled_outside - lo)
+            offset_toward(lo, self.v_sampled_outside)
         } else {
             lo
         }
     }
+}
+
+/// Most of the way from `floor` (V's lower bound over the target) up to `least`, the
+/// least V known outside it: the level search's offset, first from samples
+/// ([`Basin::level_offset`]) and again from a box that stopped a search.
+pub fn offset_toward(floor: f64, least: f64) -> f64 {
+    floor + 0.9 * (least - floor)
 }
 
 /// V's lowest point near x*: a pattern search from x* in E's coordinates, within
@@ -479,9 +489,16 @@ pub fn quadratic_basin(
     };
     // ρ² so far: every box that meets {Q ≤ rho2} and is not in E is proven.
     let mut rho2 = Iv::point(cap).sqr().lo;
-    let mut limited_by = format!(
-        "nothing below its cap: {BASIN_MARGIN}× the R-distance of V's minimum near x* ({v_min_r:.4e}) or {BASIN_VIOLATION_MARGIN}× that of the farthest sampled point where V does not fall ({violation_r:.4e}), at most {BASIN_REACH}× E's radius"
-    );
+    let mut limited_by = if chosen.in_domain < chosen.needed {
+        format!(
+            "D's faces or the sample's reach ({BASIN_REACH}× E's radius), at R'-radius {cap:.4e}, short of the {:.4e} that {BASIN_MARGIN}× the R-distance of V's minimum near x* ({v_min_r:.4e}) and {BASIN_VIOLATION_MARGIN}× that of the farthest sampled point where V does not fall ({violation_r:.4e}) ask for",
+            chosen.needed
+        )
+    } else {
+        format!(
+            "nothing below its cap: {BASIN_MARGIN}× the R-distance of V's minimum near x* ({v_min_r:.4e}) or {BASIN_VIOLATION_MARGIN}× that of the farthest sampled point where V does not fall ({violation_r:.4e}), at most {BASIN_REACH}× E's radius"
+        )
+    };
     let mut pending: Vec<BoxPair> = super::local::sub_boxes(&lo, &hi, 4);
     // Proven boxes with Q's lower bound over them and their margin ε_box.
     let mut proven: Vec<(BoxPair, f64, f64)> = Vec::new();

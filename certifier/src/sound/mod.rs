@@ -69,6 +69,10 @@ struct LevelSearch {
     evaluated: u64,
     splits: u64,
     limited_by: String,
+    /// V's lower bound over the box that stopped the search, when what stopped it was
+    /// only that V may fall below the offset there (W ≥ 0 unproven): a search with a
+    /// lower offset may get past it.
+    below_offset: Option<f64>,
 }
 
 /// The grid flood of the fast (deployed, f32) landscape: the level at which the first
@@ -169,6 +173,22 @@ fn vlo(b: &BoxBounds) -> f64 {
 /// Undecided boxes split per round, at least, when they are split lowest-joining first.
 const LOWEST_FIRST_MIN: usize = 4096;
 
+/// Level searches run again with a lower offset after one stopped only because V may
+/// fall below the offset (see the caller), at most, within the time limit.
+const OFFSET_RETRIES: usize = 3;
+
+/// The offset for a search again after one stopped at a box where V may fall below
+/// `v_offset` (V ≥ `v_box` there): below the box, by the same rule as the first offset
+/// (most of the way from `floor`, V's lower bound over the target, to the least V seen
+/// outside it), or, where V dips below `floor` too, a tenth of the miss below the box.
+fn lowered_offset(v_offset: f64, floor: f64, v_box: f64) -> f64 {
+    if v_box > floor {
+        basin::offset_toward(floor, v_box)
+    } else {
+        v_box - 0.1 * (v_offset - v_box)
+    }
+}
+
 /// The branch-and-bound level search (stage 3).
 #[allow(clippy::too_many_arguments)]
 fn level_search(
@@ -208,6 +228,7 @@ fn level_search(
     let mut limited_by = format!(
         "the first grid cell whose centre violates the decrease condition joins the equilibrium's component at V = {start_level:.6}"
     );
+    let mut below_offset = None;
     let domain = &ev.domain;
     let is_exempt = |c: &Cells| {
         let (lo, hi) = geo.real(c);
@@ -248,6 +269,7 @@ fn level_search(
                 evaluated,
                 splits,
                 limited_by,
+                below_offset,
             }
         };
     }
@@ -343,11 +365,13 @@ fn level_search(
             // Lower c2 below the first unprovable leaf.
             let (lo, hi) = geo.real(&leaves[worst]);
             let b = &bounds[worst];
+            below_offset = None;
             let why = if b.g_centre_lo - ev_a_offset(ev, v_offset) >= 0.0 {
                 "the decrease condition is violated at its centre (a counterexample)"
             } else if out_of_budget && splittable(&leaves[worst]) {
                 "the box budget or time limit was reached before it was decided"
             } else if b.v.lo < v_offset {
+                below_offset = Some(b.v.lo);
                 "V may fall below the offset there"
             } else if b.g_hi - ev_a_offset(ev, v_offset) < 0.0 {
                 "one step from it may leave D across a face the dynamics can cross"
@@ -401,6 +425,7 @@ fn level_search(
             }
             if let Some((i, a)) = blocker {
                 let (lo, hi) = geo.real(&leaves[i]);
+                below_offset = None;
                 limited_by = format!(
                     "c2 stops below the box [{}] (V = {a:.6}): one step from it may land in another component of the sublevel set (box budget or time limit reached, so it was not split further)",
                     fmt_box(&lo, &hi),
@@ -440,6 +465,7 @@ fn level_search(
                     .map(|i| bounds[i].v.hi)
                     .fold(f64::NEG_INFINITY, f64::max);
                 c2 = if top.is_finite() { top } else { f64::MAX };
+                below_offset = None;
                 limited_by = format!(
                     "nothing: every box of D is proven, and c2 = {c2:.6} is V's largest bound over them"
                 );
@@ -489,6 +515,7 @@ fn level_search(
             .min_by(|&&a, &&b| join[a].total_cmp(&join[b]))
             .expect("non-empty");
         let (lo, hi) = geo.real(&leaves[worst]);
+        below_offset = None;
         limited_by = format!(
             "c2 stops below the box [{}] (V = {:.6}): one step from it may land in another component of the sublevel set",
             fmt_box(&lo, &hi),
@@ -690,11 +717,11 @@ pub fn certify_sound(
     let (search, v_offset) = match &target {
         Ok(e) => {
             // With T, an offset nearer V's least value outside it (see level_offset).
-            let v_offset = basin.as_ref().map_or(e.v.lo, |b| b.level_offset());
+            let mut v_offset = basin.as_ref().map_or(e.v.lo, |b| b.level_offset());
             let skip = |x: &[f64]| e.contains_box(x, x);
             let start = heuristic_start_level(&sp, &cfg.grid, &values, &decrease, &skip);
-            (
-                Some(level_search(
+            let search = |v_offset: f64| {
+                level_search(
                     &geo,
                     &ev,
                     cfg,
@@ -706,9 +733,29 @@ pub fn certify_sound(
                     // Cutting every box next to E for the funnel's sake is moot when
                     // T, which holds E with room to spare, is the target.
                     basin.is_none(),
-                )),
-                v_offset,
-            )
+                )
+            };
+            let mut s = search(v_offset);
+            // The offset is chosen from samples, and a box outside the target may hold
+            // lower values of V than any sample did (the car's seed 4: V 0.083 where the
+            // offset was 0.094, with V falling fast). W ≥ 0 is checked box by box, so
+            // a search that stopped only there is run again below that box's V: every
+            // search is a whole proof, whichever offset it used.
+            let mut retries = 0;
+            while s.c2 <= e.v.hi && retries < OFFSET_RETRIES && Instant::now() < deadline {
+                let Some(v_box) = s.below_offset else { break };
+                let lower = lowered_offset(v_offset, e.v.lo, v_box);
+                tracing::info!(
+                    v_offset,
+                    v_box,
+                    lower,
+                    "the level search stopped where V may fall below its offset; searching again with a lower one"
+                );
+                v_offset = lower;
+                s = search(v_offset);
+                retries += 1;
+            }
+            (Some(s), v_offset)
         }
         Err(why) => {
             reasons.push(format!("local stability not proven: {why}"));
@@ -1225,4 +1272,25 @@ pub fn certify_sound(
     cert.mc_success_lower_bound = mc_lower;
     cert.mc_confidence = mc_lower.map(|_| cfg.mc_confidence);
     Ok((cert, landscape))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::lowered_offset;
+
+    /// A search run again must get past the box that stopped it: the new offset lies
+    /// below V's lower bound there and below the old offset, and no lower than needed
+    /// while V's bound over the target is below the box (every W must still fall at
+    /// the rate, and a lower offset asks for more of it).
+    #[test]
+    fn a_lowered_offset_clears_the_box_that_stopped_the_search() {
+        // The car's seed 4: offset 0.0939, the box's V from 0.0834, V over T from −0.1.
+        let (old, floor, v_box) = (0.0939, -0.1, 0.0834);
+        let new = lowered_offset(old, floor, v_box);
+        assert!(new < v_box && new < old, "{new}");
+        assert!(new > floor, "{new}: lower than V's bound over the target");
+        // V below its bound over the target too: still below the box, and below the floor.
+        let new = lowered_offset(0.05, 0.0, -0.02);
+        assert!(new < -0.02, "{new}");
+    }
 }
