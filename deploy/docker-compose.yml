@@ -18,6 +18,7 @@
 #   POLYC_N_ENVS, POLYC_N_STEPS   per actor: environments (2), steps per segment (1024)
 #   POLYC_CERT_GRID               certifier grid (auto: 301x301 for pendulum, 43x43x43 for the car's slice)
 #   POLYC_MC_TRIALS               certifier Monte-Carlo trials (1000)
+#   POLYC_SOUND_TIME_LIMIT_S      seconds for each stage of a sound proof (600; a quarter for intermediate checkpoints)
 #   POLYC_HOST_IP                 host address the router's ports bind to (127.0.0.1)
 #   POLYC_ZENOH_PORT              host port of the router's Zenoh endpoint (7447)
 #   POLYC_REST_PORT               host port of the router's REST plugin (8000)
@@ -76,6 +77,7 @@ services:
       - --env=${POLYC_ENV:-pendulum}
       - --grid=${POLYC_CERT_GRID:-auto}
       - --mc-trials=${POLYC_MC_TRIALS:-1000}
+      - --sound-time-limit-s=${POLYC_SOUND_TIME_LIMIT_S:-600}
       - --runs-dir=/runs
       - --zenoh-config=/etc/polyc/zenoh.json5
     volumes:

@@ -158,6 +158,12 @@ pub struct CertArgs {
     /// applies.
     #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
     sound_max_boxes: Option<u64>,
+    /// Sound mode: wall-time budget, in seconds, of the level search and again of the
+    /// backward extension (default 600; an intermediate checkpoint of a run gets a
+    /// quarter). A proof cut short by it says so and does not validate what it did not
+    /// prove.
+    #[arg(long, value_parser = positive_f32, allow_negative_numbers = true)]
+    sound_time_limit_s: Option<f32>,
     /// Treat every non-periodic face of the domain as a boundary to keep off, even
     /// where the dynamics cannot cross it (e.g. Pendulum's clipped speed).
     #[arg(long)]
@@ -217,6 +223,9 @@ impl CertArgs {
         }
         if let Some(n) = self.sound_max_boxes {
             c.sound_max_boxes = n;
+        }
+        if let Some(t) = self.sound_time_limit_s {
+            c.sound_time_limit_s = t as f64;
         }
         c.use_invariant_faces = !self.no_invariant_faces;
         c.env = self.cert_env.clone();

@@ -67,6 +67,7 @@ services:
       - --env=${POLYC_ENV:-pendulum}
       - --grid=${POLYC_CERT_GRID:-auto}
       - --mc-trials=${POLYC_MC_TRIALS:-1000}
+      - --sound-time-limit-s=${POLYC_SOUND_TIME_LIMIT_S:-600}
       - --runs-dir=/runs
       - --zenoh-config=/etc/polyc/zenoh.json5
     volumes:

@@ -99,6 +99,10 @@ fn bad_flag_values_are_named() {
             &["--sound-max-boxes", "0"],
         ),
         (
+            &["certifier", "--run", "r", "--sound-time-limit-s", "-1"],
+            &["--sound-time-limit-s", "-1"],
+        ),
+        (
             &["certifier", "--run", "r", "--cert-method", "bogus"],
             &["--cert-method", "bogus", "grid, sampling"],
         ),

@@ -27,12 +27,18 @@ fn actors_on_other_networks_train_through_the_router() {
         // smaller batches would only mean more evaluations per env step.
         &[
             ("POLYC_CHECKPOINT_EVERY", "2".into()),
-            // Pendulum solves in about 15 000 env steps and the default polish takes
-            // about 20 s on an idle machine: less than the partition and the heal below,
-            // which need updates to go on until actor-b is back.
-            ("POLYC_POLISH_UPDATES", "320".into()),
+            // Pendulum solves in about 15 000 env steps, in a second or two, so the
+            // partition and the heal below (about 15 s: Zenoh's 10 s lease, then a
+            // reconnect) happen while the critic polishes, and need its updates to go
+            // on until actor-b is back. 160 updates take about 30 s on an idle machine
+            // and longer on a busy one (the lease does not); the default 80 is too
+            // close, and 320 made the test outlive its bound on a busy CI machine.
+            ("POLYC_POLISH_UPDATES", "160".into()),
             ("POLYC_CERT_GRID", "51x51".into()),
             ("POLYC_MC_TRIALS", "100".into()),
+            // Pendulum's proof takes seconds here, but an unlucky critic can run the
+            // level search to its limit: the test's run must end within its bound.
+            ("POLYC_SOUND_TIME_LIMIT_S", "60".into()),
         ],
     )
     else {
@@ -40,7 +46,11 @@ fn actors_on_other_networks_train_through_the_router() {
     };
     let dir = TestDir::new("multihost");
     let long = Duration::from_secs(180);
+    // Where the time went, on stderr: a timed-out run shows it.
+    let started = std::time::Instant::now();
+    let phase = |what: &str| eprintln!("[{:6.1} s] {what}", started.elapsed().as_secs_f64());
     cluster.run(&["up", "-d"], long).unwrap();
+    phase("the cluster is up");
 
     // Each container is on the networks the file says, and only those.
     let networks = |service: &str| -> (String, Vec<String>) {
@@ -75,6 +85,7 @@ fn actors_on_other_networks_train_through_the_router() {
     };
     let both = |m: &LearnerMetrics| m.workers_seen == ["actor-b", "actor-c"];
     next_metrics("an update with both actors", long, &both);
+    phase("an update with both actors");
     let (actor_b, _) = networks("actor-b");
     let docker_network = |verb: &str| {
         let mut c = Command::new("docker");
@@ -82,6 +93,7 @@ fn actors_on_other_networks_train_through_the_router() {
         check(run_timeout(c, Duration::from_secs(60)).unwrap(), verb).unwrap();
     };
     docker_network("disconnect");
+    phase("actor-b disconnected");
     let cut = next_metrics(
         "an update after actor-b's lease expired (actor-c alone)",
         Duration::from_secs(60),
@@ -93,6 +105,7 @@ fn actors_on_other_networks_train_through_the_router() {
         &|m| m.policy_version > cut.policy_version,
     );
     assert_eq!(during.workers_seen, ["actor-c"], "{during:?}");
+    phase("two updates with actor-c alone");
     docker_network("connect");
     let healed = next_metrics(
         "an update after the heal with actor-b back",
@@ -103,14 +116,26 @@ fn actors_on_other_networks_train_through_the_router() {
     assert_eq!(healed.dropped_malformed, 0, "{healed:?}");
     assert_eq!(healed.dropped_duplicate, 0, "{healed:?}");
     drop(metrics_sse);
+    phase("an update with actor-b back");
 
     // The run trains on both actors' data to its end (solved, polished, certified), as
     // on one machine: its status says done, and its metrics show both actors, version
     // after version.
-    let status = http::wait_done(&rest, &run, Duration::from_secs(600), || {
+    // Bounded well inside nextest's limit for this test (.config/nextest.toml), so a
+    // run that does not finish fails here, with the learner's log.
+    let status = http::wait_done(&rest, &run, Duration::from_secs(360), || {
         cluster.logs(Some("learner"))
     });
     let summary = status.summary.expect("a done status carries the summary");
+    phase(&format!(
+        "the run is done: solved at {:?} env steps ({:?} s), {} env steps and {} updates \
+         in {:.1} s",
+        summary.solved_at_env_steps,
+        summary.solved_at_wall_s,
+        summary.env_steps,
+        summary.updates,
+        summary.wall_s
+    ));
     assert!(summary.solved, "{summary:#?}");
     assert_eq!(summary.dropped_malformed, 0, "{summary:#?}");
     let metrics = dir.path().join("metrics.jsonl");
@@ -189,6 +214,7 @@ fn actors_on_other_networks_train_through_the_router() {
             .args(["--n-envs", "1", "--n-steps", "64"]);
         run_timeout(c, Duration::from_secs(120)).unwrap()
     };
+    phase("a certificate arrived through the router");
     let from_a = probe("a", "probe-a");
     let stderr = String::from_utf8_lossy(&from_a.stderr).into_owned();
     check(from_a, "a probe actor on network a").unwrap();
@@ -206,4 +232,5 @@ fn actors_on_other_networks_train_through_the_router() {
             out.status
         );
     }
+    phase("the probes: a reaches the learner, b and c do not");
 }
