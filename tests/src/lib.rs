@@ -308,13 +308,27 @@ impl Proc {
         std::fs::read_to_string(&self.stderr).unwrap_or_default()
     }
 
-    /// Name, status and the tail of stderr, for failure messages.
+    /// Name, status, every panic message and the tail of stderr, for failure messages.
+    /// A panic's backtrace is longer than the tail: its message (the line that says
+    /// what went wrong) would otherwise be cut.
     pub fn report(&self) -> String {
         let err = self.stderr();
         let lines: Vec<&str> = err.lines().collect();
-        let tail = lines[lines.len().saturating_sub(40)..].join("\n");
+        let tail_from = lines.len().saturating_sub(40);
+        let panics: Vec<String> = lines[..tail_from]
+            .iter()
+            .enumerate()
+            .filter(|(_, l)| l.contains("panicked at") || l.contains("panic in a"))
+            .map(|(i, _)| lines[i..(i + 3).min(tail_from)].join("\n"))
+            .collect();
+        let panics = if panics.is_empty() {
+            String::new()
+        } else {
+            format!("panics before the tail:\n{}\n", panics.join("\n"))
+        };
+        let tail = lines[tail_from..].join("\n");
         format!(
-            "--- {} (pid {}, status {:?}), last stderr lines:\n{tail}\n--- end {}",
+            "--- {} (pid {}, status {:?}), {panics}last stderr lines:\n{tail}\n--- end {}",
             self.name,
             self.child.id(),
             self.status,
