@@ -4,6 +4,8 @@
 
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 
 /// Which conditions a certificate checks.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -103,6 +105,12 @@ pub struct CertifyConfig {
     pub sound_max_boxes: u64,
     /// Sound mode: wall-time budget of the level search, seconds.
     pub sound_time_limit_s: f64,
+    /// Sound mode: set by whoever runs the proof to stop it early (the certifier
+    /// service, when the run's final checkpoint arrives during an intermediate
+    /// checkpoint's proof). A cancelled proof returns an error, never a certificate.
+    /// Not configuration: never read from or written to a file.
+    #[serde(skip)]
+    pub cancel: Option<Arc<AtomicBool>>,
     /// Sound mode: at most this many counterexample states in the certificate.
     pub sound_max_counterexamples: usize,
     /// Sound mode: cells of the uniform grid on which the proven set is extended
@@ -189,6 +197,13 @@ pub fn default_mode_method(env: &dyn envs::Env) -> (Mode, Method) {
 }
 
 impl CertifyConfig {
+    /// Whether the proof this configures was cancelled (see [`CertifyConfig::cancel`]).
+    pub fn cancelled(&self) -> bool {
+        self.cancel
+            .as_ref()
+            .is_some_and(|c| c.load(Ordering::Relaxed))
+    }
+
     /// These settings with the grid filled in for `spec` when none was given.
     pub fn for_env(&self, spec: &envs::EnvSpec) -> CertifyConfig {
         let mut c = self.clone();
@@ -340,6 +355,7 @@ impl Default for CertifyConfig {
             sound_max_depth: 9,
             sound_max_boxes: 3_000_000,
             sound_time_limit_s: 600.0,
+            cancel: None,
             sound_max_counterexamples: 256,
             sound_extension_cells: 1 << 20,
             mc_confidence: 0.95,

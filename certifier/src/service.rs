@@ -12,6 +12,7 @@ use proto::status::{Certificate, CheckpointPhase, CounterexampleSet, RunPhase};
 use proto::{keys, Checkpoint};
 use serde::{Deserialize, Serialize};
 use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 use tokio::sync::watch;
@@ -20,9 +21,10 @@ use zenoh::handlers::RingChannel;
 use zenoh::Session;
 
 /// The share of the configured sound budget (boxes and seconds) an intermediate
-/// checkpoint's proof gets. The run will supersede that checkpoint, and a proof cannot
-/// be interrupted, so a full-budget one (the car's takes about 10 min) would hold back
-/// the final checkpoint's, which is the one the run's summary waits for.
+/// checkpoint's proof gets. The run will supersede that checkpoint: a full-budget proof
+/// (the car's takes about 10 min) would hold back the next one. The final checkpoint,
+/// the one the run's summary waits for, does not wait for it at all: its arrival
+/// cancels an intermediate proof (`CertifyConfig::cancel`).
 pub const INTERMEDIATE_SOUND_SHARE: f64 = 0.25;
 
 /// What the certifier process is told.
@@ -167,10 +169,9 @@ pub async fn run(
             None => tokio::select! {
                 s = sub.recv_async() => {
                     let s = s.map_err(|e| anyhow::anyhow!("checkpoint subscriber closed: {e}"))?;
-                    let bytes = s.payload().to_bytes();
-                    match proto::decode::<Checkpoint>(&bytes) {
-                        Ok(c) => (c, runfiles::sha256_hex(&bytes)),
-                        Err(e) => { tracing::warn!("dropped a checkpoint message: {e}"); continue; }
+                    match decode_checkpoint(&s) {
+                        Some(c) => c,
+                        None => continue,
                     }
                 }
                 _ = stop.changed() => { if *stop.borrow() { break; } continue; }
@@ -202,8 +203,7 @@ pub async fn run(
         // The run's final checkpoint also gets the paper's other heuristic check, for
         // the summary's labelled heuristic figures; the configured mode comes last, so
         // it is the one a `get` returns.
-        let is_final = serde_json::from_str::<CheckpointPhase>(&ckpt.counters_json)
-            .is_ok_and(|p| p.phase == RunPhase::Certifying);
+        let is_final = is_final_checkpoint(&ckpt);
         if is_final {
             for mode in [crate::Mode::Almost, crate::Mode::Strict] {
                 // Strict mode's margin needs grid neighbours, which samples do not have.
@@ -223,7 +223,24 @@ pub async fn run(
             }
         }
         let ckpt = Arc::new(ckpt);
-        for c in passes {
+        // Raised when the run's final checkpoint arrives during this (intermediate)
+        // checkpoint's proof: the proof stops at its next deadline check and nothing
+        // of it is published, and the final checkpoint is certified next.
+        let cancel = Arc::new(AtomicBool::new(false));
+        for mut c in passes {
+            if !is_final
+                && pending
+                    .as_ref()
+                    .is_some_and(|(p, _)| p.run == cfg.run && is_final_checkpoint(p))
+            {
+                tracing::info!(
+                    version,
+                    mode = c.mode.name(),
+                    "the run's final checkpoint is waiting; this checkpoint's other passes are skipped"
+                );
+                break;
+            }
+            c.cancel = Some(cancel.clone());
             let incarnation = ckpt.incarnation;
             let ck = ckpt.clone();
             // The final certificate's pictures (landscape and phase plane) go into the
@@ -231,10 +248,11 @@ pub async fn run(
             let final_pictures =
                 (is_final && c.mode == cfg.certify.mode).then(|| cfg.run_dir.clone());
             let mode = c.mode;
-            let proof = tokio::task::spawn_blocking(move || {
+            let mut proof = tokio::task::spawn_blocking(move || {
                 // Inside the computation: a stop test's moment (a proof that would
                 // run for ever).
                 proto::failpoint::hit("proving");
+                proto::failpoint::stall("proof-stalls", || c.cancelled());
                 let (cert, land) = certify_checkpoint_landscape(&ck, &c)?;
                 if let Some(dir) = final_pictures {
                     let drawn = crate::plot::checkpoint_pictures_of(
@@ -270,13 +288,40 @@ pub async fn run(
             // was recorded yet, and the process's runtime is shut down without waiting
             // for its thread (`main`). The checkpoint is certified again by the next
             // certifier, from the run directory or the learner.
-            let cert = tokio::select! {
-                r = proof => r.context("certification task panicked")?,
-                _ = stopped(&mut stop) => {
-                    tracing::info!(version, mode = mode.name(), "stopped while certifying; the computation is abandoned");
-                    return Ok(certified);
+            let cert = loop {
+                tokio::select! {
+                    r = &mut proof => break r.context("certification task panicked")?,
+                    _ = stopped(&mut stop) => {
+                        tracing::info!(version, mode = mode.name(), "stopped while certifying; the computation is abandoned");
+                        return Ok(certified);
+                    }
+                    // Checkpoints that arrive meanwhile: the newest waits (a final one
+                    // is not displaced by a later training one), and a final one
+                    // cancels an intermediate sound proof.
+                    s = sub.recv_async(), if !is_final => {
+                        let s = s.map_err(|e| anyhow::anyhow!("checkpoint subscriber closed: {e}"))?;
+                        let Some((next, digest)) = decode_checkpoint(&s) else { continue };
+                        let next_final = next.run == cfg.run && is_final_checkpoint(&next);
+                        if next_final && mode == crate::Mode::Sound && !cancel.load(Ordering::Relaxed) {
+                            tracing::info!(
+                                version,
+                                final_version = next.version,
+                                "the run's final checkpoint arrived; this intermediate checkpoint's proof is cancelled"
+                            );
+                            cancel.store(true, Ordering::Relaxed);
+                        }
+                        let keep = pending.as_ref().is_some_and(|(p, _)| {
+                            p.run == cfg.run && is_final_checkpoint(p) && !next_final
+                        });
+                        if !keep {
+                            pending = Some((next, digest));
+                        }
+                    }
                 }
             };
+            if cancel.load(Ordering::Relaxed) {
+                break;
+            }
             let (mut cert, pictures) = match cert {
                 Ok(c) => c,
                 Err(e) => {
@@ -341,6 +386,25 @@ pub async fn run(
 }
 
 /// Resolves when `stop` is (or turns) true, or its sender is gone; never otherwise.
+/// Whether `ckpt` is a run's final checkpoint (its learner is certifying, not training).
+fn is_final_checkpoint(ckpt: &Checkpoint) -> bool {
+    serde_json::from_str::<CheckpointPhase>(&ckpt.counters_json)
+        .is_ok_and(|p| p.phase == RunPhase::Certifying)
+}
+
+/// A checkpoint message, decoded, with the SHA-256 of its bytes (what a certificate is
+/// of); a malformed one is logged and dropped.
+fn decode_checkpoint(s: &zenoh::sample::Sample) -> Option<(Checkpoint, String)> {
+    let bytes = s.payload().to_bytes();
+    match proto::decode::<Checkpoint>(&bytes) {
+        Ok(c) => Some((c, runfiles::sha256_hex(&bytes))),
+        Err(e) => {
+            tracing::warn!("dropped a checkpoint message: {e}");
+            None
+        }
+    }
+}
+
 async fn stopped(stop: &mut watch::Receiver<bool>) {
     if stop.wait_for(|s| *s).await.is_err() {
         std::future::pending::<()>().await

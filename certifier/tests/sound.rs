@@ -244,6 +244,41 @@ fn linear_lqr_like_system_certifies_the_analytic_invariant_level() {
     assert!(cert.mc_success_fraction == 1.0, "{}", summary(&cert));
 }
 
+/// A cancelled proof (the certifier's way to stop an intermediate checkpoint's proof
+/// when the final one arrives) returns an error, never a certificate: the system of
+/// known answer 1, which validates uncancelled, with the flag raised before it starts.
+#[test]
+fn a_cancelled_proof_returns_no_certificate() {
+    let s = 0.625;
+    let k = [
+        [s as f32 - 1.0, -(s as f32) - 0.125],
+        [s as f32, s as f32 - 1.0],
+    ];
+    let env = Affine::env(
+        [[1.0, 0.125], [0.0, 1.0]],
+        vec![[1.0, 0.0], [0.0, 1.0]],
+        0.1,
+        [(-1.0, 1.0), (-1.0, 1.0)],
+    );
+    let cand = Quadratic {
+        name: "lyapunov".into(),
+        p: discrete_lyapunov(&DMatrix::from_row_slice(2, 2, &[s, -s, s, s])),
+        equilibrium: vec![0.0, 0.0],
+    };
+    let cancel = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let cfg = CertifyConfig {
+        cancel: Some(cancel.clone()),
+        ..sound_config(16, 6)
+    };
+    let (cert, _) = certify(&env, &linear_policy(&k), &cand, &cfg, "t", 0).unwrap();
+    assert_eq!(cert.verdict, "validated", "{}", summary(&cert));
+    cancel.store(true, std::sync::atomic::Ordering::Relaxed);
+    let err = certify(&env, &linear_policy(&k), &cand, &cfg, "t", 0)
+        .err()
+        .expect("a cancelled proof gave a certificate");
+    assert!(format!("{err:#}").contains("cancelled"), "{err:#}");
+}
+
 /// V = |x|² plus a piecewise-linear tent of height `h` and L1 half-width `w` at `b`
 /// (built from |·| and a clip, so its interval extension is exact up to rounding).
 struct Tent {

@@ -16,7 +16,10 @@
 //! - `certify` — in the certifier, when a certificate is computed and not yet recorded
 //!   in `certificates.jsonl` or published (each pass, heuristic or sound, arrives once);
 //! - `proving` — in the certifier, at the start of each pass's computation (a proof that
-//!   never ends, for the tests of a stop in the middle of one).
+//!   never ends, for the tests of a stop in the middle of one);
+//! - `proof-stalls` — also there, but a [`stall`]: the pass's computation waits until
+//!   its proof is cancelled (a proof longer than the rest of the run, for the test of
+//!   the final checkpoint cancelling an intermediate one's).
 
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::OnceLock;
@@ -58,11 +61,17 @@ pub fn armed_for(prefix: &str) -> bool {
     armed().is_some_and(|a| a.name.starts_with(prefix))
 }
 
+/// Whether this arrival at `name` is the one the armed failpoint fires on.
+fn fires(name: &str) -> bool {
+    armed().is_some_and(|a| {
+        a.name == name && a.arrivals.fetch_add(1, Ordering::Relaxed) + 1 == a.fire_at
+    })
+}
+
 /// Arrives at failpoint `name`: returns at once unless it is armed and this is the
 /// arrival it fires on, in which case it never returns.
 pub fn hit(name: &str) {
-    let Some(a) = armed() else { return };
-    if a.name != name || a.arrivals.fetch_add(1, Ordering::Relaxed) + 1 != a.fire_at {
+    if !fires(name) {
         return;
     }
     eprintln!(
@@ -72,4 +81,22 @@ pub fn hit(name: &str) {
     loop {
         std::thread::sleep(std::time::Duration::from_secs(3600));
     }
+}
+
+/// Arrives at failpoint `name`: returns at once unless it is armed and this is the
+/// arrival it fires on, in which case it returns only once `released()` is true (polled
+/// every 10 ms), or after an hour.
+pub fn stall(name: &str, released: impl Fn() -> bool) {
+    if !fires(name) {
+        return;
+    }
+    eprintln!(
+        "polyc failpoint {name} reached (pid {}); stalling until released",
+        std::process::id()
+    );
+    let started = std::time::Instant::now();
+    while !released() && started.elapsed() < std::time::Duration::from_secs(3600) {
+        std::thread::sleep(std::time::Duration::from_millis(10));
+    }
+    eprintln!("polyc failpoint {name} released");
 }

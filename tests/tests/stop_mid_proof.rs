@@ -5,6 +5,7 @@
 //! process that waited for it would never exit.
 
 use polyc_tests::*;
+use proto::status::{Certificate, RunPhase, RunStatus};
 use std::time::Duration;
 
 /// How long a stop may take: the learner's checkpoint and the sessions' close, not a proof.
@@ -81,4 +82,86 @@ async fn polyc_up_stopped_in_the_middle_of_a_proof_exits_with_its_checkpoint() {
     // The learner wrote where it was, and the run directory is whole.
     assert!(runfiles::load_latest(&c.run_dir()).unwrap().is_some());
     assert_run_dir_whole(&c.run_dir(), "polyc up stopped mid-proof");
+}
+
+/// The run's final checkpoint arriving while an intermediate checkpoint's sound proof
+/// runs: that proof is cancelled, nothing of it is published, and the final checkpoint
+/// is certified at once. The failpoint `proof-stalls` stands for a proof longer than
+/// the rest of the run: it holds the first checkpoint's sound pass (the second arrival;
+/// the quick heuristic pass is the first) until the certifier cancels the proof. A
+/// certifier that waited for it would leave the run in `certifying` for an hour.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_final_checkpoint_cancels_an_intermediate_proof() {
+    let mut c = Cluster::builder("cancel-proof")
+        .router()
+        .learner(&[
+            "--batch-size",
+            "2048",
+            "--checkpoint-every",
+            "1",
+            "--no-early-stop",
+            "--max-env-steps",
+            "16384",
+            "--critic-polish-updates",
+            "2",
+            "--certify-timeout-s",
+            "600",
+        ])
+        .start()
+        .await;
+    let session = c.client().await;
+    let status = c.subscribe(&session, "status").await;
+    c.start_env(
+        Role::Certifier,
+        "certifier",
+        &QUICK_CERTIFIER,
+        &[("POLYC_FAILPOINT", "proof-stalls@2")],
+    )
+    .await;
+    c.start_actor("a0", &[&QUICK_ACTOR[..], &["--seed", "1"]].concat());
+    c.proc("certifier")
+        .wait_stderr("failpoint proof-stalls reached", Duration::from_secs(120))
+        .await
+        .unwrap_or_else(|e| panic!("{e:#}\n{}", c.reports()));
+    let (_, done) = wait_json::<RunStatus>(
+        &status,
+        Duration::from_secs(240),
+        &mut c.all(),
+        "the run to finish with its final certificate",
+        |_, s| s.phase == RunPhase::Done,
+    )
+    .await
+    .unwrap_or_else(|e| panic!("{e:#}\n{}", c.reports()));
+    let summary = done.summary.expect("the done status carries the summary");
+    assert_eq!(summary.soundness.as_deref(), Some("sound"), "{summary:?}");
+    let err = c.proc("certifier").stderr();
+    assert!(
+        err.contains("this intermediate checkpoint's proof is cancelled")
+            && err.contains("failpoint proof-stalls released"),
+        "{err}"
+    );
+    // The stalled checkpoint has its quick heuristic certificate and nothing else; the
+    // final one has its sound certificate.
+    let log = std::fs::read_to_string(c.run_dir().join("certificates.jsonl")).unwrap();
+    let certs: Vec<Certificate> = log
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    let stalled = certs[0].checkpoint_version;
+    assert_eq!(certs[0].soundness, "heuristic", "{log}");
+    assert!(
+        certs
+            .iter()
+            .all(|c| c.checkpoint_version != stalled || c.soundness == "heuristic"),
+        "the cancelled proof of version {stalled} was published: {log}"
+    );
+    assert!(
+        certs
+            .iter()
+            .any(|c| c.checkpoint_version == summary.policy_version && c.soundness == "sound"),
+        "no sound certificate of the final version {}: {log}",
+        summary.policy_version
+    );
+    c.proc("learner").wait_exit(Duration::from_secs(30)).await;
+    assert_run_dir_whole(&c.run_dir(), "an intermediate proof cancelled");
 }

@@ -55,7 +55,32 @@ use proto::status::{Certificate, Counterexample, FixedPoint, SoundReport};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use std::sync::Arc;
-use std::time::Instant;
+use std::time::{Duration, Instant};
+
+/// Where a stage of the proof must stop: its wall-time limit, or the proof's
+/// cancellation ([`CertifyConfig::cancel`]). A stage that stops proves less, never
+/// more: what it has not decided is not accepted.
+#[derive(Clone, Copy)]
+pub struct Deadline<'a> {
+    at: Instant,
+    cfg: &'a CertifyConfig,
+}
+
+impl<'a> Deadline<'a> {
+    /// At `at`, or sooner if `cfg`'s proof is cancelled.
+    pub fn at(at: Instant, cfg: &'a CertifyConfig) -> Self {
+        Self { at, cfg }
+    }
+
+    /// `limit_s` seconds from now, or sooner if `cfg`'s proof is cancelled.
+    pub fn after(limit_s: f64, cfg: &'a CertifyConfig) -> Self {
+        Self::at(Instant::now() + Duration::from_secs_f64(limit_s), cfg)
+    }
+
+    pub fn passed(&self) -> bool {
+        Instant::now() > self.at || self.cfg.cancelled()
+    }
+}
 
 /// What the level search found.
 struct LevelSearch {
@@ -199,7 +224,7 @@ fn level_search(
     v_offset: f64,
     start_level: f64,
     faces: &[bool],
-    deadline: Instant,
+    deadline: Deadline,
     funnel_refine: bool,
 ) -> LevelSearch {
     let d = geo.d;
@@ -284,7 +309,7 @@ fn level_search(
             cache = Some((levels, join, Index::build(geo, &leaves)));
         }
         let (levels, join, index) = cache.as_ref().expect("just filled");
-        let out_of_budget = evaluated >= cfg.sound_max_boxes || Instant::now() > deadline;
+        let out_of_budget = evaluated >= cfg.sound_max_boxes || deadline.passed();
         // Near E, leaves proven to fall into E (stage 3a) count as proven.
         let in_s = |i: usize| join[i] <= c2 && bounds[i].v.hi <= c2;
         let funnel = funnel::ranks(
@@ -713,7 +738,10 @@ pub fn certify_sound(
         (None, Err(why)) => Err(why.clone()),
     };
     let target_name = if basin.is_some() { "T" } else { "E" };
-    let deadline = started + std::time::Duration::from_secs_f64(cfg.sound_time_limit_s);
+    let deadline = Deadline::at(
+        started + Duration::from_secs_f64(cfg.sound_time_limit_s),
+        cfg,
+    );
     let (search, v_offset) = match &target {
         Ok(e) => {
             // With T, an offset nearer V's least value outside it (see level_offset).
@@ -742,7 +770,7 @@ pub fn certify_sound(
             // a search that stopped only there is run again below that box's V: every
             // search is a whole proof, whichever offset it used.
             let mut retries = 0;
-            while s.c2 <= e.v.hi && retries < OFFSET_RETRIES && Instant::now() < deadline {
+            while s.c2 <= e.v.hi && retries < OFFSET_RETRIES && !deadline.passed() {
                 let Some(v_box) = s.below_offset else { break };
                 let lower = lowered_offset(v_offset, e.v.lo, v_box);
                 tracing::info!(
@@ -763,6 +791,9 @@ pub fn certify_sound(
         }
     };
     let search_s = search_started.elapsed().as_secs_f64();
+    if cfg.cancelled() {
+        bail!("the proof was cancelled during the level search");
+    }
 
     // What the search proved.
     let mut certified_leaves: Vec<Cells> = Vec::new();
@@ -824,8 +855,7 @@ pub fn certify_sound(
             let flags: Vec<bool> = (0..s.leaves.len())
                 .map(|i| s.join[i] <= c2v && s.bounds[i].v.hi <= c2v)
                 .collect();
-            let ext_deadline =
-                Instant::now() + std::time::Duration::from_secs_f64(cfg.sound_time_limit_s);
+            let ext_deadline = Deadline::after(cfg.sound_time_limit_s, cfg);
             let ext = reach::extend(
                 &geo,
                 &ev,
@@ -847,6 +877,9 @@ pub fn certify_sound(
         }
         _ => None,
     };
+    if cfg.cancelled() {
+        bail!("the proof was cancelled during the backward-reachability extension");
+    }
     let sublevel_volume = certified_volume;
     // Steps after which a Monte-Carlo trajectory from each certified box must be in S.
     let mut enter_within: Vec<usize> = vec![0; certified_leaves.len()];

@@ -17,6 +17,7 @@
 //! says. Nothing here is sampled.
 
 use super::paving::{Cells, Evaluator, Geometry};
+use super::Deadline;
 use envs::interval::{Iv, MAX_DIM};
 use std::collections::VecDeque;
 use std::time::Instant;
@@ -92,7 +93,7 @@ pub fn extend(
     target: &[Cells],
     coarse: u32,
     fine: u32,
-    deadline: Instant,
+    deadline: Deadline,
 ) -> Extension {
     let started = Instant::now();
     let d = geo.d;
@@ -161,7 +162,7 @@ fn extend_level(
     faces: &[bool],
     target: &[Cells],
     level: u32,
-    deadline: Instant,
+    deadline: Deadline,
 ) -> LevelPass {
     let d = geo.d;
     let level = level.min(geo.levels);
@@ -227,7 +228,7 @@ fn extend_level(
     const BATCH: usize = 4096;
     let mut hopeless = vec![false; candidates.len()];
     for (b, chunk) in candidates.chunks(BATCH).enumerate() {
-        if Instant::now() > deadline {
+        if deadline.passed() {
             truncated = true;
             for n in b * BATCH..candidates.len() {
                 hopeless[n] = true;
