@@ -273,9 +273,9 @@ fn a_cancelled_proof_returns_no_certificate() {
     let (cert, _) = certify(&env, &linear_policy(&k), &cand, &cfg, "t", 0).unwrap();
     assert_eq!(cert.verdict, "validated", "{}", summary(&cert));
     cancel.store(true, std::sync::atomic::Ordering::Relaxed);
-    let err = certify(&env, &linear_policy(&k), &cand, &cfg, "t", 0)
-        .err()
-        .expect("a cancelled proof gave a certificate");
+    let Err(err) = certify(&env, &linear_policy(&k), &cand, &cfg, "t", 0) else {
+        panic!("a cancelled proof gave a certificate");
+    };
     assert!(format!("{err:#}").contains("cancelled"), "{err:#}");
 }
 
