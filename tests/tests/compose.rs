@@ -137,27 +137,42 @@ fn compose_cluster_trains_scales_and_resumes() {
         "solved: {} (stop set {:.1}, held out {:.1}, {} env steps)",
         summary.solved, summary.eval_mean_return, summary.heldout_mean_return, summary.env_steps
     );
-    assert!(summary.heldout_mean_return > -400.0, "{summary:#?}");
-    assert_eq!(
-        summary.verdict.as_deref(),
-        Some("validated"),
-        "{summary:#?}"
-    );
-    assert_eq!(summary.soundness.as_deref(), Some("sound"), "{summary:#?}");
-    // The same summary is on the volume (`docker cp` needs no tools in the image).
+    // The summary and the certificates on the volume (`docker cp` needs no tools in
+    // the image): a failed verdict below prints the final certificate's reasons.
     let learner = cluster.containers("learner").unwrap();
-    let copy = std::env::temp_dir().join(format!("{run}-summary.json"));
-    let mut cp = std::process::Command::new("docker");
-    cp.args(["cp", &format!("{}:/runs/{run}/summary.json", learner[0])])
-        .arg(&copy);
-    polyc_tests::compose::check(
-        polyc_tests::compose::run_timeout(cp, Duration::from_secs(60)).unwrap(),
-        "docker cp summary.json",
-    )
-    .unwrap();
-    let on_volume: RunSummary =
-        serde_json::from_str(&std::fs::read_to_string(&copy).unwrap()).unwrap();
-    let _ = std::fs::remove_file(&copy);
+    let on_volume = |name: &str| {
+        let copy = std::env::temp_dir().join(format!("{run}-{name}"));
+        let mut cp = std::process::Command::new("docker");
+        cp.args(["cp", &format!("{}:/runs/{run}/{name}", learner[0])])
+            .arg(&copy);
+        polyc_tests::compose::check(
+            polyc_tests::compose::run_timeout(cp, Duration::from_secs(60)).unwrap(),
+            &format!("docker cp {name}"),
+        )
+        .unwrap();
+        let text = std::fs::read_to_string(&copy).unwrap();
+        let _ = std::fs::remove_file(&copy);
+        text
+    };
+    let final_certificates: Vec<String> = on_volume("certificates.jsonl")
+        .lines()
+        .filter_map(|l| serde_json::from_str::<Certificate>(l).ok())
+        .filter(|c| c.checkpoint_version == summary.policy_version)
+        .map(|c| format!("{} {}: {}", c.soundness, c.verdict, c.reasons.join("; ")))
+        .collect();
+    // The reasons first: CI shows a failure's head and tail, and the summary is long.
+    let why = format!(
+        "the final checkpoint's certificates:\n{}\n{summary:#?}",
+        final_certificates.join("\n")
+    );
+    eprintln!(
+        "the final checkpoint's certificates:\n{}",
+        final_certificates.join("\n")
+    );
+    assert!(summary.heldout_mean_return > -400.0, "{why}");
+    assert_eq!(summary.verdict.as_deref(), Some("validated"), "{why}");
+    assert_eq!(summary.soundness.as_deref(), Some("sound"), "{why}");
+    let on_volume: RunSummary = serde_json::from_str(&on_volume("summary.json")).unwrap();
     assert_eq!(on_volume, summary);
 
     // `down -v` removes everything, volume included.
