@@ -40,6 +40,7 @@ pub fn certify_checkpoint_with(
         crate::closed_loop::equilibrium_hold(env.as_ref(), &policy, &cfg.for_env(env.spec())),
         env.spec().dt,
     );
+    cfg.check_cancelled("the simulation from the equilibrium")?;
     if let Some(scope) = env.certification_scope() {
         // A sub-system's certificate says so where a reader looks first.
         cert.claim = format!("Scope: {scope}. {}", cert.claim);

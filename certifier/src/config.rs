@@ -105,9 +105,10 @@ pub struct CertifyConfig {
     pub sound_max_boxes: u64,
     /// Sound mode: wall-time budget of the level search, seconds.
     pub sound_time_limit_s: f64,
-    /// Sound mode: set by whoever runs the proof to stop it early (the certifier
-    /// service, when the run's final checkpoint arrives during an intermediate
-    /// checkpoint's proof). A cancelled proof returns an error, never a certificate.
+    /// Set by whoever runs the certification to stop it early (the certifier service,
+    /// when the run's final checkpoint arrives during an intermediate checkpoint's
+    /// passes). Every mode checks it between its stages and a sound proof also inside
+    /// its searches; a cancelled certification returns an error, never a certificate.
     /// Not configuration: never read from or written to a file.
     #[serde(skip)]
     pub cancel: Option<Arc<AtomicBool>>,
@@ -202,6 +203,15 @@ impl CertifyConfig {
         self.cancel
             .as_ref()
             .is_some_and(|c| c.load(Ordering::Relaxed))
+    }
+
+    /// An error if the certification was cancelled, naming the stage it stopped after:
+    /// what it has computed so far is dropped, so no certificate comes of it.
+    pub fn check_cancelled(&self, after: &str) -> Result<()> {
+        if self.cancelled() {
+            bail!("the certification was cancelled after {after}; it gives no certificate");
+        }
+        Ok(())
     }
 
     /// These settings with the grid filled in for `spec` when none was given.

@@ -76,6 +76,7 @@ fn certify_grid(
 
     // 1–3. V, L V and the violation set at every cell centre.
     let cells = CellConditions::evaluate(env.as_ref(), policy, candidate, cfg, &grid);
+    cfg.check_cancelled("evaluating the grid")?;
     // 4. The equilibrium's sublevel component, and the levels that satisfy the grid
     // conditions on it.
     let flood = Flood::from_equilibrium(&sp, cfg, &grid, &cells.values);
@@ -97,8 +98,10 @@ fn certify_grid(
         flood: &flood,
     }
     .choose(&feasible, &mut rng, &mut reasons);
+    cfg.check_cancelled("the Monte-Carlo trajectories")?;
     // 6. The controller's empirical region of attraction over D, and the certificate.
     let roa = empirical_roa(env.as_ref(), policy, cfg, &mut rng);
+    cfg.check_cancelled("the empirical region of attraction")?;
     Ok(assemble(
         &Subject {
             spec: &sp,

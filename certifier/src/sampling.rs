@@ -61,6 +61,7 @@ pub fn certify_sampled(
     let mut next = xs.clone();
     closed_loop_step(env.as_ref(), policy, &mut next);
     let next_values = candidate.values(env.as_ref(), &next);
+    cfg.check_cancelled("evaluating the samples")?;
     let violating: Vec<bool> = (0..n)
         .map(|i| {
             let lie = (next_values[i] - values[i]) / sp.dt;
@@ -150,7 +151,9 @@ pub fn certify_sampled(
             ));
         }
     }
+    cfg.check_cancelled("the Monte-Carlo trajectories")?;
     let roa = empirical_roa(env.as_ref(), policy, cfg, &mut rng);
+    cfg.check_cancelled("the empirical region of attraction")?;
     let domain_volume: f64 = sp.domain.iter().map(|r| r.1 - r.0).product();
     let findings = Findings {
         method: "sampling",
@@ -197,6 +200,7 @@ pub fn certify_sampled(
     }
     .certificate(findings);
     let landscape = display_landscape(env.as_ref(), policy, candidate, cfg, &cert, validated);
+    cfg.check_cancelled("the display landscape")?;
     Ok((cert, landscape))
 }
 

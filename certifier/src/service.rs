@@ -297,15 +297,16 @@ pub async fn run(
                     }
                     // Checkpoints that arrive meanwhile: the newest waits (a final one
                     // is not displaced by a later training one), and a final one
-                    // cancels an intermediate sound proof.
+                    // cancels an intermediate checkpoint's pass, whatever its mode.
                     s = sub.recv_async(), if !is_final => {
                         let s = s.map_err(|e| anyhow::anyhow!("checkpoint subscriber closed: {e}"))?;
                         let Some((next, digest)) = decode_checkpoint(&s) else { continue };
                         let next_final = next.run == cfg.run && is_final_checkpoint(&next);
-                        if next_final && mode == crate::Mode::Sound && !cancel.load(Ordering::Relaxed) {
+                        if next_final && !cancel.load(Ordering::Relaxed) {
                             tracing::info!(
                                 version,
                                 final_version = next.version,
+                                mode = mode.name(),
                                 "the run's final checkpoint arrived; this intermediate checkpoint's proof is cancelled"
                             );
                             cancel.store(true, Ordering::Relaxed);

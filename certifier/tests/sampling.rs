@@ -203,3 +203,29 @@ fn levels_with_no_sample_below_them_do_not_validate() {
         cert.reasons
     );
 }
+
+/// A cancelled certification (the certifier service's way to drop an intermediate
+/// checkpoint's pass when the final one arrives) returns an error, never a
+/// certificate, for the sampling method and the grid method alike.
+#[test]
+fn a_cancelled_heuristic_certification_returns_no_certificate() {
+    let env = Contracting::env();
+    for method in [Method::Sampling, Method::Grid] {
+        let cancel = Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let cfg = CertifyConfig {
+            method,
+            cancel: Some(cancel.clone()),
+            ..sampling(vec![41, 31])
+        };
+        let (cert, _) = certify(&env, &zero_policy(), &Square, &cfg, "t", 1).unwrap();
+        assert_eq!(cert.verdict, "validated", "{method:?}: {:?}", cert.reasons);
+        cancel.store(true, std::sync::atomic::Ordering::Relaxed);
+        let Err(err) = certify(&env, &zero_policy(), &Square, &cfg, "t", 1) else {
+            panic!("{method:?}: a cancelled certification gave a certificate");
+        };
+        assert!(
+            format!("{err:#}").contains("cancelled"),
+            "{method:?}: {err:#}"
+        );
+    }
+}

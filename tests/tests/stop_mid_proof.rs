@@ -92,7 +92,22 @@ async fn polyc_up_stopped_in_the_middle_of_a_proof_exits_with_its_checkpoint() {
 /// certifier that waited for it would leave the run in `certifying` for an hour.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_final_checkpoint_cancels_an_intermediate_proof() {
-    let mut c = Cluster::builder("cancel-proof")
+    final_checkpoint_cancels("cancel-proof", 2, "sound").await;
+}
+
+/// The same for a heuristic pass (MuJoCo's sampling certificates take about a minute):
+/// the first checkpoint's quick heuristic pass is held, the final checkpoint cancels
+/// it, and the stalled version gets no certificate at all, its sound pass skipped.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_final_checkpoint_cancels_an_intermediate_heuristic_pass() {
+    final_checkpoint_cancels("cancel-heuristic", 1, "heuristic").await;
+}
+
+/// Holds the `arrival`-th certification pass (a `stalled` one) until the run's final
+/// checkpoint cancels it, and checks the run ends certified and nothing of the
+/// cancelled pass, or of the passes after it, was published.
+async fn final_checkpoint_cancels(name: &str, arrival: u32, stalled: &str) {
+    let mut c = Cluster::builder(name)
         .router()
         .learner(&[
             "--batch-size",
@@ -111,11 +126,12 @@ async fn the_final_checkpoint_cancels_an_intermediate_proof() {
         .await;
     let session = c.client().await;
     let status = c.subscribe(&session, "status").await;
+    let failpoint = format!("proof-stalls@{arrival}");
     c.start_env(
         Role::Certifier,
         "certifier",
         &QUICK_CERTIFIER,
-        &[("POLYC_FAILPOINT", "proof-stalls@2")],
+        &[("POLYC_FAILPOINT", failpoint.as_str())],
     )
     .await;
     c.start_actor("a0", &[&QUICK_ACTOR[..], &["--seed", "1"]].concat());
@@ -135,25 +151,47 @@ async fn the_final_checkpoint_cancels_an_intermediate_proof() {
     let summary = done.summary.expect("the done status carries the summary");
     assert_eq!(summary.soundness.as_deref(), Some("sound"), "{summary:?}");
     let err = c.proc("certifier").stderr();
+    let cancelled = err
+        .lines()
+        .find(|l| l.contains("this intermediate checkpoint's proof is cancelled"))
+        .unwrap_or_else(|| panic!("the certifier cancelled nothing:\n{err}"));
+    assert!(err.contains("failpoint proof-stalls released"), "{err}");
     assert!(
-        err.contains("this intermediate checkpoint's proof is cancelled")
-            && err.contains("failpoint proof-stalls released"),
-        "{err}"
+        cancelled.contains(&format!(
+            "mode=\"{}\"",
+            if stalled == "sound" {
+                "sound"
+            } else {
+                "almost"
+            }
+        )),
+        "{cancelled}"
     );
-    // The stalled checkpoint has its quick heuristic certificate and nothing else; the
-    // final one has its sound certificate.
+    // The stalled pass's version: nothing of the cancelled pass or the passes after it
+    // is in certificates.jsonl; the final version has its sound certificate.
+    let version: u64 = cancelled
+        .split_whitespace()
+        .find_map(|w| w.strip_prefix("version="))
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| panic!("no version in {cancelled}"));
     let log = std::fs::read_to_string(c.run_dir().join("certificates.jsonl")).unwrap();
     let certs: Vec<Certificate> = log
         .lines()
         .map(|l| serde_json::from_str(l).unwrap())
         .collect();
-    let stalled = certs[0].checkpoint_version;
-    assert_eq!(certs[0].soundness, "heuristic", "{log}");
-    assert!(
-        certs
-            .iter()
-            .all(|c| c.checkpoint_version != stalled || c.soundness == "heuristic"),
-        "the cancelled proof of version {stalled} was published: {log}"
+    let of_stalled: Vec<&str> = certs
+        .iter()
+        .filter(|c| c.checkpoint_version == version)
+        .map(|c| c.soundness.as_str())
+        .collect();
+    let expected: &[&str] = if stalled == "sound" {
+        &["heuristic"]
+    } else {
+        &[]
+    };
+    assert_eq!(
+        of_stalled, expected,
+        "version {version}'s certificates, its {stalled} pass cancelled: {log}"
     );
     assert!(
         certs
