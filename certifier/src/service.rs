@@ -386,7 +386,6 @@ pub async fn run(
     Ok(certified)
 }
 
-/// Resolves when `stop` is (or turns) true, or its sender is gone; never otherwise.
 /// Whether `ckpt` is a run's final checkpoint (its learner is certifying, not training).
 fn is_final_checkpoint(ckpt: &Checkpoint) -> bool {
     serde_json::from_str::<CheckpointPhase>(&ckpt.counters_json)
@@ -406,6 +405,7 @@ fn decode_checkpoint(s: &zenoh::sample::Sample) -> Option<(Checkpoint, String)> 
     }
 }
 
+/// Resolves when `stop` is (or turns) true, or its sender is gone; never otherwise.
 async fn stopped(stop: &mut watch::Receiver<bool>) {
     if stop.wait_for(|s| *s).await.is_err() {
         std::future::pending::<()>().await

@@ -160,15 +160,13 @@ fn compose_cluster_trains_scales_and_resumes() {
         .filter(|c| c.checkpoint_version == summary.policy_version)
         .map(|c| format!("{} {}: {}", c.soundness, c.verdict, c.reasons.join("; ")))
         .collect();
-    // The reasons first: CI shows a failure's head and tail, and the summary is long.
-    let why = format!(
-        "the final checkpoint's certificates:\n{}\n{summary:#?}",
-        final_certificates.join("\n")
-    );
-    eprintln!(
+    let certificates = format!(
         "the final checkpoint's certificates:\n{}",
         final_certificates.join("\n")
     );
+    eprintln!("{certificates}");
+    // The reasons first: CI shows a failure's head and tail, and the summary is long.
+    let why = format!("{certificates}\n{summary:#?}");
     assert!(summary.heldout_mean_return > -400.0, "{why}");
     assert_eq!(summary.verdict.as_deref(), Some("validated"), "{why}");
     assert_eq!(summary.soundness.as_deref(), Some("sound"), "{why}");

@@ -791,9 +791,7 @@ pub fn certify_sound(
         }
     };
     let search_s = search_started.elapsed().as_secs_f64();
-    if cfg.cancelled() {
-        bail!("the proof was cancelled during the level search");
-    }
+    cfg.check_cancelled("the level search")?;
 
     // What the search proved.
     let mut certified_leaves: Vec<Cells> = Vec::new();
@@ -877,9 +875,7 @@ pub fn certify_sound(
         }
         _ => None,
     };
-    if cfg.cancelled() {
-        bail!("the proof was cancelled during the backward-reachability extension");
-    }
+    cfg.check_cancelled("the backward-reachability extension")?;
     let sublevel_volume = certified_volume;
     // Steps after which a Monte-Carlo trajectory from each certified box must be in S.
     let mut enter_within: Vec<usize> = vec![0; certified_leaves.len()];
